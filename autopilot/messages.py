@@ -1,0 +1,62 @@
+"""Small typed messages exchanged between the loop's stages.
+
+Frames: positions are in a local north-east frame (x north, y east, metres), heading psi is
+measured from north towards east (radians), body velocities are surge u (forward), sway v
+(starboard) and yaw rate r. NaN in a field means "no value".
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+
+@dataclass(frozen=True, slots=True)
+class PositionFix:
+    """A position sample in the local frame; NaN when the receiver has no fix."""
+
+    t_s: float
+    x_n_m: float
+    y_e_m: float
+
+
+@dataclass(frozen=True, slots=True)
+class HeadingSample:
+    """A compass heading sample (radians, wrapped to (-pi, pi])."""
+
+    t_s: float
+    psi_rad: float
+
+
+@dataclass(frozen=True, slots=True)
+class NavState:
+    """Estimated vessel state.
+
+    eta: [x_n_m, y_e_m, psi_rad]; nu: body velocity [u_mps, v_mps, r_radps].
+    """
+
+    t_s: float
+    eta: np.ndarray
+    nu: np.ndarray
+
+
+@dataclass(frozen=True, slots=True)
+class Reference:
+    """What guidance asks for at time t_s.
+
+    eta_d: desired pose [x_n_m, y_e_m, psi_rad]; eta_d_dot: its time derivative in the local
+    frame [m/s, m/s, rad/s] (zeros for station keeping).
+    """
+
+    t_s: float
+    eta_d: np.ndarray
+    eta_d_dot: np.ndarray
+
+
+@dataclass(frozen=True, slots=True)
+class ActuatorCommand:
+    """Shaft-speed commands, one per thruster (rev/s), and the thrust the controller meant (N)."""
+
+    t_s: float
+    n_rps: np.ndarray
+    thrust_n: np.ndarray
