@@ -1,0 +1,524 @@
+"""Autopilot configuration: every tunable parameter, declared once.
+
+Each section is a frozen dataclass whose fields carry unit, range and a one-line meaning in
+their metadata, so validation, ``to_toml`` and docs/configuration.md all come from the same
+declaration; adding a key is adding a field. The defaults are Cybership II
+(configs/cybership2.toml spells them out). Values are layered: defaults, a vessel file,
+presets, then ``--set key=value`` overrides; every layer is validated, and errors name the
+source and the dotted key.
+"""
+from __future__ import annotations
+
+import difflib
+import inspect
+import json
+import math
+import os
+import re
+import tomllib
+from collections.abc import Iterator, Mapping, Sequence
+from dataclasses import dataclass, field, fields
+from pathlib import Path
+from typing import Any, NamedTuple, get_type_hints
+
+__all__ = ["Config", "ConfigError", "ParamInfo", "get_value", "iter_params", "load_config",
+           "param", "params_markdown", "to_toml", "with_values"]
+
+
+class ConfigError(ValueError):
+    """A configuration value, file or override is invalid; the message says where and why."""
+
+
+def param(default: Any, unit: str = "", doc: str = "", *, gt: float | None = None,
+          ge: float | None = None, lt: float | None = None, le: float | None = None,
+          choices: tuple[str, ...] | None = None, length: int | None = None,
+          per_thruster: bool = False, unique: bool = False, inf_ok: bool = False) -> Any:
+    """A dataclass field with its metadata; bounds apply to each element of a list."""
+    return field(default=default, metadata={
+        "unit": unit, "doc": doc, "choices": choices, "length": length,
+        "min": ge if gt is None else gt, "min_exclusive": gt is not None,
+        "max": le if lt is None else lt, "max_exclusive": lt is not None,
+        # Lengths tied to len(thrusters.names) can only be checked once every layer is in.
+        "per_thruster": per_thruster, "unique": unique,
+        # inf is opt-in: in most places it would silently poison the simulation.
+        "finite": not inf_ok})
+
+
+@dataclass(frozen=True)
+class VesselConfig:
+    """Nominal model known to the controller: Table 1 of Skjetne et al. (2004), Cybership II."""
+
+    mass_kg: float = param(23.8, "kg", "rigid-body mass m", gt=0)
+    x_g_m: float = param(0.046, "m", "longitudinal position of the centre of gravity x_g")
+    i_z_kgm2: float = param(1.76, "kg m^2", "moment of inertia about the z axis I_z", gt=0)
+    x_udot: float = param(-2.0, "kg", "X_udot, surge added mass")
+    y_vdot: float = param(-10.0, "kg", "Y_vdot, sway added mass")
+    y_rdot: float = param(0.0, "kg m", "Y_rdot, sway added mass due to yaw")
+    n_vdot: float = param(0.0, "kg m", "N_vdot, yaw added inertia due to sway")
+    n_rdot: float = param(-1.0, "kg m^2", "N_rdot, yaw added inertia (not in Table 1; "
+                          "Skjetne et al. give about -1.0)")
+    x_u: float = param(-0.722, "kg/s", "X_u, linear surge damping")
+    y_v: float = param(-0.889, "kg/s", "Y_v, linear sway damping")
+    y_r: float = param(-7.25, "kg m/s", "Y_r, linear sway damping due to yaw")
+    n_v: float = param(0.0313, "kg m/s", "N_v, linear yaw damping due to sway")
+    n_r: float = param(-1.9, "kg m^2/s", "N_r, linear yaw damping")
+    x_uu: float = param(-1.327, "kg/m", "X_|u|u, quadratic surge damping")
+    x_uuu: float = param(-5.866, "kg s/m^2", "X_uuu, cubic surge damping")
+    y_vv: float = param(-36.472, "kg/m", "Y_|v|v")
+    y_rv: float = param(-0.805, "kg", "Y_|r|v")
+    y_vr: float = param(-0.845, "kg", "Y_|v|r")
+    y_rr: float = param(-3.45, "kg m", "Y_|r|r")
+    n_vv: float = param(3.956, "kg", "N_|v|v")
+    n_rv: float = param(0.13, "kg m", "N_|r|v")
+    n_vr: float = param(0.08, "kg m", "N_|v|r")
+    n_rr: float = param(-0.75, "kg m^2", "N_|r|r")
+    rho_kgpm3: float = param(1024.0, "kg/m^3", "water density", gt=0)
+
+
+@dataclass(frozen=True)
+class ThrustersConfig:
+    """Thruster layout and nominal thrust coefficients."""
+
+    names: tuple[str, ...] = param(("port", "starboard", "stern", "bow"), "",
+                                   "thruster names, in the order of every per-thruster list",
+                                   unique=True)
+    configuration: tuple[tuple[float, ...], ...] = param(
+        ((1.0, 1.0, 0.0, 0.0), (0.0, 0.0, 1.0, 1.0), (-0.1, 0.1, 0.2, 0.5)), "",
+        "thrust configuration matrix (eq. 69): surge, sway and yaw rows; the yaw row holds "
+        "lever arms in m",
+        length=3, per_thruster=True)
+    diameter_m: tuple[float, ...] = param((0.08, 0.08, 0.05, 0.05), "m", "propeller diameters",
+                                          gt=0, per_thruster=True)
+    k_t: tuple[float, ...] = param((0.08, 0.08, 0.07, 0.07), "", "nominal thrust coefficients K_T",
+                                   gt=0, per_thruster=True)
+
+
+@dataclass(frozen=True)
+class ControllerConfig:
+    """Adaptive neural-network controller (Algorithms 1 and 2)."""
+
+    type: str = param("adaptive", "", "which controller runs", choices=("adaptive", "pid"))
+    k: float = param(500.0, "", "gain K of the control law (eq. 64)", gt=0)
+    mu: float = param(0.1, "", "weight leakage mu (eq. 33)", ge=0)
+    gamma: float = param(1.0, "", "learning rate: Gamma = gamma * I", gt=0)
+    neurons: int = param(300, "", "number of neurons N", ge=1, le=10000)
+    activation_gain: float = param(0.05, "", "amplitude of the activation function (eq. 70)", gt=0)
+    update_sign: str = param("corrected", "", "sign of the weight update; the paper's printed "
+                             "sign of eqs. 33/67 diverges", choices=("corrected", "printed"))
+    lookahead_s: float = param(0.0, "s", "Delta-t of eq. 62; 0 means one loop period, as in "
+                               "the paper", ge=0)
+    input_scale_per_n: float = param(0.01, "1/N", "largest fixed input-layer gain: neuron j "
+                                     "sees c_j * tau_d with c_j = scale * j / N", gt=0)
+    state_uncertainty: bool = param(False, "", "enable Algorithm 2's state-dependent "
+                                    "uncertainty network (eqs. 52, 56, 65)")
+    mu_f: float = param(0.1, "", "weight leakage of the uncertainty network", ge=0)
+    gamma_f: float = param(1.0, "", "learning rate of the uncertainty network", gt=0)
+    seed: int = param(1, "", "seed of the fixed input layer", ge=0)
+
+
+@dataclass(frozen=True)
+class PidConfig:
+    """Baseline nonlinear PID controller (eqs. 73-74)."""
+
+    k_p: float = param(0.8, "", "proportional gain", ge=0)
+    k_d: float = param(1.0, "", "derivative gain", ge=0)
+    k_i: float = param(0.0, "", "integral gain", ge=0)
+    k_m: float = param(4.0, "", "gain k_m of eqs. 73-74", ge=0)
+    k_t_assumed: tuple[float, ...] = param((0.12, 0.12, 0.1, 0.1), "", "thrust coefficients the "
+                                           "PID assumes (the paper's wrong values)",
+                                           gt=0, per_thruster=True)
+
+
+@dataclass(frozen=True)
+class EstimatorConfig:
+    """State estimator turning position and heading samples into pose and velocity."""
+
+    type: str = param("kalman", "", "Kalman filter or plain difference quotients",
+                      choices=("kalman", "difference"))
+    position_std_m: float = param(0.01, "m", "assumed position measurement noise", gt=0)
+    heading_std_rad: float = param(0.005, "rad", "assumed heading measurement noise", gt=0)
+    accel_std_mps2: float = param(0.2, "m/s^2", "process noise: linear acceleration", gt=0)
+    yaw_accel_std_radps2: float = param(0.2, "rad/s^2", "process noise: yaw acceleration", gt=0)
+    velocity_meas_std_mps: float = param(0.05, "m/s", "noise of the difference-quotient speed "
+                                         "measurement", gt=0)
+
+
+@dataclass(frozen=True)
+class LoopConfig:
+    """Control loop timing."""
+
+    rate_hz: float = param(100.0, "Hz", "control loop rate", gt=0, le=1000)
+
+
+@dataclass(frozen=True)
+class PlantConfig:
+    """The simulator's truth, unknown to the controller."""
+
+    mass_scale: float = param(1.0, "", "true mass and inertia / nominal", gt=0, le=10)
+    damping_scale: float = param(1.0, "", "true damping / nominal", gt=0, le=10)
+    thrust_scale: float = param(1.0, "", "true thrust / nominal", gt=0, le=10)
+    reverse_ratio: float = param(1.0, "", "reverse thrust / forward thrust", ge=0, le=2)
+    motor_time_constant_s: float = param(0.0, "s", "first-order shaft-speed lag; 0 = none", ge=0)
+    max_shaft_speed_rps: float = param(math.inf, "rps", "shaft-speed limit", gt=0, inf_ok=True)
+    kt_zero_advance_ratio: float = param(math.inf, "", "advance ratio J at which K_T has fallen "
+                                         "to zero; inf = K_T constant", gt=0, inf_ok=True)
+    wake_fraction: float = param(0.1, "", "wake fraction w", ge=0, lt=1)
+    integration_step_s: float = param(0.005, "s", "RK4 integration step", gt=0, le=0.005)
+
+
+@dataclass(frozen=True)
+class CurrentConfig:
+    """Constant ocean current."""
+
+    velocity_mps: tuple[float, ...] = param((0.0, 0.0), "m/s", "current velocity [north, east] "
+                                            "in the local frame", length=2)
+
+
+@dataclass(frozen=True)
+class DisturbanceConfig:
+    """Constant environmental force (Experiment III's tau_c)."""
+
+    force_n: tuple[float, ...] = param((0.0, 0.0, 0.0), "N, N, N m", "force [north, east, yaw] "
+                                       "in the global frame", length=3)
+
+
+@dataclass(frozen=True)
+class SensorsConfig:
+    """Simulated sensors: noise (standard deviations) and sample rates."""
+
+    position_noise_m: float = param(0.0, "m", "position noise", ge=0)
+    position_rate_hz: float = param(100.0, "Hz", "position fix rate", gt=0, le=1000)
+    heading_noise_rad: float = param(0.0, "rad", "heading noise", ge=0)
+    heading_rate_hz: float = param(100.0, "Hz", "heading sample rate", gt=0, le=1000)
+    yaw_rate_noise_radps: float = param(0.0, "rad/s", "yaw-rate noise", ge=0)
+    seed: int = param(0, "", "seed of the sensor noise", ge=0)
+
+
+@dataclass(frozen=True)
+class Config:
+    """The whole configuration; immutable and hashable, so it can key caches and sweeps."""
+
+    vessel: VesselConfig = field(default_factory=VesselConfig)
+    thrusters: ThrustersConfig = field(default_factory=ThrustersConfig)
+    controller: ControllerConfig = field(default_factory=ControllerConfig)
+    pid: PidConfig = field(default_factory=PidConfig)
+    estimator: EstimatorConfig = field(default_factory=EstimatorConfig)
+    loop: LoopConfig = field(default_factory=LoopConfig)
+    plant: PlantConfig = field(default_factory=PlantConfig)
+    current: CurrentConfig = field(default_factory=CurrentConfig)
+    disturbance: DisturbanceConfig = field(default_factory=DisturbanceConfig)
+    sensors: SensorsConfig = field(default_factory=SensorsConfig)
+
+
+class ParamInfo(NamedTuple):
+    key: str
+    type: str
+    default: Any
+    unit: str
+    range: str
+    doc: str
+
+
+class _Spec(NamedTuple):
+    key: str
+    section: str
+    name: str
+    kind: str
+    default: Any
+    meta: Mapping[str, Any]
+
+
+_KINDS = {float: "float", int: "int", bool: "bool", str: "str",
+          tuple[float, ...]: "list of float", tuple[str, ...]: "list of str",
+          tuple[tuple[float, ...], ...]: "matrix of float"}
+_SECTIONS = {f.name: f.default_factory for f in fields(Config)}
+_SPECS = {f"{s}.{f.name}": _Spec(f"{s}.{f.name}", s, f.name, _KINDS[get_type_hints(cls)[f.name]],
+                                 f.default, f.metadata)
+          for s, cls in _SECTIONS.items() for f in fields(cls)}
+
+
+class _Invalid(Exception):
+    def __init__(self, msg: str, sub: str = ""):
+        self.msg, self.sub = msg, sub
+
+
+def _bounds(m: Mapping[str, Any]) -> str:
+    parts = []
+    if m["min"] is not None:
+        parts.append(f"{'>' if m['min_exclusive'] else '>='} {m['min']:g}")
+    if m["max"] is not None:
+        parts.append(f"{'<' if m['max_exclusive'] else '<='} {m['max']:g}")
+    return " and ".join(parts)
+
+
+def _range_text(spec: _Spec) -> str:
+    m, b = spec.meta, _bounds(spec.meta)
+    parts = {"float": [b, "" if m["finite"] else "inf allowed"], "int": [b],
+             "str": [_choices_text(m)], "bool": [],
+             "list of float": [f"length {m['length']}" if m["length"] else "",
+                               "one per thruster" if m["per_thruster"] else "",
+                               f"each {b}" if b else ""],
+             "matrix of float": [f"{m['length']} rows" if m["length"] else "",
+                                 "one column per thruster" if m["per_thruster"] else ""],
+             "list of str": ["non-empty, unique" if m["unique"] else ""]}[spec.kind]
+    return ", ".join(p for p in parts if p)
+
+
+def _choices_text(m: Mapping[str, Any]) -> str:
+    return "one of " + ", ".join(map(repr, m["choices"])) if m["choices"] else ""
+
+
+def _scalar(kind: str, m: Mapping[str, Any], v: Any) -> Any:
+    if kind == "bool":
+        if not isinstance(v, bool):
+            raise _Invalid(f"expected true or false, got {v!r}")
+        return v
+    if kind == "str":
+        if not isinstance(v, str) or (m.get("choices") and v not in m["choices"]):
+            raise _Invalid(f"expected {_choices_text(m) or 'a string'}, got {v!r}")
+        return v
+    integer, b = kind == "int", _bounds(m)
+    what = ("an integer" if integer else "a number") + (" " + b if b else "")
+    # bool is an int subclass, but `k = true` is surely a mistake.
+    is_number = isinstance(v, int) or (not integer and isinstance(v, float))
+    if isinstance(v, bool) or not is_number or v != v:
+        raise _Invalid(f"expected {what}, got {v!r}")
+    try:
+        x = v if integer else float(v)
+    except OverflowError:
+        raise _Invalid(f"expected {what}, got {v!r}") from None
+    if math.isinf(x) and m["finite"]:
+        raise _Invalid(f"expected a finite number{' ' + b if b else ''}, got {v!r}")
+    lo, hi = m["min"], m["max"]
+    if (lo is not None and (x <= lo if m["min_exclusive"] else x < lo)) or \
+            (hi is not None and (x >= hi if m["max_exclusive"] else x > hi)):
+        raise _Invalid(f"expected {what}, got {v!r}")
+    return x
+
+
+def _each(items: Sequence[Any], convert) -> tuple:
+    out = []
+    for i, item in enumerate(items):
+        try:
+            out.append(convert(item))
+        except _Invalid as e:
+            raise _Invalid(e.msg, f"[{i}]{e.sub}") from None
+    return tuple(out)
+
+
+def _floats(v: Any, m: Mapping[str, Any], n: int | None) -> tuple[float, ...]:
+    what = f"a list of {n} numbers" if n else "a list of numbers"
+    if not isinstance(v, (list, tuple)):
+        raise _Invalid(f"expected {what}, got {v!r}")
+    if n is not None and len(v) != n:
+        raise _Invalid(f"expected {what}, got {len(v)}")
+    return _each(v, lambda x: _scalar("float", m, x))
+
+
+def _convert(spec: _Spec, v: Any) -> Any:
+    if hasattr(v, "tolist"):  # numpy scalars and arrays, e.g. from np.linspace in a sweep
+        v = v.tolist()
+    m = spec.meta
+    if spec.kind == "list of float":
+        return _floats(v, m, m["length"])
+    if spec.kind == "matrix of float":
+        n = m["length"]
+        if not isinstance(v, (list, tuple)) or (n is not None and len(v) != n):
+            got = len(v) if isinstance(v, (list, tuple)) else repr(v)
+            raise _Invalid(f"expected a list of {n} rows, got {got}")
+        return _each(v, lambda row: _floats(row, m, None))
+    if spec.kind == "list of str":
+        what = "a non-empty list of unique strings" if m["unique"] else "a list of strings"
+        if not isinstance(v, (list, tuple)):
+            raise _Invalid(f"expected {what}, got {v!r}")
+        out = _each(v, lambda x: _scalar("str", {}, x))
+        if m["unique"] and (not out or len(set(out)) != len(out)):
+            raise _Invalid(f"expected {what}, got {list(out)!r}")
+        return out
+    return _scalar(spec.kind, m, v)
+
+
+def _prefix(source: str, key: str, sub: str = "") -> str:
+    # "--set controller.k=abc" already names the key; repeating it would only be noise.
+    if not sub and source.startswith("--set ") and source[6:].partition("=")[0].strip() == key:
+        return f"{source}: "
+    return f"{source}: {key}{sub}: "
+
+
+def _suggest(key: str, options=_SPECS) -> str:
+    # The right name in the wrong (or no) section beats a near spelling in the same one.
+    name = key.rpartition(".")[2]
+    close = [k for k in options if k.rpartition(".")[2] == name][:1] or \
+        difflib.get_close_matches(key, options, n=1)
+    return f" (did you mean {close[0]}?)" if close else ""
+
+
+def _spec(key: str, source: str) -> _Spec:
+    if key not in _SPECS:
+        raise ConfigError(f"{_prefix(source, key)}unknown key{_suggest(key)}")
+    return _SPECS[key]
+
+
+class _Layers:
+    """Flat key -> value view of a Config being built, remembering who set what."""
+
+    def __init__(self, cfg: Config):
+        self.values = {key: get_value(cfg, key) for key in _SPECS}
+        self.origin: dict[str, str] = {}
+
+    def set(self, key: str, value: Any, source: str) -> None:
+        spec = _spec(key, source)
+        try:
+            self.values[key] = _convert(spec, value)
+        except _Invalid as e:
+            raise ConfigError(_prefix(source, key, e.sub) + e.msg) from None
+        self.origin[key] = source
+
+    def build(self) -> Config:
+        m = len(self.values["thrusters.names"])
+        for spec in _SPECS.values():
+            if not spec.meta["per_thruster"]:
+                continue
+            value = self.values[spec.key]
+            matrix = spec.kind == "matrix of float"
+            for i, row in enumerate(value if matrix else (value,)):
+                if len(row) != m:
+                    source = self.origin.get(spec.key) or self.origin.get("thrusters.names",
+                                                                          "defaults")
+                    raise ConfigError(_prefix(source, spec.key, f"[{i}]" if matrix else "")
+                                      + f"expected a list of {m} numbers, got {len(row)}")
+        return Config(**{s: cls(**{sp.name: self.values[k] for k, sp in _SPECS.items()
+                                   if sp.section == s}) for s, cls in _SECTIONS.items()})
+
+
+def _read_toml(path: str | os.PathLike) -> dict[str, Any]:
+    source = os.fspath(path)
+    try:
+        text = Path(path).read_bytes().decode("utf-8")
+    except (FileNotFoundError, IsADirectoryError, NotADirectoryError):
+        raise ConfigError(f"no such config file: {source}") from None
+    except OSError as e:
+        raise ConfigError(f"{source}: cannot read: {e.strerror or e}") from None
+    except UnicodeDecodeError:
+        raise ConfigError(f"{source}: invalid TOML: not UTF-8 text") from None
+    try:
+        return tomllib.loads(text)
+    except tomllib.TOMLDecodeError as e:
+        line = re.search(r"at line (\d+)", str(e))
+        where = f" line {line.group(1)}:" if line else ""
+        raise ConfigError(f"{source}:{where} invalid TOML: {e}") from None
+
+
+def _parse_set(text: str) -> tuple[str, Any]:
+    key, eq, raw = text.partition("=")
+    if not eq or not key.strip():
+        raise ConfigError(f"--set {text}: expected key=value")
+    try:
+        parsed = tomllib.loads("v = " + raw)
+        if parsed.keys() == {"v"}:
+            return key.strip(), parsed["v"]
+    except tomllib.TOMLDecodeError:
+        pass
+    return key.strip(), raw.strip()  # bare word, so `update_sign=printed` needs no quotes
+
+
+def load_config(path: str | os.PathLike | None = None, overrides: Sequence[str] = (),
+                presets: Mapping[str, object] | None = None) -> Config:
+    """Defaults, then the vessel file, then presets, then ``--set key=value`` overrides."""
+    layers = _Layers(Config())
+    if path is not None:
+        source = os.fspath(path)
+        for section, table in _read_toml(path).items():
+            if section not in _SECTIONS:
+                raise ConfigError(f"{source}: {section}: unknown section"
+                                  f"{_suggest(section, _SECTIONS)}")
+            if not isinstance(table, dict):
+                raise ConfigError(f"{source}: {section}: expected a table [{section}], "
+                                  f"got {table!r}")
+            for name, value in table.items():
+                layers.set(f"{section}.{name}", value, source)
+    for key, value in (presets or {}).items():
+        layers.set(key, value, "preset")
+    for text in overrides:
+        layers.set(*_parse_set(text), f"--set {text}")
+    return layers.build()
+
+
+def with_values(cfg: Config, values: Mapping[str, object], source: str = "override") -> Config:
+    """A new, validated Config with the given dotted keys replaced."""
+    layers = _Layers(cfg)
+    for key, value in values.items():
+        layers.set(key, value, source)
+    return layers.build()
+
+
+def get_value(cfg: Config, key: str) -> Any:
+    spec = _spec(key, "get_value")
+    return getattr(getattr(cfg, spec.section), spec.name)
+
+
+def iter_params() -> Iterator[ParamInfo]:
+    for s in _SPECS.values():
+        yield ParamInfo(s.key, s.kind, s.default, s.meta["unit"], _range_text(s), s.meta["doc"])
+
+
+def _toml_value(v: Any) -> str:
+    if isinstance(v, bool):
+        return "true" if v else "false"
+    if isinstance(v, str):
+        return json.dumps(v, ensure_ascii=False).replace("\x7f", "\\u007f")
+    if isinstance(v, tuple):
+        return "[" + ", ".join(map(_toml_value, v)) + "]"
+    return repr(v)  # ints, and floats including inf: repr round-trips exactly
+
+
+def to_toml(cfg: Config) -> str:
+    """The full effective configuration as TOML that load_config reads back unchanged."""
+    lines = ["# Autopilot configuration. Comments: unit; range; meaning."]
+    for section, cls in _SECTIONS.items():
+        lines += ["", f"[{section}]"] + [f"# {ln}".rstrip() for ln in
+                                         inspect.cleandoc(cls.__doc__).splitlines()]
+        for p in iter_params():
+            if not p.key.startswith(section + "."):
+                continue
+            name, value = p.key.partition(".")[2], get_value(cfg, p.key)
+            comment = "  # " + "; ".join(x for x in (p.unit, p.range, p.doc) if x)
+            if p.type == "matrix of float":
+                lines += [f"{name} = [{comment}"] + [f"    {_toml_value(r)}," for r in value] + ["]"]
+            else:
+                lines.append(f"{name} = {_toml_value(value)}{comment}")
+    return "\n".join(lines) + "\n"
+
+
+def params_markdown() -> str:
+    """docs/configuration.md; a test keeps the committed file equal to this."""
+    out = ["# Configuration reference", "",
+           "<!-- Generated by autopilot.config.params_markdown(); do not edit by hand.",
+           "     Regenerate with: python -m autopilot.config > docs/configuration.md -->", "",
+           "A configuration is built in layers: the defaults below (Cybership II, also spelled "
+           "out in `configs/cybership2.toml`), then a vessel file that overrides some of them "
+           "(e.g. `configs/realistic.toml`), then presets chosen by the program, then "
+           "`--set key=value` overrides, applied in order. Every layer is validated: unknown "
+           "keys and sections, wrong types, out-of-range values and lists of the wrong length "
+           "are errors naming the file (or `--set`) and the dotted key.", "",
+           "A `--set` value is read as a TOML value, or else as a bare string: "
+           "`--set controller.k=750`, `--set current.velocity_mps=[0.1,0.1]`, "
+           "`--set plant.max_shaft_speed_rps=inf`, `--set controller.update_sign=printed`.", "",
+           "Numbers must be finite unless the range says inf is allowed; NaN is never "
+           "accepted. A float key also accepts an integer; an int key rejects floats and "
+           "booleans. Per-thruster lists, and the columns of `thrusters.configuration`, must "
+           "have one entry per name in `thrusters.names`."]
+    for section, cls in _SECTIONS.items():
+        out += ["", f"## [{section}]", "", inspect.cleandoc(cls.__doc__), "",
+                "| Key | Type | Default | Unit | Range | Meaning |",
+                "|---|---|---|---|---|---|"]
+        for p in iter_params():
+            if p.key.startswith(section + "."):
+                cells = [f"`{p.key}`", p.type, f"`{_toml_value(p.default)}`", p.unit, p.range,
+                         p.doc]
+                out.append("| " + " | ".join(c.replace("|", "\\|") for c in cells) + " |")
+    return "\n".join(out) + "\n"
+
+
+if __name__ == "__main__":
+    print(params_markdown(), end="")
