@@ -1,0 +1,36 @@
+"""Controllers, chosen by name from config through one registry."""
+from __future__ import annotations
+
+from typing import Callable
+
+import numpy as np
+
+from autopilot.controllers.adaptive_nn import AdaptiveNNController
+from autopilot.controllers.base import ControlOutput, Controller
+from autopilot.controllers.pid import PIDController
+from autopilot.model import VesselModel
+
+
+def _adaptive(cfg, dt_s: float) -> Controller:
+    model = VesselModel.from_config(cfg.vessel)
+    return AdaptiveNNController(
+        cfg.controller, model, np.array(cfg.thrusters.configuration), cfg.plant.max_shaft_speed_rps, dt_s
+    )
+
+
+def _pid(cfg, dt_s: float) -> Controller:
+    return PIDController(
+        cfg.pid, np.array(cfg.thrusters.configuration), cfg.thrusters.diameter_m, cfg.vessel.rho_kgpm3,
+        cfg.plant.max_shaft_speed_rps,
+    )
+
+
+CONTROLLERS: dict[str, Callable[[object, float], Controller]] = {"adaptive": _adaptive, "pid": _pid}
+
+
+def make_controller(cfg, dt_s: float) -> Controller:
+    """The controller `cfg.controller.type` names, built for a loop period of dt_s."""
+    return CONTROLLERS[cfg.controller.type](cfg, dt_s)
+
+
+__all__ = ["CONTROLLERS", "ControlOutput", "Controller", "make_controller"]

@@ -1,0 +1,28 @@
+"""One control tick's algorithms, wired: estimate -> guide -> control. No clocks, no I/O.
+
+The in-process experiment runner and the onboard daemon both drive this object; only where the
+samples come from and where the commands go differ.
+"""
+from __future__ import annotations
+
+from autopilot.controllers.base import ControlOutput, Controller
+from autopilot.messages import HeadingSample, NavState, PositionFix, Reference
+
+
+class ControlPipeline:
+    def __init__(self, estimator, guidance, controller: Controller):
+        self.estimator = estimator
+        self.guidance = guidance
+        self.controller = controller
+
+    def on_position(self, fix: PositionFix) -> None:
+        self.estimator.update_position(fix.t_s, fix.x_n_m, fix.y_e_m)
+
+    def on_heading(self, sample: HeadingSample) -> None:
+        self.estimator.update_heading(sample.t_s, sample.psi_rad)
+
+    def tick(self, t_s: float, dt_s: float) -> tuple[NavState, Reference, ControlOutput]:
+        self.estimator.predict(t_s)
+        nav = self.estimator.state(t_s)
+        ref = self.guidance.reference(t_s)
+        return nav, ref, self.controller.step(nav, ref, dt_s)

@@ -1,0 +1,43 @@
+"""Simulated position and heading sensors: the truth, sampled at their rates, with white noise."""
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+from autopilot.messages import HeadingSample, PositionFix
+from autopilot.model import wrap_angle
+
+
+class _Schedule:
+    """Fires at multiples of 1/rate; tolerant of float drift in the caller's clock."""
+
+    def __init__(self, rate_hz: float):
+        self.period_s = 1.0 / rate_hz
+        self.next_index = 0
+
+    def due(self, t_s: float) -> bool:
+        if t_s + 1e-9 < self.next_index * self.period_s:
+            return False
+        self.next_index = math.floor(t_s / self.period_s + 1e-9) + 1
+        return True
+
+
+class SensorSuite:
+    def __init__(self, sensors):
+        self.rng = np.random.default_rng(sensors.seed)
+        self.position_noise_m = float(sensors.position_noise_m)
+        self.heading_noise_rad = float(sensors.heading_noise_rad)
+        self._position = _Schedule(sensors.position_rate_hz)
+        self._heading = _Schedule(sensors.heading_rate_hz)
+
+    def sample(self, t_s: float, eta) -> tuple[PositionFix | None, HeadingSample | None]:
+        """The samples due at t_s given the true pose eta = [x, y, psi]."""
+        fix = heading = None
+        if self._position.due(t_s):
+            dx, dy = self.rng.normal(0.0, self.position_noise_m, 2) if self.position_noise_m else (0.0, 0.0)
+            fix = PositionFix(t_s, float(eta[0]) + dx, float(eta[1]) + dy)
+        if self._heading.due(t_s):
+            noise = self.rng.normal(0.0, self.heading_noise_rad) if self.heading_noise_rad else 0.0
+            heading = HeadingSample(t_s, wrap_angle(float(eta[2]) + noise))
+        return fix, heading

@@ -1,0 +1,66 @@
+"""What the vessel's thrusters really do: the truth the controller never sees.
+
+Thrust T = K_T(J) rho D^4 |n| n (paper eq. 1) with
+- K_T falling linearly with advance ratio J = (1 - w) V_a / (|n| D) and reaching zero at
+  `kt_zero_advance_ratio` (a straight-line fit of an open-water diagram, paper Fig. 1); V_a is the
+  water speed along the thruster's axis, the thrust configuration column dotted with the
+  velocity relative to the water, signed so that inflow in the thrust direction unloads the blade;
+- reverse thrust a fraction `reverse_ratio` of forward thrust (asymmetric blade sections);
+- a shaft-speed limit and a first-order shaft-speed lag (motor plus drive);
+- `thrust_scale` times the nominal coefficient: the uncertainty the network has to learn.
+"""
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+
+class ThrusterBank:
+    def __init__(self, thrusters, plant, rho_kgpm3: float):
+        self.configuration = np.array(thrusters.configuration, dtype=float)
+        self.count = self.configuration.shape[1]
+        diameter = np.array(thrusters.diameter_m, dtype=float)
+        self._diameter_m = [float(d) for d in diameter]
+        nominal_gain = np.array(thrusters.k_t, dtype=float) * rho_kgpm3 * diameter**4
+        self._gain = [float(g) * plant.thrust_scale for g in nominal_gain]
+        self._reverse_ratio = float(plant.reverse_ratio)
+        self._time_constant_s = float(plant.motor_time_constant_s)
+        self._max_rps = float(plant.max_shaft_speed_rps)
+        self._inv_j0 = 0.0 if math.isinf(plant.kt_zero_advance_ratio) else 1.0 / plant.kt_zero_advance_ratio
+        self._inflow_factor = 1.0 - float(plant.wake_fraction)
+        self.columns = [tuple(float(x) for x in self.configuration[:, i]) for i in range(self.count)]
+        self.n_rps = [0.0] * self.count
+        self.target_rps = [0.0] * self.count
+
+    def command(self, n_rps) -> None:
+        """New shaft-speed targets; the drive clips them to what the motor can do."""
+        limit = self._max_rps
+        self.target_rps = [min(max(float(n), -limit), limit) for n in n_rps]
+
+    def advance(self, dt_s: float) -> None:
+        """Move actual shaft speeds towards their targets (exact first-order lag over dt)."""
+        if self._time_constant_s <= 0.0:
+            self.n_rps = list(self.target_rps)
+            return
+        alpha = 1.0 - math.exp(-dt_s / self._time_constant_s)
+        self.n_rps = [n + alpha * (target - n) for n, target in zip(self.n_rps, self.target_rps)]
+
+    def thrust_n(self, u_r: float, v_r: float, r: float) -> list[float]:
+        """Thrust of each thruster (N) at the current shaft speeds and relative velocity."""
+        thrust = []
+        for n, gain, diameter, (tx, ty, tn) in zip(self.n_rps, self._gain, self._diameter_m, self.columns):
+            if n == 0.0:
+                thrust.append(0.0)
+                continue
+            k_t_ratio = 1.0
+            if self._inv_j0:
+                axial_mps = (tx * u_r + ty * v_r + tn * r) * (1.0 if n > 0.0 else -1.0)
+                advance = self._inflow_factor * axial_mps / (abs(n) * diameter)
+                k_t_ratio = min(max(1.0 - advance * self._inv_j0, 0.0), 1.0)
+            force = gain * k_t_ratio * abs(n) * n
+            thrust.append(force if n > 0.0 else force * self._reverse_ratio)
+        return thrust
+
+    def shaft_speeds(self) -> np.ndarray:
+        return np.array(self.n_rps)
