@@ -1,0 +1,167 @@
+"""`autopilot`: the command line. Sub-commands parse arguments and call into the library."""
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import sys
+from pathlib import Path
+
+from autopilot.config import ConfigError, load_config, to_toml, with_values
+
+CONTROLLER_CHOICES = ("adaptive", "pid")
+
+
+def _add_config_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--config", type=Path, help="vessel config file (TOML); defaults: configs/cybership2.toml")
+    parser.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
+                        help="override one config key, e.g. --set controller.k=250 (repeatable)")
+
+
+def _json_safe(value):
+    if isinstance(value, float) and not math.isfinite(value):
+        return None
+    if isinstance(value, dict):
+        return {k: _json_safe(v) for k, v in value.items()}
+    if isinstance(value, (list, tuple)):
+        return [_json_safe(v) for v in value]
+    return value
+
+
+def _write_json(path: Path, payload: dict) -> None:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    path.write_text(json.dumps(_json_safe(payload), indent=2) + "\n")
+
+
+class _ProgressBar:
+    """A one-line bar on stderr, drawn only on a terminal."""
+
+    def __init__(self, label: str, enabled: bool):
+        self.label, self.enabled, self._last = label, enabled and sys.stderr.isatty(), -1
+
+    def __call__(self, fraction: float) -> None:
+        if not self.enabled:
+            return
+        percent = int(fraction * 100)
+        if percent == self._last:
+            return
+        self._last = percent
+        filled = percent * 30 // 100
+        sys.stderr.write(f"\r{self.label} [{'#' * filled}{'.' * (30 - filled)}] {percent:3d}%")
+        if percent >= 100:
+            sys.stderr.write("\n")
+        sys.stderr.flush()
+
+
+def _format_summary(name: str, controller: str, summary: dict) -> str:
+    if summary["diverged"]:
+        return f"{name} ({controller}): DIVERGED at t = {summary['diverged_at_s']:.2f} s"
+    settling = summary["settling_time_s"]
+    return (
+        f"{name} ({controller}): steady mean error {summary['rse_steady_mean_m']:.4f} m, "
+        f"steady max {summary['rse_steady_max_m']:.4f} m, max {summary['rse_max_m']:.3f} m, "
+        f"settled {'never' if settling is None else f'{settling:.1f} s'}, "
+        f"|n| max {summary['shaft_speed_abs_max_rps']:.1f} rps, chatter {summary['shaft_accel_mean_rps2']:.2f} rps/s; "
+        f"{summary['duration_s']:.0f} s simulated in {summary['wall_time_s']:.1f} s "
+        f"({summary['realtime_factor']:.0f}x real time)"
+    )
+
+
+def _run_experiment(args) -> int:
+    from autopilot.experiments.runner import run_closed_loop
+    from autopilot.experiments.scenarios import EXPERIMENTS, K_SWEEP_VALUES
+
+    sweep = args.name == "k-sweep"
+    experiment = EXPERIMENTS["circle" if sweep else args.name]
+    overrides = list(args.overrides) + ([f"controller.type={args.controller}"] if args.controller else [])
+    cfg = load_config(args.config, overrides=overrides, presets=experiment.presets)
+    setup = experiment.build(args.duration, args.track)
+    controller = cfg.controller.type
+    header = {"experiment": args.name, "controller": controller, "duration_s": setup.duration_s,
+              "control_period_s": 1.0 / cfg.loop.rate_hz}
+
+    def run(run_cfg, label):
+        guidance = experiment.build(args.duration, args.track).guidance  # fresh guidance per run
+        bar = _ProgressBar(label, enabled=not args.quiet and setup.duration_s >= 600)
+        return run_closed_loop(run_cfg, guidance, setup.eta0, setup.duration_s, progress=bar)
+
+    if sweep:
+        runs = []
+        for k in K_SWEEP_VALUES:
+            result = run(with_values(cfg, {"controller.k": k}, source="k-sweep"), f"k = {k:g}")
+            print(_format_summary(f"k-sweep k={k:g}", controller, result.summary))
+            runs.append({"k": k, "experiment": "circle", "controller": controller, **result.summary})
+        means = [r["rse_steady_mean_m"] for r in runs]
+        payload = {**header, "k_values": list(K_SWEEP_VALUES), "runs": runs,
+                   "error_falls_with_k": all(a > b for a, b in zip(means, means[1:]))}
+        if args.plot:
+            from autopilot.experiments.plots import plot_k_sweep
+
+            plot_k_sweep(runs, args.plot, f"Effect of k on the circle ({controller})")
+    else:
+        result = run(cfg, args.name)
+        print(_format_summary(args.name, controller, result.summary))
+        payload = {**header, **result.summary}
+        if args.plot:
+            from autopilot.experiments.plots import plot_run
+
+            plot_run(result.recording, args.plot, f"{experiment.description} ({controller})", cfg.thrusters.names)
+    if args.json:
+        _write_json(args.json, payload)
+    if args.plot:
+        print(f"plot: {args.plot}")
+    return 0
+
+
+def _show_config(args) -> int:
+    sys.stdout.write(to_toml(load_config(args.config, overrides=args.overrides)))
+    return 0
+
+
+def _import_track(args) -> int:
+    from autopilot import ais_import
+
+    return ais_import.main(args.rest)
+
+
+def build_parser() -> argparse.ArgumentParser:
+    from autopilot.experiments.scenarios import EXPERIMENTS
+
+    parser = argparse.ArgumentParser(prog="autopilot", description=__doc__)
+    commands = parser.add_subparsers(dest="command", required=True)
+
+    experiment = commands.add_parser("experiment", help="run one of the paper's experiments in-process")
+    experiment.add_argument("name", choices=[*EXPERIMENTS, "k-sweep"])
+    experiment.add_argument("--controller", choices=CONTROLLER_CHOICES, help="overrides controller.type")
+    experiment.add_argument("--duration", type=float, help="simulated seconds (default: the experiment's own)")
+    experiment.add_argument("--track", type=Path, help="river track CSV (t_s,x_n_m,y_e_m) for `river`")
+    experiment.add_argument("--json", type=Path, help="write the metrics as JSON here")
+    experiment.add_argument("--plot", type=Path, help="write a PNG figure here")
+    experiment.add_argument("--quiet", action="store_true", help="no progress bar")
+    _add_config_arguments(experiment)
+    experiment.set_defaults(handler=_run_experiment)
+
+    config = commands.add_parser("config", help="print the effective configuration as TOML")
+    _add_config_arguments(config)
+    config.set_defaults(handler=_show_config)
+
+    track = commands.add_parser("track", help="tracks: `autopilot track import INPUT --out FILE` (AIS CSV or NMEA)")
+    track.add_argument("rest", nargs=argparse.REMAINDER)
+    track.set_defaults(handler=_import_track)
+    return parser
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    if getattr(args, "duration", None) is not None and not (args.duration > 0 and math.isfinite(args.duration)):
+        print("error: --duration must be a positive number of seconds", file=sys.stderr)
+        return 2
+    try:
+        return args.handler(args)
+    except (ConfigError, ValueError, OSError) as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 2
+
+
+if __name__ == "__main__":
+    sys.exit(main())

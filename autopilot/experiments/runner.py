@@ -1,0 +1,107 @@
+"""The fast in-process closed loop: plant, sensors, estimator, guidance and controller on a
+simulated clock (no sleeps, no sockets), as fast as the CPU allows."""
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import dataclass, field
+from typing import Callable
+
+import numpy as np
+
+from autopilot.controllers import make_controller
+from autopilot.estimator import make_estimator
+from autopilot.experiments.metrics import TrackingMetrics
+from autopilot.pipeline import ControlPipeline
+from simulator.plant import Plant
+from simulator.sensors import SensorSuite
+
+# A run has diverged once the vessel is this far off its reference or anything is non-finite.
+DIVERGED_ERROR_M = 50.0
+
+
+@dataclass
+class Recording:
+    """A decimated log for plots: one row every `period_s` of simulated time."""
+
+    period_s: float
+    t_s: list = field(default_factory=list)
+    eta: list = field(default_factory=list)
+    eta_d: list = field(default_factory=list)
+    n_cmd_rps: list = field(default_factory=list)
+    n_rps: list = field(default_factory=list)
+    thrust_n: list = field(default_factory=list)
+    error_m: list = field(default_factory=list)
+
+    def arrays(self) -> dict[str, np.ndarray]:
+        return {name: np.array(getattr(self, name)) for name in
+                ("t_s", "eta", "eta_d", "n_cmd_rps", "n_rps", "thrust_n", "error_m")}
+
+
+@dataclass
+class RunResult:
+    summary: dict
+    recording: Recording
+    diverged: bool
+    diverged_at_s: float | None
+
+
+def run_closed_loop(cfg, guidance, eta0, duration_s: float, record_period_s: float = 0.1,
+                    progress: Callable[[float], None] | None = None) -> RunResult:
+    dt_s = 1.0 / cfg.loop.rate_hz
+    plant = Plant(cfg, eta0=eta0)
+    sensors = SensorSuite(cfg.sensors)
+    estimator = make_estimator(cfg.estimator)
+    estimator.reset(0.0, np.array(eta0, dtype=float))
+    pipeline = ControlPipeline(estimator, guidance, make_controller(cfg, dt_s))
+    metrics = TrackingMetrics(duration_s)
+    recording = Recording(record_period_s)
+    record_every = max(1, round(record_period_s / dt_s))
+    ticks = int(round(duration_s / dt_s))
+    progress_every = max(1, ticks // 100)
+    diverged_at = None
+    wall_start = time.perf_counter()
+    for i in range(ticks + 1):
+        t_s = i * dt_s
+        true_eta = plant.state[:3]
+        fix, heading = sensors.sample(t_s, true_eta)
+        if fix is not None:
+            pipeline.on_position(fix)
+        if heading is not None:
+            pipeline.on_heading(heading)
+        _, ref, out = pipeline.tick(t_s, dt_s)
+        error_m = math.hypot(true_eta[0] - ref.eta_d[0], true_eta[1] - ref.eta_d[1])
+        n_actual = plant.thrusters.shaft_speeds()
+        if not (error_m < DIVERGED_ERROR_M and np.all(np.isfinite(out.n_rps))):
+            diverged_at = t_s
+            break
+        metrics.add(t_s, error_m, n_actual, dt_s)
+        if i % record_every == 0:
+            recording.t_s.append(t_s)
+            recording.eta.append(list(true_eta))
+            recording.eta_d.append(ref.eta_d.tolist())
+            recording.n_cmd_rps.append(out.n_rps.tolist())
+            recording.n_rps.append(n_actual.tolist())
+            recording.thrust_n.append(plant.thrust_n().tolist())
+            recording.error_m.append(error_m)
+        if i == ticks:
+            break
+        plant.command(out.n_rps)
+        plant.step(dt_s)
+        if progress is not None and i % progress_every == 0:
+            progress(i / ticks)
+    if progress is not None:
+        progress(1.0)
+    wall_s = time.perf_counter() - wall_start
+    summary = metrics.summary()
+    simulated_s = diverged_at if diverged_at is not None else duration_s
+    summary.update(
+        duration_s=duration_s,
+        control_period_s=dt_s,
+        diverged=diverged_at is not None,
+        diverged_at_s=diverged_at,
+        wall_time_s=wall_s,
+        realtime_factor=simulated_s / wall_s if wall_s > 0 else math.inf,
+        estimator_rejected_samples=estimator.rejected_samples,
+    )
+    return RunResult(summary=summary, recording=recording, diverged=diverged_at is not None, diverged_at_s=diverged_at)
