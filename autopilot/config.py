@@ -107,7 +107,7 @@ class ControllerConfig:
                              "sign of eqs. 33/67 diverges", choices=("corrected", "printed"))
     lookahead_s: float = param(0.0, "s", "Delta-t of eq. 62; 0 means one loop period, as in "
                                "the paper", ge=0)
-    input_scale_per_n: float = param(0.01, "1/N", "largest fixed input-layer gain: neuron j "
+    input_scale_per_n: float = param(0.0025, "1/N", "largest fixed input-layer gain: neuron j "
                                      "sees c_j * tau_d with c_j = scale * j / N", gt=0)
     state_uncertainty: bool = param(False, "", "enable Algorithm 2's state-dependent "
                                     "uncertainty network (eqs. 52, 56, 65)")
