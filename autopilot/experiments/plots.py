@@ -16,6 +16,8 @@ def plot_run(recording, path: Path, title: str, thruster_names) -> None:
     ax = axes[0, 0]
     ax.plot(data["eta_d"][:, 1], data["eta_d"][:, 0], "k--", lw=1.0, label="reference")
     ax.plot(data["eta"][:, 1], data["eta"][:, 0], "C0", lw=1.2, label="vessel")
+    # A set-point is a single point: mark where the reference ends so it is always visible.
+    ax.plot(data["eta_d"][-1, 1], data["eta_d"][-1, 0], "k+", ms=14, mew=2)
     ax.set_xlabel("east y (m)")
     ax.set_ylabel("north x (m)")
     ax.set_aspect("equal", adjustable="datalim")
