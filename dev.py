@@ -1,0 +1,52 @@
+#!/usr/bin/env python3
+"""Set-up and the two everyday jobs, with nothing but python3 on the machine.
+
+    python3 dev.py demo [ARGS...]   create .venv, install, run the main job
+    python3 dev.py test [ARGS...]   create .venv, install with test extras, run pytest
+
+The virtual environment is re-installed only when pyproject.toml changes.
+"""
+from __future__ import annotations
+
+import hashlib
+import os
+import subprocess
+import sys
+import venv
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parent
+VENV = ROOT / ".venv"
+BIN = VENV / ("Scripts" if os.name == "nt" else "bin")
+DEMO = ["experiment", "circle", "--json", "out/circle.json", "--plot", "out/circle.png"]
+
+
+def ensure_venv() -> None:
+    stamp = VENV / ".installed"
+    digest = hashlib.sha256((ROOT / "pyproject.toml").read_bytes()).hexdigest()
+    if stamp.exists() and stamp.read_text() == digest:
+        return
+    if not (BIN / "python").exists():
+        print(f"creating {VENV}", flush=True)
+        venv.EnvBuilder(with_pip=True).create(VENV)
+    pip = [str(BIN / "python"), "-m", "pip", "install", "--quiet", "--disable-pip-version-check"]
+    subprocess.run([*pip, "--upgrade", "pip"], check=True)
+    subprocess.run([*pip, "-e", f"{ROOT}[test]"], check=True)
+    stamp.write_text(digest)
+
+
+def main(argv: list[str]) -> int:
+    if not argv or argv[0] not in ("demo", "test"):
+        print(__doc__, file=sys.stderr)
+        return 2
+    ensure_venv()
+    job, rest = argv[0], argv[1:]
+    if job == "demo":
+        command = [str(BIN / "autopilot"), *(rest or DEMO)]
+    else:
+        command = [str(BIN / "python"), "-m", "pytest", *rest]
+    return subprocess.run(command, cwd=ROOT).returncode
+
+
+if __name__ == "__main__":
+    sys.exit(main(sys.argv[1:]))
