@@ -23,8 +23,10 @@ def thrust_to_shaft_speed(thrust_n: np.ndarray, gain_n_per_rps2: np.ndarray) -> 
 def saturate(n_rps: np.ndarray, limit_rps: float) -> tuple[np.ndarray, np.ndarray]:
     """Clip shaft speeds to +-limit; also return which thrusters were clipped.
 
-    Non-finite commands become 0: a thruster must never be sent NaN or inf.
+    Non-finite commands become 0 and count as clipped: a thruster must never be sent NaN or inf,
+    and the caller must hear that its demand was not met.
     """
-    n = np.where(np.isfinite(n_rps), n_rps, 0.0)
-    clipped = np.abs(n) > limit_rps
+    finite = np.isfinite(n_rps)
+    n = np.where(finite, n_rps, 0.0)
+    clipped = ~finite | (np.abs(n) > limit_rps)
     return np.clip(n, -limit_rps, limit_rps), clipped

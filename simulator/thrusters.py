@@ -35,6 +35,8 @@ class ThrusterBank:
 
     def command(self, n_rps) -> None:
         """New shaft-speed targets; the drive clips them to what the motor can do."""
+        if len(n_rps) != self.count:
+            raise ValueError(f"expected {self.count} shaft-speed commands, got {len(n_rps)}")
         limit = self._max_rps
         self.target_rps = [min(max(float(n), -limit), limit) for n in n_rps]
 
