@@ -118,10 +118,10 @@ def _show_config(args) -> int:
     return 0
 
 
-def _import_track(args) -> int:
+def _import_track(argv: list[str]) -> int:
     from autopilot import ais_import
 
-    return ais_import.main(args.rest)
+    return ais_import.main(argv)
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -145,13 +145,18 @@ def build_parser() -> argparse.ArgumentParser:
     _add_config_arguments(config)
     config.set_defaults(handler=_show_config)
 
-    track = commands.add_parser("track", help="tracks: `autopilot track import INPUT --out FILE` (AIS CSV or NMEA)")
-    track.add_argument("rest", nargs=argparse.REMAINDER)
-    track.set_defaults(handler=_import_track)
+    track = commands.add_parser("track", help="reference tracks")
+    track_commands = track.add_subparsers(dest="track_command", required=True)
+    track_import = track_commands.add_parser(
+        "import", add_help=False, help="AIS CSV or NMEA -> Froude-scaled local track CSV (see `track import -h`)")
+    track_import.add_argument("rest", nargs=argparse.REMAINDER)  # main() hands these to the importer
     return parser
 
 
 def main(argv: list[str] | None = None) -> int:
+    argv = sys.argv[1:] if argv is None else list(argv)
+    if argv[:2] == ["track", "import"]:
+        return _import_track(argv[2:])  # the importer owns its options, -h included
     args = build_parser().parse_args(argv)
     if getattr(args, "duration", None) is not None and not (args.duration > 0 and math.isfinite(args.duration)):
         print("error: --duration must be a positive number of seconds", file=sys.stderr)

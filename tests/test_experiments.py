@@ -230,3 +230,19 @@ def test_cli_config_with_overrides_round_trips(tmp_path, capsys):
 def test_cli_config_bad_key(capsys):
     assert cli.main(["config", "--set", "vessel.mass=3"]) == 2
     assert "unknown key" in capsys.readouterr().err
+
+
+def test_cli_track_import_writes_a_scaled_local_track(tmp_path, capsys):
+    from autopilot.cli import main
+    from autopilot.tracks import load_track_csv
+
+    ais = tmp_path / "ais.csv"
+    # Two fixes 700 m apart due north, 70 s apart: at 1:70, 10 m and 70 / sqrt(70) s.
+    ais.write_text("time,lat,lon\n0,51.88,4.35\n70,51.886294,4.35\n")
+    out = tmp_path / "track.csv"
+    assert main(["track", "import", str(ais), "--out", str(out)]) == 0
+    track = load_track_csv(out)
+    assert track.x_n_m[-1] == pytest.approx(10.0, rel=2e-3)
+    assert track.t_s[-1] == pytest.approx(70.0 / 70.0**0.5, rel=1e-6)
+    assert main(["track", "import", str(tmp_path / "missing.csv"), "--out", str(out)]) != 0
+    assert "missing.csv" in capsys.readouterr().err
