@@ -1,0 +1,1 @@
+"""Onboard runtime: clocks, the fixed-rate control loop and latest-value mailboxes."""
