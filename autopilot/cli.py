@@ -2,12 +2,12 @@
 from __future__ import annotations
 
 import argparse
-import json
 import math
 import sys
 from pathlib import Path
 
 from autopilot.config import ConfigError, load_config, to_toml, with_values
+from autopilot.runtime.process import write_json
 
 CONTROLLER_CHOICES = ("adaptive", "pid")
 
@@ -16,21 +16,6 @@ def _add_config_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--config", type=Path, help="vessel config file (TOML); defaults: configs/cybership2.toml")
     parser.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
                         help="override one config key, e.g. --set controller.k=250 (repeatable)")
-
-
-def _json_safe(value):
-    if isinstance(value, float) and not math.isfinite(value):
-        return None
-    if isinstance(value, dict):
-        return {k: _json_safe(v) for k, v in value.items()}
-    if isinstance(value, (list, tuple)):
-        return [_json_safe(v) for v in value]
-    return value
-
-
-def _write_json(path: Path, payload: dict) -> None:
-    path.parent.mkdir(parents=True, exist_ok=True)
-    path.write_text(json.dumps(_json_safe(payload), indent=2) + "\n")
 
 
 class _ProgressBar:
@@ -107,10 +92,33 @@ def _run_experiment(args) -> int:
 
             plot_run(result.recording, args.plot, f"{experiment.description} ({controller})", cfg.thrusters.names)
     if args.json:
-        _write_json(args.json, payload)
+        write_json(args.json, payload)
     if args.plot:
         print(f"plot: {args.plot}")
     return 0
+
+
+def _run_daemon(args) -> int:
+    from autopilot.runtime.daemon import Daemon
+    from autopilot.runtime.process import setup_logging, stop_on_signals
+
+    setup_logging(args.log_level)
+    cfg = load_config(args.config, overrides=args.overrides)
+    stop = stop_on_signals()
+    daemon = Daemon(cfg, guidance=args.guidance)
+    try:
+        report = daemon.run(stop, duration_s=args.duration)
+    finally:
+        daemon.close()
+    if args.report:
+        write_json(args.report, report)
+    return 0
+
+
+def _run_demo(args) -> int:
+    from autopilot.runtime.demo import run_demo
+
+    return run_demo(args.duration or 120.0, args.out, args.config, args.overrides)
 
 
 def _show_config(args) -> int:
@@ -140,6 +148,22 @@ def build_parser() -> argparse.ArgumentParser:
     experiment.add_argument("--quiet", action="store_true", help="no progress bar")
     _add_config_arguments(experiment)
     experiment.set_defaults(handler=_run_experiment)
+
+    run = commands.add_parser("run", help="the onboard daemon: fixed-rate control loop, CAN thrusters, Zenoh sensors")
+    run.add_argument("--guidance", choices=("hold", "station_keeping", "circle"),
+                     help="overrides autopilot.guidance")
+    run.add_argument("--duration", type=float, help="stop after this many seconds (default: run until signalled)")
+    run.add_argument("--report", type=Path, help="write loop, bus and fault statistics as JSON here on exit")
+    run.add_argument("--log-level", default="INFO", choices=("DEBUG", "INFO", "WARNING", "ERROR"))
+    _add_config_arguments(run)
+    run.set_defaults(handler=_run_daemon)
+
+    demo = commands.add_parser("demo", help="hardware-in-the-loop on this machine: simulator and daemon as "
+                               "separate processes run Experiment I's circle")
+    demo.add_argument("--duration", type=float, default=120.0, help="seconds of circle (default 120)")
+    demo.add_argument("--out", type=Path, default=Path("out/demo"), help="where report.json and the plot go")
+    _add_config_arguments(demo)
+    demo.set_defaults(handler=_run_demo)
 
     config = commands.add_parser("config", help="print the effective configuration as TOML")
     _add_config_arguments(config)

@@ -195,6 +195,79 @@ class SensorsConfig:
 
 
 @dataclass(frozen=True)
+class CanConfig:
+    """The CAN bus to the thrusters (DroneCAN ESCs); one driver, the interface picked here."""
+
+    interface: str = param("zenoh", "", "python-can interface: socketcan (vessel can0, bench vcan0), "
+                           "virtual (one process), zenoh (hardware-in-the-loop across processes)",
+                           choices=("socketcan", "virtual", "zenoh"))
+    channel: str = param("hil0", "", "bus name: can0 on the vessel, vcan0 on a bench")
+    bitrate_bps: int = param(1_000_000, "bit/s", "CAN bit rate (set on the interface with ip link; "
+                             "used for bus-load figures)", gt=0)
+    node_id: int = param(10, "", "the autopilot's DroneCAN node id", ge=1, le=127)
+    zenoh_endpoint: str = param("tcp/127.0.0.1:7448", "", "zenoh CAN transport: the daemon "
+                                "listens here; simulated ESCs and bus monitors connect")
+
+
+@dataclass(frozen=True)
+class EscConfig:
+    """DroneCAN ESCs: shaft speed to esc.RawCommand, and when an ESC counts as silent."""
+
+    indices: tuple[int, ...] = param((0, 1, 2, 3), "", "esc.RawCommand array index of each "
+                                     "thruster", ge=0, le=19, per_thruster=True)
+    full_scale_rps: float = param(100.0, "rps", "shaft speed commanded by RawCommand 8191", gt=0)
+    status_timeout_s: float = param(0.5, "s", "an ESC whose esc.Status is older than this is "
+                                    "reported silent", gt=0)
+    command_timeout_s: float = param(0.5, "s", "a simulated ESC stops its motor when commands "
+                                     "stop for this long, as real ESCs do", gt=0)
+    status_rate_hz: float = param(20.0, "Hz", "esc.Status rate of each simulated ESC", gt=0, le=100)
+    node_ids: tuple[int, ...] = param((20, 21, 22, 23), "", "DroneCAN node ids of the simulated "
+                                      "ESCs", ge=1, le=127, per_thruster=True)
+
+
+@dataclass(frozen=True)
+class LinkConfig:
+    """Sensor samples over Zenoh (docs/runtime.md lists the key expressions)."""
+
+    vessel_id: str = param("cybership2", "", "namespace of every key expression: vessel/<id>/...")
+    sensor_endpoint: str = param("tcp/127.0.0.1:7447", "", "the simulator (or a sensor bridge) "
+                                 "listens here, the daemon connects")
+    telemetry_endpoint: str = param("tcp/127.0.0.1:7449", "", "the daemon listens here for tools "
+                                    "that watch its telemetry (Zenoh peers do not relay)")
+
+
+@dataclass(frozen=True)
+class FailsafeConfig:
+    """What puts the daemon in its fault state (thrusters at zero)."""
+
+    sensor_timeout_s: float = param(0.5, "s", "a position fix or heading older than this is "
+                                    "stale", gt=0)
+
+
+@dataclass(frozen=True)
+class DaemonConfig:
+    """The onboard daemon (`autopilot run`)."""
+
+    guidance: str = param("station_keeping", "", "what the daemon does once sensors are fresh: "
+                          "hold (thrusters off), station_keeping (where the first fix found it), "
+                          "circle (Experiment I)", choices=("hold", "station_keeping", "circle"))
+    telemetry_rate_hz: float = param(10.0, "Hz", "rate of the telemetry samples it publishes",
+                                     gt=0, le=100)
+    status_log_period_s: float = param(10.0, "s", "how often the log gets a status line", gt=0)
+
+
+@dataclass(frozen=True)
+class SimulatorConfig:
+    """The real-time simulator process (`simulator run`)."""
+
+    initial_pose: tuple[float, ...] = param((10.0, 0.0, 1.57), "m, m, rad", "start pose "
+                                            "[x_n_m, y_e_m, psi_rad]: Experiment I's", length=3)
+    rate_hz: float = param(200.0, "Hz", "real-time plant loop rate", gt=0, le=1000)
+    truth_rate_hz: float = param(50.0, "Hz", "rate of the ground-truth samples it publishes",
+                                 gt=0, le=1000)
+
+
+@dataclass(frozen=True)
 class Config:
     """The whole configuration; immutable and hashable, so it can key caches and sweeps."""
 
@@ -208,6 +281,12 @@ class Config:
     current: CurrentConfig = field(default_factory=CurrentConfig)
     disturbance: DisturbanceConfig = field(default_factory=DisturbanceConfig)
     sensors: SensorsConfig = field(default_factory=SensorsConfig)
+    can: CanConfig = field(default_factory=CanConfig)
+    esc: EscConfig = field(default_factory=EscConfig)
+    link: LinkConfig = field(default_factory=LinkConfig)
+    failsafe: FailsafeConfig = field(default_factory=FailsafeConfig)
+    autopilot: DaemonConfig = field(default_factory=DaemonConfig)
+    simulator: SimulatorConfig = field(default_factory=SimulatorConfig)
 
 
 class ParamInfo(NamedTuple):
@@ -229,7 +308,7 @@ class _Spec(NamedTuple):
 
 
 _KINDS = {float: "float", int: "int", bool: "bool", str: "str",
-          tuple[float, ...]: "list of float", tuple[str, ...]: "list of str",
+          tuple[float, ...]: "list of float", tuple[int, ...]: "list of int", tuple[str, ...]: "list of str",
           tuple[tuple[float, ...], ...]: "matrix of float"}
 _SECTIONS = {f.name: f.default_factory for f in fields(Config)}
 _SPECS = {f"{s}.{f.name}": _Spec(f"{s}.{f.name}", s, f.name, _KINDS[get_type_hints(cls)[f.name]],
@@ -256,6 +335,9 @@ def _range_text(spec: _Spec) -> str:
     parts = {"float": [b, "" if m["finite"] else "inf allowed"], "int": [b],
              "str": [_choices_text(m)], "bool": [],
              "list of float": [f"length {m['length']}" if m["length"] else "",
+                               "one per thruster" if m["per_thruster"] else "",
+                               f"each {b}" if b else ""],
+             "list of int": [f"length {m['length']}" if m["length"] else "",
                                "one per thruster" if m["per_thruster"] else "",
                                f"each {b}" if b else ""],
              "matrix of float": [f"{m['length']} rows" if m["length"] else "",
@@ -321,6 +403,11 @@ def _convert(spec: _Spec, v: Any) -> Any:
     m = spec.meta
     if spec.kind == "list of float":
         return _floats(v, m, m["length"])
+    if spec.kind == "list of int":
+        n = m["length"]
+        if not isinstance(v, (list, tuple)) or (n is not None and len(v) != n):
+            raise _Invalid(f"expected a list of {n or ''} integers, got {v!r}".replace("  ", " "))
+        return _each(v, lambda x: _scalar("int", m, x))
     if spec.kind == "matrix of float":
         n = m["length"]
         if not isinstance(v, (list, tuple)) or (n is not None and len(v) != n):

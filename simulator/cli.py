@@ -1,5 +1,6 @@
 """`simulator`: the plant on its own.
 
+    simulator run [--config FILE] [--set K=V]      the plant in real time, for hardware-in-the-loop
     simulator trial --n 20,20,0,0 --duration 60     open-loop speed trial at fixed shaft speeds
 
 A speed trial is how one checks a hull model against a tank test: hold the shaft speeds, let
@@ -48,10 +49,34 @@ def _trial(args) -> int:
     return 0
 
 
+def _run(args) -> int:
+    from autopilot.runtime.process import setup_logging, stop_on_signals, write_json
+    from simulator.hil import Simulator
+
+    setup_logging(args.log_level)
+    cfg = load_config(args.config, overrides=args.overrides)
+    stop = stop_on_signals()
+    simulator = Simulator(cfg)
+    try:
+        report = simulator.run(stop, duration_s=args.duration)
+    finally:
+        simulator.close()
+    if args.report:
+        write_json(args.report, report)
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="simulator", description=__doc__,
                                      formatter_class=argparse.RawDescriptionHelpFormatter)
     commands = parser.add_subparsers(dest="command", required=True)
+    run = commands.add_parser("run", help="the plant in real time: sensors on Zenoh, emulated DroneCAN ESCs on CAN")
+    run.add_argument("--duration", type=float, help="stop after this many seconds (default: until signalled)")
+    run.add_argument("--report", type=Path, help="write loop and bus statistics as JSON here on exit")
+    run.add_argument("--log-level", default="INFO", choices=("DEBUG", "INFO", "WARNING", "ERROR"))
+    run.add_argument("--config", type=Path, help="vessel config file (TOML)")
+    run.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE")
+    run.set_defaults(handler=_run)
     trial = commands.add_parser("trial", help="open-loop speed trial at fixed shaft speeds")
     trial.add_argument("--n", type=_speeds, required=True, help="shaft speeds, rev/s, one per thruster")
     trial.add_argument("--duration", type=float, default=60.0, help="simulated seconds (default 60)")
@@ -63,7 +88,7 @@ def build_parser() -> argparse.ArgumentParser:
 
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
-    if not (args.duration > 0 and math.isfinite(args.duration)):
+    if args.duration is not None and not (args.duration > 0 and math.isfinite(args.duration)):
         print("error: --duration must be a positive number of seconds", file=sys.stderr)
         return 2
     try:

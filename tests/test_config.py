@@ -159,6 +159,9 @@ diameter_m = [0.08, 0.08, 0.05]
 k_t = [0.08, 0.08, 0.07]
 [pid]
 k_t_assumed = [0.12, 0.12, 0.1]
+[esc]
+indices = [0, 1, 2]
+node_ids = [20, 21, 22]
 """)
     cfg = load_config(path)
     assert cfg.thrusters.configuration[2] == (-0.1, 0.1, 0.5)
@@ -233,7 +236,7 @@ def test_consistency_is_checked_after_all_layers(tmp_path):
     # Each override alone is inconsistent with the defaults; together they are fine.
     sets = ['thrusters.names=["a","b"]', "thrusters.configuration=[[1,1],[0,0],[-0.1,0.1]]",
             "thrusters.diameter_m=[0.1,0.1]", "thrusters.k_t=[0.1,0.1]",
-            "pid.k_t_assumed=[0.1,0.1]"]
+            "pid.k_t_assumed=[0.1,0.1]", "esc.indices=[0,1]", "esc.node_ids=[20,21]"]
     assert load_config(overrides=sets).thrusters.names == ("a", "b")
 
 

@@ -1,0 +1,44 @@
+"""Failsafe decisions, pure: given what the mailboxes hold and how old it is, what is wrong.
+
+A fault stops the thrusters (the daemon commands zero) until fresh, finite data returns. A
+silent ESC is a warning: it is reported, the other thrusters keep working (a boat that loses a
+bow thruster can still be steered home).
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+
+@dataclass(frozen=True)
+class Health:
+    faults: tuple[str, ...] = ()
+    warnings: tuple[str, ...] = ()
+
+    @property
+    def ok(self) -> bool:
+        return not self.faults
+
+
+def assess(now_s: float, sensors: dict, esc_status_times, *, sensor_timeout_s: float,
+           esc_timeout_s: float, thruster_names) -> Health:
+    """What is wrong right now.
+
+    sensors: name -> (latest sample or None, receive time or None); esc_status_times: per
+    thruster, the receive time of its last esc.Status, None if it never reported.
+    """
+    faults = []
+    for name, (sample, received_s) in sensors.items():
+        if sample is None:
+            faults.append(f"{name}: no data")
+        elif now_s - received_s > sensor_timeout_s:
+            faults.append(f"{name}: stale")
+        elif not _finite(sample):
+            faults.append(f"{name}: not finite")
+    warnings = [f"esc {i} ({name}): silent" for i, (name, t) in enumerate(zip(thruster_names, esc_status_times))
+                if t is None or now_s - t > esc_timeout_s]
+    return Health(tuple(faults), tuple(warnings))
+
+
+def _finite(sample) -> bool:
+    return all(math.isfinite(getattr(sample, name)) for name in sample.__slots__ if name != "t_s")

@@ -1,0 +1,29 @@
+"""Open the CAN bus config names. Every backend is a python-can Bus; only config differs.
+
+    socketcan  the vessel's can0 or a bench's vcan0 (Linux SocketCAN)
+    virtual    python-can's in-process bus (unit tests)
+    zenoh      frames carried over Zenoh between processes (hardware-in-the-loop on one
+               machine, where this kernel has no SocketCAN): drivers/zenoh_can.py
+"""
+from __future__ import annotations
+
+import can
+
+ROLES = ("autopilot", "simulator")
+
+
+def open_bus(can_cfg, role: str) -> can.BusABC:
+    """The bus for the autopilot or for the simulator's ESCs.
+
+    Over zenoh the autopilot listens and every other node (simulated ESCs, a bus monitor)
+    connects to it: Zenoh peers do not relay, so the node whose frames everyone must see is
+    the one they all link to, as every node on a real bus hears the autopilot.
+    """
+    if role not in ROLES:
+        raise ValueError(f"role must be one of {ROLES}, got {role!r}")
+    if can_cfg.interface == "zenoh":
+        endpoints = {"listen" if role == "autopilot" else "connect": [can_cfg.zenoh_endpoint]}
+        return can.Bus(interface="zenoh", channel=can_cfg.channel, **endpoints)
+    if can_cfg.interface == "virtual":
+        return can.Bus(interface="virtual", channel=can_cfg.channel, receive_own_messages=False)
+    return can.Bus(interface="socketcan", channel=can_cfg.channel)

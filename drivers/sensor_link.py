@@ -1,0 +1,130 @@
+"""Sensor samples over Zenoh: the wire format, a publisher (simulator or sensor bridge) and a
+subscriber that fills the daemon's latest-value mailboxes.
+
+Key expressions, all under `vessel/<vessel_id>/`:
+    sensors/position   {"t_s": float, "x_n_m": float, "y_e_m": float}
+    sensors/heading    {"t_s": float, "psi_rad": float}
+    sensors/yaw_rate   {"t_s": float, "r_radps": float}
+    truth              {"t_s", "eta": [3], "nu": [3], "n_rps": [m]}      (simulator only)
+    telemetry          {"t_s", "state", "eta", "eta_d", "n_cmd_rps", "faults"}   (daemon)
+Payloads are UTF-8 JSON objects; `t_s` is the sample time on CLOCK_MONOTONIC of the host (the
+sensor bridge runs on the vessel's computer, beside the daemon). NaN is a legal value meaning
+"no measurement" (JSON's NaN token): the daemon treats it as a sensor fault. Anything else that
+does not parse is counted and dropped.
+"""
+from __future__ import annotations
+
+import json
+import math
+import threading
+from dataclasses import dataclass
+
+from autopilot.messages import HeadingSample, PositionFix
+
+SENSOR_TOPICS = {"position": ("x_n_m", "y_e_m"), "heading": ("psi_rad",), "yaw_rate": ("r_radps",)}
+
+
+@dataclass(frozen=True, slots=True)
+class YawRateSample:
+    t_s: float
+    r_radps: float
+
+
+class SampleError(ValueError):
+    """A payload that is not a sensor sample."""
+
+
+def key(vessel_id: str, topic: str) -> str:
+    return f"vessel/{vessel_id}/{topic}"
+
+
+def sensor_key(vessel_id: str, sensor: str) -> str:
+    return key(vessel_id, f"sensors/{sensor}")
+
+
+def encode(fields: dict) -> bytes:
+    return json.dumps(fields, separators=(",", ":")).encode()
+
+
+def decode_sample(sensor: str, payload: bytes):
+    """Payload of sensors/<sensor> to its message; SampleError if it is not one.
+
+    Non-finite values pass through (they mean "no measurement"); wrong shapes do not.
+    """
+    try:
+        obj = json.loads(payload)
+    except (UnicodeDecodeError, json.JSONDecodeError) as exc:
+        raise SampleError(f"{sensor}: not JSON: {exc}") from None
+    names = ("t_s", *SENSOR_TOPICS[sensor])
+    if not isinstance(obj, dict) or any(name not in obj for name in names):
+        raise SampleError(f"{sensor}: expected an object with {', '.join(names)}")
+    values = []
+    for name in names:
+        value = obj[name]
+        if isinstance(value, bool) or not isinstance(value, (int, float)):
+            raise SampleError(f"{sensor}: {name} must be a number, got {value!r}")
+        values.append(float(value))
+    if not math.isfinite(values[0]):
+        raise SampleError(f"{sensor}: t_s must be finite")
+    return {"position": PositionFix, "heading": HeadingSample, "yaw_rate": YawRateSample}[sensor](*values)
+
+
+class SensorSubscriber:
+    """Declares one subscriber per sensor; each valid sample goes into its mailbox."""
+
+    def __init__(self, session, vessel_id: str, mailboxes: dict, clock):
+        self.mailboxes = mailboxes
+        self.clock = clock
+        self.received = {sensor: 0 for sensor in mailboxes}
+        self.malformed = 0
+        self.last_error = ""
+        self._lock = threading.Lock()
+        self._subscribers = [
+            session.declare_subscriber(sensor_key(vessel_id, sensor), self._callback(sensor))
+            for sensor in mailboxes
+        ]
+
+    def _callback(self, sensor: str):
+        def on_sample(sample) -> None:
+            try:
+                message = decode_sample(sensor, sample.payload.to_bytes())
+            except SampleError as exc:  # never raise into zenoh's thread
+                with self._lock:
+                    self.malformed += 1
+                    self.last_error = str(exc)
+                return
+            self.mailboxes[sensor].put(message, self.clock.now_s())
+            with self._lock:
+                self.received[sensor] += 1
+
+        return on_sample
+
+    @property
+    def samples_received(self) -> int:
+        return sum(self.received.values())
+
+    def close(self) -> None:
+        for subscriber in self._subscribers:
+            subscriber.undeclare()
+        self._subscribers = []
+
+
+class Publisher:
+    """Publishes JSON samples on vessel/<id>/<topic> keys, declaring each publisher once."""
+
+    def __init__(self, session, vessel_id: str):
+        self.session, self.vessel_id = session, vessel_id
+        self._publishers: dict[str, object] = {}
+
+    def publisher(self, topic: str):
+        if topic not in self._publishers:
+            self._publishers[topic] = self.session.declare_publisher(key(self.vessel_id, topic))
+        return self._publishers[topic]
+
+    def put(self, topic: str, fields: dict) -> None:
+        self.publisher(topic).put(encode(fields))
+
+    def close(self) -> None:
+        for publisher in self._publishers.values():
+            publisher.undeclare()
+        self._publishers = {}

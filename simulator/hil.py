@@ -1,0 +1,118 @@
+"""`simulator run`: the plant as its own real-time process, standing in for the vessel.
+
+It listens for the daemon on two loopback endpoints: Zenoh for the sensor samples it publishes
+(drivers/sensor_link.py), and the CAN bus on which its emulated ESCs take esc.RawCommand and
+answer with esc.Status and NodeStatus (simulator/esc.py).
+"""
+from __future__ import annotations
+
+import logging
+import threading
+
+import can
+
+from autopilot.runtime.clock import MonotonicClock
+from autopilot.runtime.loop import FixedRateLoop, Task, divisor_rate
+from drivers.can_bus import open_bus
+from drivers.sensor_link import Publisher
+from drivers.zenoh_session import open_session
+from simulator.esc import EscBank
+from simulator.plant import Plant
+from simulator.sensors import SensorSuite
+
+log = logging.getLogger("simulator")
+
+NODE_STATUS_RATE_HZ = 1.0
+
+
+class Simulator:
+    def __init__(self, cfg, clock=None):
+        self.cfg = cfg
+        self.clock = clock or MonotonicClock()
+        self.plant = Plant(cfg, eta0=cfg.simulator.initial_pose)
+        self.sensors = SensorSuite(cfg.sensors)
+        self.escs = EscBank(cfg.esc, cfg.thrusters.names, self.clock)
+        self.session = open_session(listen=[cfg.link.sensor_endpoint])
+        self.publisher = Publisher(self.session, cfg.link.vessel_id)
+        self.bus = open_bus(cfg.can, role="simulator")
+        self.frames_tx = 0
+        self.frames_rx = 0
+        self.send_errors = 0
+        self.dt_s = 1.0 / cfg.simulator.rate_hz
+        self._stop = threading.Event()
+        self._rx = threading.Thread(target=self._receive, name="sim-can-rx", daemon=True)
+
+    def _receive(self) -> None:
+        while not self._stop.is_set():
+            try:
+                msg = self.bus.recv(timeout=0.05)
+            except can.CanError:
+                continue
+            if msg is not None:
+                self.frames_rx += 1
+                self.escs.on_frame(msg.arbitration_id, bytes(msg.data), msg.is_extended_id)
+
+    def _send(self, frames) -> None:
+        for arbitration_id, data in frames:
+            try:
+                self.bus.send(can.Message(arbitration_id=arbitration_id, data=data, is_extended_id=True))
+                self.frames_tx += 1
+            except can.CanError:
+                self.send_errors += 1
+
+    # -- tasks -------------------------------------------------------------------------------
+    def physics(self, now_s: float) -> None:
+        self.plant.command(self.escs.shaft_targets())
+        self.plant.step(self.dt_s)
+        fix, heading = self.sensors.sample(self.plant.t_s, self.plant.state[:3])
+        if fix is not None:
+            self.publisher.put("sensors/position", {"t_s": now_s, "x_n_m": fix.x_n_m, "y_e_m": fix.y_e_m})
+        if heading is not None:
+            self.publisher.put("sensors/heading", {"t_s": now_s, "psi_rad": heading.psi_rad})
+            self.publisher.put("sensors/yaw_rate", {"t_s": now_s, "r_radps": self.plant.state[5]})
+
+    def esc_status(self, now_s: float) -> None:
+        self._send(self.escs.status_frames(self.plant.thrusters.n_rps, self.plant.thrust_n()))
+
+    def node_status(self, now_s: float) -> None:
+        self._send(self.escs.node_status_frames())
+
+    def truth(self, now_s: float) -> None:
+        """Ground truth for test rigs and the demo; never read by the daemon."""
+        last = self.escs.last_command_s
+        self.publisher.put("truth", {
+            "t_s": now_s, "sim_t_s": self.plant.t_s, "eta": self.plant.state[:3], "nu": self.plant.state[3:],
+            "n_rps": list(self.plant.thrusters.n_rps), "thrust_n": self.plant.thrust_n().tolist(),
+            "esc_timed_out": self.escs.timed_out, "esc_command_age_s": None if last is None else now_s - last})
+
+    def run(self, stop_event: threading.Event, duration_s: float | None = None) -> dict:
+        rate = self.cfg.simulator.rate_hz
+        tasks = [
+            Task("physics", rate, 0.6 * self.dt_s, self.physics),
+            Task("esc_status", divisor_rate(self.cfg.esc.status_rate_hz, rate), 0.002, self.esc_status),
+            Task("node_status", divisor_rate(NODE_STATUS_RATE_HZ, rate), 0.002, self.node_status),
+            Task("truth", divisor_rate(self.cfg.simulator.truth_rate_hz, rate), 0.002, self.truth),
+        ]
+        loop = FixedRateLoop(self.clock, rate, tasks, stop_event=stop_event)
+        self._rx.start()
+        log.info("simulator running at %g Hz: sensors on %s, CAN %s/%s, vessel id %s", rate,
+                 self.cfg.link.sensor_endpoint, self.cfg.can.interface, self.cfg.can.channel, self.cfg.link.vessel_id)
+        try:
+            loop.run(until_s=None if duration_s is None else self.clock.now_s() + duration_s)
+        finally:
+            self._stop.set()
+            self._rx.join(timeout=1.0)
+        summary = loop.stats.summary()
+        summary.update(frames_tx=self.frames_tx, frames_rx=self.frames_rx, esc_commands_rx=self.escs.commands_rx,
+                       esc_timeouts=self.escs.timeouts, bad_frames=_bad(self.escs.reassembler.counters))
+        log.info("simulator stopped; schedule:\n%s", loop.format_table())
+        return summary
+
+    def close(self) -> None:
+        self.publisher.close()
+        self.bus.shutdown()
+        self.session.close()
+
+
+def _bad(counters: dict) -> int:
+    return sum(v for k, v in counters.items() if k != "decoded")
