@@ -18,7 +18,7 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parent
 VENV = ROOT / ".venv"
 BIN = VENV / ("Scripts" if os.name == "nt" else "bin")
-DEMO = ["experiment", "circle", "--json", "out/circle.json", "--plot", "out/circle.png"]
+DEMO = ["demo", "--duration", "120", "--out", "out/demo"]
 
 
 def ensure_venv() -> None:

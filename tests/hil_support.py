@@ -1,0 +1,131 @@
+"""Shared rig for the hardware-in-the-loop tests: real processes on loopback, each test on its
+own ports and vessel id, watched over Zenoh like a ground tool would."""
+from __future__ import annotations
+
+import json
+import os
+import queue
+import signal
+import socket
+import subprocess
+import sys
+import threading
+import time
+import uuid
+from pathlib import Path
+
+from drivers.zenoh_session import open_session
+
+ROOT = Path(__file__).resolve().parents[1]
+START_TIMEOUT_S = 60.0  # generous: a loaded 2-core machine starts Python slowly
+
+
+def free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def bench_overrides(extra=()) -> list[str]:
+    """--set values giving this rig its own endpoints and vessel id."""
+    return [f"link.sensor_endpoint=tcp/127.0.0.1:{free_port()}",
+            f"link.telemetry_endpoint=tcp/127.0.0.1:{free_port()}",
+            f"can.zenoh_endpoint=tcp/127.0.0.1:{free_port()}",
+            f"link.vessel_id=test-{uuid.uuid4().hex[:8]}", *extra]
+
+
+def value(overrides, key: str) -> str:
+    return next(o.split("=", 1)[1] for o in reversed(overrides) if o.startswith(key + "="))
+
+
+def spawn(module: str, args, overrides, log_path: Path, env_extra=None) -> subprocess.Popen:
+    sets = [a for o in overrides for a in ("--set", o)]
+    log = open(log_path, "w")
+    env = dict(os.environ, PYTHONUNBUFFERED="1", **(env_extra or {}))
+    return subprocess.Popen([sys.executable, "-m", module, *args, *sets], stdout=log, stderr=subprocess.STDOUT,
+                            cwd=ROOT, env=env)
+
+
+def stop(process: subprocess.Popen, sig=signal.SIGINT, timeout_s: float = 10.0) -> int:
+    if process.poll() is None:
+        process.send_signal(sig)
+        try:
+            process.wait(timeout=timeout_s)
+        except subprocess.TimeoutExpired:
+            process.kill()
+            process.wait()
+    return process.returncode
+
+
+class Watch:
+    """Subscribes to JSON samples on a key; tests wait on predicates, never on sleeps."""
+
+    def __init__(self, session, key_expr: str):
+        self.samples: list[dict] = []
+        self._cond = threading.Condition()
+        self._subscriber = session.declare_subscriber(key_expr, self._on)
+
+    def _on(self, sample) -> None:
+        try:
+            obj = json.loads(sample.payload.to_bytes())
+        except ValueError:
+            return
+        with self._cond:
+            self.samples.append(obj)
+            self._cond.notify_all()
+
+    def wait_for(self, predicate, timeout_s: float, after: int = 0):
+        """The first sample (from index `after` on) satisfying predicate, or None on timeout."""
+        deadline = time.monotonic() + timeout_s
+        with self._cond:
+            index = after
+            while True:
+                while index < len(self.samples):
+                    if predicate(self.samples[index]):
+                        return self.samples[index]
+                    index += 1
+                remaining = deadline - time.monotonic()
+                if remaining <= 0:
+                    return None
+                self._cond.wait(remaining)
+
+    def count(self) -> int:
+        with self._cond:
+            return len(self.samples)
+
+    def close(self) -> None:
+        self._subscriber.undeclare()
+
+
+class FrameCollector:
+    """Reads a python-can bus on a thread, keeping every frame with its arrival time."""
+
+    def __init__(self, bus):
+        self.bus = bus
+        self.frames: queue.Queue = queue.Queue()
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._run, daemon=True)
+        self._thread.start()
+
+    def _run(self) -> None:
+        while not self._stop.is_set():
+            msg = self.bus.recv(timeout=0.05)
+            if msg is not None:
+                self.frames.put((time.monotonic(), msg))
+
+    def drain(self) -> list:
+        out = []
+        while True:
+            try:
+                out.append(self.frames.get_nowait())
+            except queue.Empty:
+                return out
+
+    def close(self) -> None:
+        self._stop.set()
+        self._thread.join(timeout=2.0)
+        self.bus.shutdown()
+
+
+def session_for(*endpoints: str):
+    return open_session(connect=list(endpoints))
