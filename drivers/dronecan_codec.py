@@ -233,6 +233,11 @@ class TransferReassembler:
     def _count(self, key: str) -> None:
         self.counters[key] += 1
 
+    @property
+    def bad_frames(self) -> int:
+        """Every frame counted and ignored, whatever the reason."""
+        return sum(v for k, v in self.counters.items() if k != "decoded")
+
     def feed(self, arbitration_id: int, data: bytes, is_extended: bool, timestamp_s: float) -> Decoded | None:
         for key in [k for k, s in self._rx.items() if timestamp_s - s.t0 > self.timeout_s]:
             del self._rx[key]

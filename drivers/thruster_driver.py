@@ -8,6 +8,7 @@ import threading
 
 import can
 
+from autopilot.runtime.mailbox import Mailbox
 from drivers.dronecan_codec import EscStatus, NodeStatus, RawCommand, TransferReassembler, encode_frames, rps_to_raw
 
 CONFIGURED, ACTIVE, FAULTED = "configured", "active", "faulted"
@@ -26,12 +27,10 @@ class ThrusterDriver:
         self.send_errors = 0
         self.last_error = ""
         self.reassembler = TransferReassembler()
-        # Per thruster: last esc.Status and its receive time on our clock.
-        self.esc_status: list[EscStatus | None] = [None] * len(self.esc_indices)
-        self.esc_status_t_s: list[float | None] = [None] * len(self.esc_indices)
-        self.node_status: dict[int, tuple[NodeStatus, float]] = {}
+        # Per thruster: the latest esc.Status, stamped with its receive time on our clock.
+        self.esc_status = [Mailbox() for _ in self.esc_indices]
+        self.node_status: dict[int, Mailbox] = {}
         self._transfer_id = 0
-        self._lock = threading.Lock()
         self._stop = threading.Event()
         self._rx_thread: threading.Thread | None = None
 
@@ -81,23 +80,19 @@ class ThrusterDriver:
             now_s = self.clock.now_s()
             message = decoded.message
             if isinstance(message, EscStatus):
-                with self._lock:
-                    for thruster, index in enumerate(self.esc_indices):
-                        if index == message.esc_index:
-                            self.esc_status[thruster] = message
-                            self.esc_status_t_s[thruster] = now_s
+                for thruster, index in enumerate(self.esc_indices):
+                    if index == message.esc_index:
+                        self.esc_status[thruster].put(message, now_s)
             elif isinstance(message, NodeStatus):
-                with self._lock:
-                    self.node_status[decoded.source_node_id] = (message, now_s)
+                self.node_status.setdefault(decoded.source_node_id, Mailbox()).put(message, now_s)
 
     def status_times(self) -> list[float | None]:
-        with self._lock:
-            return list(self.esc_status_t_s)
+        """Receive time of each thruster's latest esc.Status (None: never heard)."""
+        return [mailbox.get()[1] for mailbox in self.esc_status]
 
     @property
     def bad_frames(self) -> int:
-        counters = self.reassembler.counters
-        return sum(v for k, v in counters.items() if k != "decoded")
+        return self.reassembler.bad_frames
 
     def close(self) -> None:
         self._stop.set()

@@ -104,7 +104,7 @@ class Simulator:
             self._rx.join(timeout=1.0)
         summary = loop.stats.summary()
         summary.update(frames_tx=self.frames_tx, frames_rx=self.frames_rx, esc_commands_rx=self.escs.commands_rx,
-                       esc_timeouts=self.escs.timeouts, bad_frames=_bad(self.escs.reassembler.counters))
+                       esc_timeouts=self.escs.timeouts, bad_frames=self.escs.reassembler.bad_frames)
         log.info("simulator stopped; schedule:\n%s", loop.format_table())
         return summary
 
@@ -112,7 +112,3 @@ class Simulator:
         self.publisher.close()
         self.bus.shutdown()
         self.session.close()
-
-
-def _bad(counters: dict) -> int:
-    return sum(v for k, v in counters.items() if k != "decoded")
