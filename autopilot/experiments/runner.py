@@ -13,6 +13,8 @@ from autopilot.controllers import make_controller
 from autopilot.estimator import make_estimator
 from autopilot.experiments.metrics import TrackingMetrics
 from autopilot.pipeline import ControlPipeline
+from autopilot.runtime.clock import SimulatedClock
+from autopilot.runtime.loop import FixedRateLoop, Task
 from simulator.plant import Plant
 from simulator.sensors import SensorSuite
 
@@ -48,6 +50,8 @@ class RunResult:
 
 def run_closed_loop(cfg, guidance, eta0, duration_s: float, record_period_s: float = 0.1,
                     progress: Callable[[float], None] | None = None) -> RunResult:
+    """The daemon's fixed-rate loop on a simulated clock: each tick samples the sensors, runs
+    the pipeline, commands the plant and steps it by one period."""
     dt_s = 1.0 / cfg.loop.rate_hz
     plant = Plant(cfg, eta0=eta0)
     sensors = SensorSuite(cfg.sensors)
@@ -59,10 +63,13 @@ def run_closed_loop(cfg, guidance, eta0, duration_s: float, record_period_s: flo
     record_every = max(1, round(record_period_s / dt_s))
     ticks = int(round(duration_s / dt_s))
     progress_every = max(1, ticks // 100)
+    tick_index = 0
     diverged_at = None
-    wall_start = time.perf_counter()
-    for i in range(ticks + 1):
-        t_s = i * dt_s
+
+    def control(t_s: float) -> None:
+        nonlocal tick_index, diverged_at
+        i = tick_index
+        tick_index += 1
         true_eta = plant.state[:3]
         fix, heading = sensors.sample(t_s, true_eta)
         if fix is not None:
@@ -74,7 +81,8 @@ def run_closed_loop(cfg, guidance, eta0, duration_s: float, record_period_s: flo
         n_actual = plant.thrusters.shaft_speeds()
         if not (error_m < DIVERGED_ERROR_M and np.all(np.isfinite(out.n_rps))):
             diverged_at = t_s
-            break
+            loop.stop()
+            return
         metrics.add(t_s, error_m, n_actual, dt_s)
         if i % record_every == 0:
             recording.t_s.append(t_s)
@@ -85,11 +93,17 @@ def run_closed_loop(cfg, guidance, eta0, duration_s: float, record_period_s: flo
             recording.thrust_n.append(plant.thrust_n().tolist())
             recording.error_m.append(error_m)
         if i == ticks:
-            break
+            return
         plant.command(out.n_rps)
         plant.step(dt_s)
         if progress is not None and i % progress_every == 0:
             progress(i / ticks)
+
+    # On a simulated clock work takes no time, so no budget can be overrun.
+    loop = FixedRateLoop(SimulatedClock(0.0), cfg.loop.rate_hz, [Task("control", cfg.loop.rate_hz, math.inf, control)],
+                         fail_fast=True)
+    wall_start = time.perf_counter()
+    loop.run(max_ticks=ticks + 1)
     if progress is not None:
         progress(1.0)
     wall_s = time.perf_counter() - wall_start
