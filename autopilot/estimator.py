@@ -2,7 +2,9 @@
 
 The controller needs eta and nu; the paper's Remark 2 derives speed by the difference quotient
 of position. `KalmanEstimator` fuses that quotient into a constant-velocity Kalman filter
-(filterpy); `DifferenceEstimator` is the raw quotient, kept as a baseline and fallback.
+(filterpy); `InputKalmanEstimator` does the same with the controller's commanded acceleration
+as a known input and a slowly varying bias acceleration in the state; `DifferenceEstimator` is
+the raw quotient, kept as a baseline and fallback.
 
 Pure algorithm: no clocks, time arrives as arguments (seconds, monotonic). Non-finite inputs
 are dropped and counted in `rejected_samples`; deciding what a dropout means is the
@@ -24,6 +26,13 @@ _DT_REL_TOL = 1e-6
 # Covariance of a "known pose" reset: the vessel is assumed roughly at rest, not exactly.
 _RESET_SPEED_STD_MPS = 0.5
 _RESET_YAW_RATE_STD_RADPS = 0.2
+# InputKalmanEstimator's prior on the bias accelerations (at reset and before it): zero mean,
+# wide enough that the fixes, not the prior, set the estimate within a minute or so.
+_RESET_BIAS_STD_MPS2 = 0.02
+_RESET_YAW_BIAS_STD_RADPS2 = 0.02
+# InputKalmanEstimator's bias random-walk rates when the configuration names none (per sqrt(s)).
+_DEFAULT_BIAS_STD_MPS2 = 0.01
+_DEFAULT_YAW_BIAS_STD_RADPS2 = 0.01
 # Before any reset the pose is unknown; a wide prior lets the first measurements take over.
 _UNKNOWN_POSITION_STD_M = 1.0e3
 _UNKNOWN_HEADING_STD_RAD = math.pi
@@ -40,44 +49,28 @@ def _body_velocity(psi_rad: float, x_dot_mps: float, y_dot_mps: float, r_radps: 
     return np.array([c * x_dot_mps + s * y_dot_mps, -s * x_dot_mps + c * y_dot_mps, r_radps])
 
 
-class KalmanEstimator:
-    """Constant-velocity Kalman filter on [x, y, psi, x_dot, y_dot, psi_dot] (local frame).
+class _PoseFixKalman:
+    """What the Kalman estimators share: the measurement side and the sample bookkeeping.
 
-    Process noise is continuous white acceleration, discretised exactly for the CV model:
-    per axis Q = q [[dt^3/3, dt^2/2], [dt^2/2, dt]] with q = accel_std^2 * 1 s, i.e. the
-    velocity random walk grows by accel_std per sqrt(second). Chosen over the piecewise-
-    constant `Q_discrete_white_noise` because it does not depend on how often predict runs
-    (updates also predict to their own timestamp, so step sizes vary): two predicts of dt/2
-    give exactly the covariance of one of dt.
+    The state vector starts with [x, y, psi, x_dot, y_dot, psi_dot] (local frame); what follows
+    and how it moves (`predict`, `reset`, `state`) is the subclass's model. Position fixes come
+    with their Remark 2 difference quotient, headings are fused on the branch nearest the state.
     """
 
-    def __init__(self, position_std_m: float, heading_std_rad: float, accel_std_mps2: float,
-                 yaw_accel_std_radps2: float, velocity_meas_std_mps: float) -> None:
+    def __init__(self, dim_x: int, position_std_m: float, heading_std_rad: float,
+                 velocity_meas_std_mps: float) -> None:
         self.position_std_m = float(position_std_m)
         self.heading_std_rad = float(heading_std_rad)
         self.velocity_meas_std_mps = float(velocity_meas_std_mps)
         self.rejected_samples = 0
-        self._kf = KalmanFilter(dim_x=6, dim_z=4)
-        # Per-axis white-acceleration intensity, laid out on the 6x6 block structure so that
-        # Q(dt) = dt^3/3 * _q_pp + dt^2/2 * _q_pv + dt * _q_vv costs three scaled adds.
-        q = np.array([accel_std_mps2, accel_std_mps2, yaw_accel_std_radps2], dtype=float) ** 2
-        self._q_pp = np.zeros((6, 6))
-        self._q_pv = np.zeros((6, 6))
-        self._q_vv = np.zeros((6, 6))
-        for i in range(3):
-            self._q_pp[i, i] = q[i]
-            self._q_pv[i, i + 3] = self._q_pv[i + 3, i] = q[i]
-            self._q_vv[i + 3, i + 3] = q[i]
-        self._kf.F = np.eye(6)
-        self._kf.Q = np.zeros((6, 6))
-        self._dt_model_s = math.nan  # dt that F/Q currently hold
+        self._kf = KalmanFilter(dim_x=dim_x, dim_z=4)
         # Measurement models, preallocated; z buffers are safe to reuse (filterpy deep-copies z).
-        self._H_pos = np.zeros((2, 6))
+        self._H_pos = np.zeros((2, dim_x))
         self._H_pos[0, 0] = self._H_pos[1, 1] = 1.0
-        self._H_pos_vel = np.zeros((4, 6))
+        self._H_pos_vel = np.zeros((4, dim_x))
         self._H_pos_vel[0, 0] = self._H_pos_vel[1, 1] = 1.0
         self._H_pos_vel[2, 3] = self._H_pos_vel[3, 4] = 1.0
-        self._H_psi = np.zeros((1, 6))
+        self._H_psi = np.zeros((1, dim_x))
         self._H_psi[0, 2] = 1.0
         pos_var_m2 = self.position_std_m ** 2
         self._R_pos = np.diag([pos_var_m2, pos_var_m2])
@@ -89,41 +82,9 @@ class KalmanEstimator:
         self._z_psi = np.zeros((1, 1))
         self._t_s: float | None = None
         self._last_fix: tuple[float, float, float] | None = None  # (t_s, x_n_m, y_e_m)
-        self._kf.x = np.zeros((6, 1))
-        self._kf.P = np.diag([_UNKNOWN_POSITION_STD_M ** 2] * 2 + [_UNKNOWN_HEADING_STD_RAD ** 2]
-                             + [_RESET_SPEED_STD_MPS ** 2] * 2 + [_RESET_YAW_RATE_STD_RADPS ** 2])
-
-    def reset(self, t_s: float, eta) -> None:
-        """Start at a known pose [x_n_m, y_e_m, psi_rad] with zero velocity."""
-        x_n_m, y_e_m, psi_rad = (float(v) for v in eta)
-        if not all(math.isfinite(v) for v in (t_s, x_n_m, y_e_m, psi_rad)):
-            raise ValueError(f"reset needs a finite time and pose, got t={t_s}, eta={eta}")
-        self._kf.x = np.array([[x_n_m], [y_e_m], [psi_rad], [0.0], [0.0], [0.0]])
-        self._kf.P = np.diag([self.position_std_m ** 2] * 2 + [self.heading_std_rad ** 2]
-                             + [_RESET_SPEED_STD_MPS ** 2] * 2 + [_RESET_YAW_RATE_STD_RADPS ** 2])
-        self._t_s = float(t_s)
-        self._last_fix = None
 
     def predict(self, t_s: float) -> None:
-        """Propagate to t_s; a non-positive step is a no-op (stale or repeated time)."""
-        if not math.isfinite(t_s):
-            self.rejected_samples += 1
-            return
-        if self._t_s is None:
-            self._t_s = t_s
-            return
-        dt_s = t_s - self._t_s
-        if dt_s <= 0.0:
-            return
-        if not abs(dt_s - self._dt_model_s) <= _DT_REL_TOL * dt_s:  # also true for the nan start
-            F, Q = self._kf.F, self._kf.Q
-            F[0, 3] = F[1, 4] = F[2, 5] = dt_s
-            np.multiply(self._q_pp, dt_s ** 3 / 3.0, out=Q)
-            Q += self._q_pv * (dt_s ** 2 / 2.0)
-            Q += self._q_vv * dt_s
-            self._dt_model_s = dt_s
-        self._kf.predict()
-        self._t_s = t_s
+        raise NotImplementedError
 
     def update_position(self, t_s: float, x_n_m: float, y_e_m: float) -> None:
         """Fuse a position fix and, from the second fix on, its difference quotient (Remark 2).
@@ -169,6 +130,75 @@ class KalmanEstimator:
         self._z_psi[0, 0] = psi_state_rad + wrap_angle_rad(psi_rad - psi_state_rad)
         self._kf.update(self._z_psi, R=self._R_psi, H=self._H_psi)
 
+    @property
+    def covariance(self) -> np.ndarray:
+        """Copy of the state covariance (6x6 or 9x9, for logging and tests)."""
+        return self._kf.P.copy()
+
+
+class KalmanEstimator(_PoseFixKalman):
+    """Constant-velocity Kalman filter on [x, y, psi, x_dot, y_dot, psi_dot] (local frame).
+
+    Process noise is continuous white acceleration, discretised exactly for the CV model:
+    per axis Q = q [[dt^3/3, dt^2/2], [dt^2/2, dt]] with q = accel_std^2 * 1 s, i.e. the
+    velocity random walk grows by accel_std per sqrt(second). Chosen over the piecewise-
+    constant `Q_discrete_white_noise` because it does not depend on how often predict runs
+    (updates also predict to their own timestamp, so step sizes vary): two predicts of dt/2
+    give exactly the covariance of one of dt.
+    """
+
+    def __init__(self, position_std_m: float, heading_std_rad: float, accel_std_mps2: float,
+                 yaw_accel_std_radps2: float, velocity_meas_std_mps: float) -> None:
+        super().__init__(6, position_std_m, heading_std_rad, velocity_meas_std_mps)
+        # Per-axis white-acceleration intensity, laid out on the 6x6 block structure so that
+        # Q(dt) = dt^3/3 * _q_pp + dt^2/2 * _q_pv + dt * _q_vv costs three scaled adds.
+        q = np.array([accel_std_mps2, accel_std_mps2, yaw_accel_std_radps2], dtype=float) ** 2
+        self._q_pp = np.zeros((6, 6))
+        self._q_pv = np.zeros((6, 6))
+        self._q_vv = np.zeros((6, 6))
+        for i in range(3):
+            self._q_pp[i, i] = q[i]
+            self._q_pv[i, i + 3] = self._q_pv[i + 3, i] = q[i]
+            self._q_vv[i + 3, i + 3] = q[i]
+        self._kf.F = np.eye(6)
+        self._kf.Q = np.zeros((6, 6))
+        self._dt_model_s = math.nan  # dt that F/Q currently hold
+        self._kf.x = np.zeros((6, 1))
+        self._kf.P = np.diag([_UNKNOWN_POSITION_STD_M ** 2] * 2 + [_UNKNOWN_HEADING_STD_RAD ** 2]
+                             + [_RESET_SPEED_STD_MPS ** 2] * 2 + [_RESET_YAW_RATE_STD_RADPS ** 2])
+
+    def reset(self, t_s: float, eta) -> None:
+        """Start at a known pose [x_n_m, y_e_m, psi_rad] with zero velocity."""
+        x_n_m, y_e_m, psi_rad = (float(v) for v in eta)
+        if not all(math.isfinite(v) for v in (t_s, x_n_m, y_e_m, psi_rad)):
+            raise ValueError(f"reset needs a finite time and pose, got t={t_s}, eta={eta}")
+        self._kf.x = np.array([[x_n_m], [y_e_m], [psi_rad], [0.0], [0.0], [0.0]])
+        self._kf.P = np.diag([self.position_std_m ** 2] * 2 + [self.heading_std_rad ** 2]
+                             + [_RESET_SPEED_STD_MPS ** 2] * 2 + [_RESET_YAW_RATE_STD_RADPS ** 2])
+        self._t_s = float(t_s)
+        self._last_fix = None
+
+    def predict(self, t_s: float) -> None:
+        """Propagate to t_s; a non-positive step is a no-op (stale or repeated time)."""
+        if not math.isfinite(t_s):
+            self.rejected_samples += 1
+            return
+        if self._t_s is None:
+            self._t_s = t_s
+            return
+        dt_s = t_s - self._t_s
+        if dt_s <= 0.0:
+            return
+        if not abs(dt_s - self._dt_model_s) <= _DT_REL_TOL * dt_s:  # also true for the nan start
+            F, Q = self._kf.F, self._kf.Q
+            F[0, 3] = F[1, 4] = F[2, 5] = dt_s
+            np.multiply(self._q_pp, dt_s ** 3 / 3.0, out=Q)
+            Q += self._q_pv * (dt_s ** 2 / 2.0)
+            Q += self._q_vv * dt_s
+            self._dt_model_s = dt_s
+        self._kf.predict()
+        self._t_s = t_s
+
     def state(self, t_s: float) -> NavState:
         """The estimate at t_s, extrapolated at constant velocity (never backwards); no mutation."""
         x_n_m, y_e_m, psi_rad, x_dot, y_dot, psi_dot = self._kf.x[:, 0].tolist()
@@ -182,10 +212,148 @@ class KalmanEstimator:
         return NavState(t_s=t_state_s, eta=np.array([x_n_m, y_e_m, wrap_angle_rad(psi_rad)]),
                         nu=_body_velocity(psi_rad, x_dot, y_dot, psi_dot))
 
-    @property
-    def covariance(self) -> np.ndarray:
-        """Copy of the 6x6 state covariance (for logging and tests)."""
-        return self._kf.P.copy()
+
+class InputKalmanEstimator(_PoseFixKalman):
+    """Kalman filter with the commanded acceleration as a known input and a bias acceleration.
+
+    State [x, y, psi, x_dot, y_dot, psi_dot, b_x, b_y, b_psi] in the local frame. Per axis the
+    model is p' = v, v' = a_cmd + b + w_a, b' = w_b: the controller's commanded acceleration
+    a_cmd (`set_input`, local frame, held constant until the next call) drives the velocity,
+    and the bias b (current and stream force, model and thrust error; m/s^2 or rad/s^2) is a
+    random walk. w_a is white acceleration with intensity accel_std^2 * 1 s, exactly as in
+    KalmanEstimator; w_b is white jerk with intensity bias_std^2 * 1 s, so the bias wanders by
+    bias_std per sqrt(second). Exact discretisation over a step T, per axis on [p, v, b]:
+
+        F = [[1, T, T^2/2], [0, 1, T], [0, 0, 1]],   B = [T^2/2, T, 0]^T  (zero-order hold),
+        Q = q_a [[T^3/3, T^2/2, 0], [T^2/2, T, 0], [0, 0, 0]]
+          + q_b [[T^5/20, T^4/8, T^3/6], [T^4/8, T^3/3, T^2/2], [T^3/6, T^2/2, T]],
+
+    so, as in KalmanEstimator, the result does not depend on how often predict runs while the
+    input is unchanged. Position fixes (with the Remark 2 quotient) and headings are fused
+    exactly as in KalmanEstimator.
+    """
+
+    def __init__(self, position_std_m: float, heading_std_rad: float, accel_std_mps2: float,
+                 yaw_accel_std_radps2: float, velocity_meas_std_mps: float,
+                 bias_std_mps2_per_sqrt_s: float = _DEFAULT_BIAS_STD_MPS2,
+                 yaw_bias_std: float = _DEFAULT_YAW_BIAS_STD_RADPS2) -> None:
+        super().__init__(9, position_std_m, heading_std_rad, velocity_meas_std_mps)
+        self.bias_std_mps2_per_sqrt_s = float(bias_std_mps2_per_sqrt_s)
+        self.yaw_bias_std = float(yaw_bias_std)
+        q_a = np.array([accel_std_mps2, accel_std_mps2, yaw_accel_std_radps2], dtype=float) ** 2
+        q_b = np.array([self.bias_std_mps2_per_sqrt_s] * 2 + [self.yaw_bias_std]) ** 2
+        # Q(T) = sum_k T^k M_k for k = 1..5, with the per-axis coefficients above folded into
+        # M_k; stored as rows of a (5, 81) matrix so a rebuild is one small product.
+        basis = np.zeros((5, 9, 9))
+        for i in range(3):
+            p, v, b = i, i + 3, i + 6
+            basis[0, v, v] += q_a[i]                                  # T
+            basis[0, b, b] += q_b[i]
+            basis[1, p, v] = basis[1, v, p] = q_a[i] / 2.0            # T^2
+            basis[1, v, b] = basis[1, b, v] = q_b[i] / 2.0
+            basis[2, p, p] += q_a[i] / 3.0                            # T^3
+            basis[2, v, v] += q_b[i] / 3.0
+            basis[2, p, b] = basis[2, b, p] = q_b[i] / 6.0
+            basis[3, p, v] = basis[3, v, p] = q_b[i] / 8.0            # T^4
+            basis[4, p, p] = q_b[i] / 20.0                            # T^5
+        self._q_basis = basis.reshape(5, 81)
+        self._q_exponents = np.arange(1.0, 6.0)
+        self._kf.F = np.eye(9)
+        self._kf.B = np.zeros((9, 3))
+        self._kf.Q = np.zeros((9, 9))
+        self._q_flat = self._kf.Q.reshape(81)  # a view: rebuilt in place
+        # F entries equal to T (p <- v, v <- b) and T^2/2 (p <- b); B entries T^2/2 and T.
+        self._F_T = (np.arange(6), np.arange(3, 9))
+        self._F_half_T2 = (np.arange(3), np.arange(6, 9))
+        self._B_half_T2 = (np.arange(3), np.arange(3))
+        self._B_T = (np.arange(3, 6), np.arange(3))
+        self._dt_model_s = math.nan  # dt that F/B/Q currently hold
+        self._u = np.zeros((3, 1))  # commanded acceleration, zero-order hold
+        self._kf.x = np.zeros((9, 1))
+        self._kf.P = np.diag([_UNKNOWN_POSITION_STD_M ** 2] * 2 + [_UNKNOWN_HEADING_STD_RAD ** 2]
+                             + self._reset_velocity_bias_variances())
+
+    @staticmethod
+    def _reset_velocity_bias_variances() -> list[float]:
+        return ([_RESET_SPEED_STD_MPS ** 2] * 2 + [_RESET_YAW_RATE_STD_RADPS ** 2]
+                + [_RESET_BIAS_STD_MPS2 ** 2] * 2 + [_RESET_YAW_BIAS_STD_RADPS2 ** 2])
+
+    def reset(self, t_s: float, eta) -> None:
+        """Start at a known pose [x_n_m, y_e_m, psi_rad] with zero velocity, bias and input.
+
+        The input is cleared too: a command from before the reset (a fault, say) says nothing
+        about the vessel now; the controller's next `set_input` supplies a fresh one.
+        """
+        x_n_m, y_e_m, psi_rad = (float(v) for v in eta)
+        if not all(math.isfinite(v) for v in (t_s, x_n_m, y_e_m, psi_rad)):
+            raise ValueError(f"reset needs a finite time and pose, got t={t_s}, eta={eta}")
+        self._kf.x = np.zeros((9, 1))
+        self._kf.x[:3, 0] = x_n_m, y_e_m, psi_rad
+        self._kf.P = np.diag([self.position_std_m ** 2] * 2 + [self.heading_std_rad ** 2]
+                             + self._reset_velocity_bias_variances())
+        self._u[:, 0] = 0.0
+        self._t_s = float(t_s)
+        self._last_fix = None
+
+    def set_input(self, accel_ned) -> None:
+        """Commanded acceleration [a_x m/s^2, a_y m/s^2, a_psi rad/s^2] in the local frame.
+
+        Held from the filter's current time until the next call (zero-order hold): call it
+        after `predict(t)`/`state(t)` with the command that applies from t on. A non-finite
+        value is rejected and counted, and the previous input stays in force.
+        """
+        a_x, a_y, a_psi = (float(v) for v in accel_ned)
+        if not (math.isfinite(a_x) and math.isfinite(a_y) and math.isfinite(a_psi)):
+            self.rejected_samples += 1
+            return
+        u = self._u
+        u[0, 0], u[1, 0], u[2, 0] = a_x, a_y, a_psi
+
+    def bias(self) -> np.ndarray:
+        """Copy of the bias estimate [b_x m/s^2, b_y m/s^2, b_psi rad/s^2] (local frame)."""
+        return self._kf.x[6:9, 0].copy()
+
+    def predict(self, t_s: float) -> None:
+        """Propagate to t_s under the held input; a non-positive step is a no-op."""
+        if not math.isfinite(t_s):
+            self.rejected_samples += 1
+            return
+        if self._t_s is None:
+            self._t_s = t_s
+            return
+        dt_s = t_s - self._t_s
+        if dt_s <= 0.0:
+            return
+        if not abs(dt_s - self._dt_model_s) <= _DT_REL_TOL * dt_s:  # also true for the nan start
+            half_dt2 = 0.5 * dt_s * dt_s
+            F, B = self._kf.F, self._kf.B
+            F[self._F_T] = dt_s
+            F[self._F_half_T2] = half_dt2
+            B[self._B_half_T2] = half_dt2
+            B[self._B_T] = dt_s
+            np.dot(np.power(dt_s, self._q_exponents), self._q_basis, out=self._q_flat)
+            self._dt_model_s = dt_s
+        self._kf.predict(u=self._u)
+        self._t_s = t_s
+
+    def state(self, t_s: float) -> NavState:
+        """The estimate at t_s, extrapolated under input plus bias (never backwards); no mutation."""
+        x_n_m, y_e_m, psi_rad, x_dot, y_dot, psi_dot, b_x, b_y, b_psi = self._kf.x[:, 0].tolist()
+        t_state_s = self._t_s if self._t_s is not None else t_s
+        if math.isfinite(t_s) and t_s > t_state_s:
+            dt_s = t_s - t_state_s
+            a_x, a_y, a_psi = self._u[:, 0].tolist()
+            a_x, a_y, a_psi = a_x + b_x, a_y + b_y, a_psi + b_psi
+            half_dt2 = 0.5 * dt_s * dt_s
+            x_n_m += x_dot * dt_s + a_x * half_dt2
+            y_e_m += y_dot * dt_s + a_y * half_dt2
+            psi_rad += psi_dot * dt_s + a_psi * half_dt2
+            x_dot += a_x * dt_s
+            y_dot += a_y * dt_s
+            psi_dot += a_psi * dt_s
+            t_state_s = t_s
+        return NavState(t_s=t_state_s, eta=np.array([x_n_m, y_e_m, wrap_angle_rad(psi_rad)]),
+                        nu=_body_velocity(psi_rad, x_dot, y_dot, psi_dot))
 
 
 class DifferenceEstimator:
@@ -240,14 +408,26 @@ class DifferenceEstimator:
                                           self._r_radps))
 
 
-def make_estimator(cfg) -> KalmanEstimator | DifferenceEstimator:
-    """Build the estimator named by cfg.type ("kalman" or "difference"); attribute access only."""
+def make_estimator(cfg) -> KalmanEstimator | InputKalmanEstimator | DifferenceEstimator:
+    """Build the estimator named by cfg.type ("kalman", "kalman_input" or "difference").
+
+    Attribute access only; "kalman_input" also reads the optional bias_std_mps2 and
+    yaw_bias_std_radps2 (random-walk rates of the bias, per sqrt(s)).
+    """
     kind = str(cfg.type).strip().lower()
     if kind == "kalman":
         return KalmanEstimator(position_std_m=cfg.position_std_m, heading_std_rad=cfg.heading_std_rad,
                                accel_std_mps2=cfg.accel_std_mps2,
                                yaw_accel_std_radps2=cfg.yaw_accel_std_radps2,
                                velocity_meas_std_mps=cfg.velocity_meas_std_mps)
+    if kind == "kalman_input":
+        return InputKalmanEstimator(
+            position_std_m=cfg.position_std_m, heading_std_rad=cfg.heading_std_rad,
+            accel_std_mps2=cfg.accel_std_mps2, yaw_accel_std_radps2=cfg.yaw_accel_std_radps2,
+            velocity_meas_std_mps=cfg.velocity_meas_std_mps,
+            bias_std_mps2_per_sqrt_s=getattr(cfg, "bias_std_mps2", _DEFAULT_BIAS_STD_MPS2),
+            yaw_bias_std=getattr(cfg, "yaw_bias_std_radps2", _DEFAULT_YAW_BIAS_STD_RADPS2))
     if kind == "difference":
         return DifferenceEstimator()
-    raise ValueError(f"unknown estimator type {cfg.type!r}; expected 'kalman' or 'difference'")
+    raise ValueError(f"unknown estimator type {cfg.type!r}; "
+                     "expected 'kalman', 'kalman_input' or 'difference'")
