@@ -9,7 +9,7 @@ from pathlib import Path
 from autopilot.config import ConfigError, load_config, to_toml, with_values
 from autopilot.runtime.process import write_json
 
-CONTROLLER_CHOICES = ("adaptive", "pid")
+CONTROLLER_CHOICES = ("adaptive", "robust", "pid")
 
 
 def _add_config_arguments(parser: argparse.ArgumentParser) -> None:
@@ -56,6 +56,8 @@ def _run_experiment(args) -> int:
     from autopilot.experiments.runner import run_closed_loop
     from autopilot.experiments.scenarios import EXPERIMENTS, K_SWEEP_VALUES
 
+    if args.name == "robustness":
+        return _run_robustness(args)
     sweep = args.name == "k-sweep"
     experiment = EXPERIMENTS["circle" if sweep else args.name]
     overrides = list(args.overrides) + ([f"controller.type={args.controller}"] if args.controller else [])
@@ -121,6 +123,24 @@ def _run_demo(args) -> int:
     return run_demo(args.duration or 120.0, args.out, args.config, args.overrides)
 
 
+def _run_robustness(args) -> int:
+    from autopilot.experiments.robustness import BASELINE, plot_heatmap, run_sweep, table
+
+    baseline = args.config or BASELINE
+    load_config(baseline, overrides=args.overrides)  # fail fast on a bad config, before the pool starts
+    duration_s = args.duration or 200.0
+    runs = run_sweep(duration_s, baseline, args.overrides)
+    print(f"circle, {duration_s:g} s, one departure at a time from {baseline}: steady mean position error")
+    print(table(runs))
+    if args.json:
+        write_json(args.json, {"experiment": "robustness", "baseline": str(baseline), "duration_s": duration_s,
+                               "runs": runs})
+    if args.plot:
+        plot_heatmap(runs, args.plot, f"Robustness on the circle ({duration_s:g} s, from {Path(baseline).name})")
+        print(f"plot: {args.plot}")
+    return 0
+
+
 def _show_config(args) -> int:
     sys.stdout.write(to_toml(load_config(args.config, overrides=args.overrides)))
     return 0
@@ -139,7 +159,7 @@ def build_parser() -> argparse.ArgumentParser:
     commands = parser.add_subparsers(dest="command", required=True)
 
     experiment = commands.add_parser("experiment", help="run one of the paper's experiments in-process")
-    experiment.add_argument("name", choices=[*EXPERIMENTS, "k-sweep"])
+    experiment.add_argument("name", choices=[*EXPERIMENTS, "k-sweep", "robustness"])
     experiment.add_argument("--controller", choices=CONTROLLER_CHOICES, help="overrides controller.type")
     experiment.add_argument("--duration", type=float, help="simulated seconds (default: the experiment's own)")
     experiment.add_argument("--track", type=Path, help="river track CSV (t_s,x_n_m,y_e_m) for `river`")

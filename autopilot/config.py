@@ -97,7 +97,7 @@ class ThrustersConfig:
 class ControllerConfig:
     """Adaptive neural-network controller (Algorithms 1 and 2)."""
 
-    type: str = param("adaptive", "", "which controller runs", choices=("adaptive", "pid"))
+    type: str = param("adaptive", "", "which controller runs", choices=("adaptive", "robust", "pid"))
     k: float = param(500.0, "", "gain K of the control law (eq. 64)", gt=0)
     mu: float = param(0.1, "", "weight leakage mu (eq. 33)", ge=0)
     gamma: float = param(1.0, "", "learning rate: Gamma = gamma * I", gt=0)
@@ -117,6 +117,31 @@ class ControllerConfig:
 
 
 @dataclass(frozen=True)
+class RobustConfig:
+    """The robust adaptive controller (docs/robust_controller.md): Corollary 1 made practical."""
+
+    lookahead_s: float = param(3.0, "s", "look-ahead T_la: position error becomes a speed demand "
+                               "error / T_la", gt=0)
+    k_v: float = param(1.0, "1/s", "speed-error gain: acceleration asked per m/s of error", gt=0)
+    force_filter_s: float = param(1.3, "s", "time constant of the low-pass on the force demand", ge=0)
+    gamma: float = param(0.002, "1/N/s", "learning rate of the thruster gain corrections", ge=0)
+    n_ref_rps: float = param(10.0, "rps", "shaft speed that normalises the learning features", gt=0)
+    gain_min: float = param(0.3, "", "smallest learned gain (true n per nominal n)", gt=0)
+    gain_max: float = param(3.0, "", "largest learned gain", gt=0)
+    k_t_nominal: tuple[float, ...] = param((0.12, 0.12, 0.1, 0.1), "", "the known part of the "
+                                           "thruster map: the paper's (wrong) K_T", gt=0,
+                                           per_thruster=True)
+    constrained_allocation: bool = param(True, "", "allocate within thruster limits using the null "
+                                         "space of T (else the pseudo-inverse, clipped)")
+    weathervane_min_force_n: float = param(0.05, "N", "heading-free station keeping turns the bow "
+                                           "only towards a demanded force larger than this", ge=0)
+    weathervane_rate_radps: float = param(0.02, "rad/s", "how fast the weathervane heading may "
+                                          "turn", gt=0)
+    weathervane_filter_s: float = param(20.0, "s", "time constant of the low-pass on the force "
+                                        "direction the bow turns to", ge=0)
+
+
+@dataclass(frozen=True)
 class PidConfig:
     """Baseline nonlinear PID controller (eqs. 73-74)."""
 
@@ -133,14 +158,19 @@ class PidConfig:
 class EstimatorConfig:
     """State estimator turning position and heading samples into pose and velocity."""
 
-    type: str = param("kalman", "", "Kalman filter or plain difference quotients",
-                      choices=("kalman", "difference"))
+    type: str = param("kalman", "", "Kalman filter, Kalman filter with the commanded acceleration "
+                      "as input and a bias state, or plain difference quotients",
+                      choices=("kalman", "kalman_input", "difference"))
     position_std_m: float = param(0.01, "m", "assumed position measurement noise", gt=0)
     heading_std_rad: float = param(0.005, "rad", "assumed heading measurement noise", gt=0)
     accel_std_mps2: float = param(0.2, "m/s^2", "process noise: linear acceleration", gt=0)
     yaw_accel_std_radps2: float = param(0.2, "rad/s^2", "process noise: yaw acceleration", gt=0)
     velocity_meas_std_mps: float = param(0.05, "m/s", "noise of the difference-quotient speed "
                                          "measurement", gt=0)
+    bias_std_mps2: float = param(0.01, "m/s^2/sqrt(s)", "kalman_input: random walk of the bias "
+                                 "acceleration", gt=0)
+    yaw_bias_std_radps2: float = param(0.01, "rad/s^2/sqrt(s)", "kalman_input: random walk of the "
+                                       "yaw bias", gt=0)
 
 
 @dataclass(frozen=True)
@@ -275,6 +305,7 @@ class Config:
     thrusters: ThrustersConfig = field(default_factory=ThrustersConfig)
     controller: ControllerConfig = field(default_factory=ControllerConfig)
     pid: PidConfig = field(default_factory=PidConfig)
+    robust: RobustConfig = field(default_factory=RobustConfig)
     estimator: EstimatorConfig = field(default_factory=EstimatorConfig)
     loop: LoopConfig = field(default_factory=LoopConfig)
     plant: PlantConfig = field(default_factory=PlantConfig)

@@ -29,13 +29,15 @@ class CircleGuidance:
 
 
 class StationKeepingGuidance:
-    """Experiment II: hold a fixed pose [x_n_m, y_e_m, psi_rad]."""
+    """Experiment II: hold a fixed pose [x_n_m, y_e_m, psi_rad]; with heading_free, hold the
+    position and let the controller turn the bow into the weather."""
 
-    def __init__(self, pose):
+    def __init__(self, pose, heading_free: bool = False):
         self.eta_d = np.array(pose, dtype=float)
+        self.heading_free = bool(heading_free)
 
     def reference(self, t_s: float) -> Reference:
-        return Reference(t_s=t_s, eta_d=self.eta_d.copy(), eta_d_dot=np.zeros(3))
+        return Reference(t_s=t_s, eta_d=self.eta_d.copy(), eta_d_dot=np.zeros(3), heading_free=self.heading_free)
 
 
 class TrackGuidance:

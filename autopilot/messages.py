@@ -45,12 +45,14 @@ class Reference:
     """What guidance asks for at time t_s.
 
     eta_d: desired pose [x_n_m, y_e_m, psi_rad]; eta_d_dot: its time derivative in the local
-    frame [m/s, m/s, rad/s] (zeros for station keeping).
+    frame [m/s, m/s, rad/s] (zeros for station keeping). heading_free: the heading in eta_d is
+    only a suggestion; a controller may choose its own (weathervaning).
     """
 
     t_s: float
     eta_d: np.ndarray
     eta_d_dot: np.ndarray
+    heading_free: bool = False
 
 
 @dataclass(frozen=True, slots=True)

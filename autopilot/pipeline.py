@@ -25,4 +25,7 @@ class ControlPipeline:
         self.estimator.predict(t_s)
         nav = self.estimator.state(t_s)
         ref = self.guidance.reference(t_s)
-        return nav, ref, self.controller.step(nav, ref, dt_s)
+        out = self.controller.step(nav, ref, dt_s)
+        if out.accel_cmd_ned is not None and hasattr(self.estimator, "set_input"):
+            self.estimator.set_input(out.accel_cmd_ned)
+        return nav, ref, out

@@ -46,6 +46,11 @@ def test_realistic_overrides_only_the_listed_keys():
         "plant.reverse_ratio": 0.5, "plant.kt_zero_advance_ratio": 1.0,
         "sensors.position_noise_m": 0.02, "sensors.position_rate_hz": 10.0,
         "sensors.heading_noise_rad": 0.008727, "loop.rate_hz": 20.0,
+        # The estimator tuned for that sensor suite (robust-control issue).
+        "estimator.type": "kalman_input", "estimator.position_std_m": 0.02,
+        "estimator.heading_std_rad": 0.008727, "estimator.accel_std_mps2": 0.005,
+        "estimator.yaw_accel_std_radps2": 0.005, "estimator.bias_std_mps2": 0.0005,
+        "estimator.yaw_bias_std_radps2": 0.0005,
     }
     cfg = load_config(CONFIGS / "realistic.toml")
     for key, value in expected.items():
@@ -162,6 +167,8 @@ k_t_assumed = [0.12, 0.12, 0.1]
 [esc]
 indices = [0, 1, 2]
 node_ids = [20, 21, 22]
+[robust]
+k_t_nominal = [0.12, 0.12, 0.1]
 """)
     cfg = load_config(path)
     assert cfg.thrusters.configuration[2] == (-0.1, 0.1, 0.5)
@@ -236,7 +243,7 @@ def test_consistency_is_checked_after_all_layers(tmp_path):
     # Each override alone is inconsistent with the defaults; together they are fine.
     sets = ['thrusters.names=["a","b"]', "thrusters.configuration=[[1,1],[0,0],[-0.1,0.1]]",
             "thrusters.diameter_m=[0.1,0.1]", "thrusters.k_t=[0.1,0.1]",
-            "pid.k_t_assumed=[0.1,0.1]", "esc.indices=[0,1]", "esc.node_ids=[20,21]"]
+            "pid.k_t_assumed=[0.1,0.1]", "esc.indices=[0,1]", "esc.node_ids=[20,21]", "robust.k_t_nominal=[0.1,0.1]"]
     assert load_config(overrides=sets).thrusters.names == ("a", "b")
 
 

@@ -246,3 +246,21 @@ def test_cli_track_import_writes_a_scaled_local_track(tmp_path, capsys):
     assert track.t_s[-1] == pytest.approx(70.0 / 70.0**0.5, rel=1e-6)
     assert main(["track", "import", str(tmp_path / "missing.csv"), "--out", str(out)]) != 0
     assert "missing.csv" in capsys.readouterr().err
+
+
+def test_robustness_sweep_runs_every_controller_on_every_departure(tmp_path, capsys):
+    from autopilot.cli import main
+
+    out = tmp_path / "robustness.json"
+    png = tmp_path / "robustness.png"
+    assert main(["experiment", "robustness", "--duration", "4", "--json", str(out), "--plot", str(png)]) == 0
+    import json
+
+    from autopilot.experiments.robustness import CONTROLLERS, SWEEPS
+
+    runs = json.loads(out.read_text())["runs"]
+    assert len(runs) == len(CONTROLLERS) * sum(len(v) for v in SWEEPS.values())
+    assert {(r["controller"], r["parameter"]) for r in runs} == {(c, k) for c in CONTROLLERS for k in SWEEPS}
+    assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    table = capsys.readouterr().out
+    assert "motor lag 0.3 s" in table and "reverse ratio 0.3" in table

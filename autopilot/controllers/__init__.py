@@ -8,6 +8,7 @@ import numpy as np
 from autopilot.controllers.adaptive_nn import AdaptiveNNController
 from autopilot.controllers.base import ControlOutput, Controller
 from autopilot.controllers.pid import PIDController
+from autopilot.controllers.robust import RobustAdaptiveController
 from autopilot.model import VesselModel
 
 
@@ -25,7 +26,19 @@ def _pid(cfg, dt_s: float) -> Controller:
     )
 
 
-CONTROLLERS: dict[str, Callable[[object, float], Controller]] = {"adaptive": _adaptive, "pid": _pid}
+def _robust(cfg, dt_s: float) -> Controller:
+    allocator = None
+    if cfg.robust.constrained_allocation:
+        from autopilot.allocation import ConstrainedAllocator
+
+        allocator = ConstrainedAllocator(np.array(cfg.thrusters.configuration))
+    return RobustAdaptiveController(
+        cfg.robust, VesselModel.from_config(cfg.vessel), np.array(cfg.thrusters.configuration),
+        cfg.thrusters.diameter_m, cfg.vessel.rho_kgpm3, cfg.plant.max_shaft_speed_rps, allocator=allocator,
+    )
+
+
+CONTROLLERS: dict[str, Callable[[object, float], Controller]] = {"adaptive": _adaptive, "pid": _pid, "robust": _robust}
 
 
 def make_controller(cfg, dt_s: float) -> Controller:

@@ -15,13 +15,16 @@ class ControlOutput:
 
     n_rps: shaft-speed commands after saturation; tau_n: generalised force the law asked for
     [X N, Y N, N N m] in the body frame; thrust_n: per-thruster thrust it allocated (N);
-    saturated: which thrusters hit their shaft-speed limit.
+    saturated: which thrusters hit their shaft-speed limit; accel_cmd_ned: the acceleration the
+    command asks of the vessel in the local frame [m/s^2, m/s^2, rad/s^2], for an estimator that
+    takes it as its input (None: this controller does not say).
     """
 
     n_rps: np.ndarray
     tau_n: np.ndarray
     thrust_n: np.ndarray
     saturated: np.ndarray
+    accel_cmd_ned: np.ndarray | None = None
 
 
 class Controller(Protocol):

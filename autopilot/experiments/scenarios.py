@@ -40,6 +40,11 @@ def _station_keeping(duration_s, _track):
     return Setup(StationKeepingGuidance((0.0, 0.0, 1.57)), (0.0, 0.0, 1.57), duration_s or 400.0)
 
 
+def _station_keeping_heading_free(duration_s, _track):
+    # Experiment II's station, but the bow may turn into the current (weathervaning).
+    return Setup(StationKeepingGuidance((0.0, 0.0, 1.57), heading_free=True), (0.0, 0.0, 1.57), duration_s or 400.0)
+
+
 def _river(duration_s, track_path):
     from autopilot.tracks import TrackReference, load_track_csv
 
@@ -54,6 +59,8 @@ EXPERIMENTS: dict[str, Experiment] = {
     "circle": Experiment("circle", "Experiment I: circular trajectory tracking", _circle),
     "dp": Experiment("dp", "Experiment II: dynamic positioning in a current", _station_keeping,
                      {"current.velocity_mps": [0.1, 0.1]}),
+    "dp-weathervane": Experiment("dp-weathervane", "Experiment II with the heading free (weathervaning)",
+                                 _station_keeping_heading_free, {"current.velocity_mps": [0.1, 0.1]}),
     "river": Experiment("river", "Experiment III: a Froude-scaled river voyage with a stream force", _river,
                         {"disturbance.force_n": [0.1, -0.1, 0.0]}),
 }
