@@ -32,7 +32,7 @@ SPEED_STAGES = ((2.5, 0.18), (4.0, 0.28), (1.5, 0.14), (3.0, 0.30), (2.0, 0.10))
 HEADING_MEAN_RAD = math.radians(-100.0)   # general course west-south-west, like the Oude Maas
 FIRST_STRAIGHT_M = 2000.0                 # start (and accelerate) on a straight reach
 BEND_OFFSET_DEG = (35, 55, 25, 65, 45, 30, 60, 40)   # heading of reach k off the mean course
-BEND_RADIUS_M = (350, 500, 300, 800, 420, 600, 1000)  # minimum radius inside bend k
+BEND_RADIUS_M = (2500, 3000, 2500, 4000, 2800, 3500, 5000)  # minimum radius inside bend k (m, full scale)
 STRAIGHT_M = (900, 1400, 600, 2000, 1100)             # reach after bend k
 DS_M = 0.5                                            # path integration step
 

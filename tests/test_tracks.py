@@ -245,8 +245,10 @@ def test_synthetic_track_is_followable_by_the_model():
     xdd, ydd = np.gradient(xd, t), np.gradient(yd, t)
     moving = v > 0.05
     curvature = np.abs(xd * ydd - yd * xdd)[moving] / v[moving] ** 3
-    assert 1.0 / curvature.max() >= 3.0
-    assert 1.0 / curvature.max() <= 10.0                  # it does have real bends
+    # Tight enough to be real bends, wide enough for realistic thrusters: at 0.48 m/s holding the
+    # track's heading through a 36 m bend takes ~0.3 N of sway thrust, inside the tunnel
+    # thrusters' ~0.4 N in reverse (a 4 m bend would need ~2 N: no 30 rps thruster gives it).
+    assert 30.0 <= 1.0 / curvature.max() <= 60.0
     assert np.abs(np.diff(out[:, 2])).max() < 0.05        # heading unwrapped
 
 
