@@ -102,19 +102,9 @@ def _run_experiment(args) -> int:
 
 def _run_daemon(args) -> int:
     from autopilot.runtime.daemon import Daemon
-    from autopilot.runtime.process import setup_logging, stop_on_signals
+    from autopilot.runtime.process import run_service
 
-    setup_logging(args.log_level)
-    cfg = load_config(args.config, overrides=args.overrides)
-    stop = stop_on_signals()
-    daemon = Daemon(cfg, guidance=args.guidance)
-    try:
-        report = daemon.run(stop, duration_s=args.duration)
-    finally:
-        daemon.close()
-    if args.report:
-        write_json(args.report, report)
-    return 0
+    return run_service(args, lambda cfg: Daemon(cfg, guidance=args.guidance))
 
 
 def _run_demo(args) -> int:

@@ -57,6 +57,23 @@ class _PoseFixKalman:
     with their Remark 2 difference quotient, headings are fused on the branch nearest the state.
     """
 
+
+    def _step_s(self, t_s: float) -> float | None:
+        """The step to propagate to t_s, or None: a non-finite time is rejected and counted,
+        the first time only starts the clock, and a non-positive step (stale or repeated
+        time) is a no-op."""
+        if not math.isfinite(t_s):
+            self.rejected_samples += 1
+            return None
+        if self._t_s is None:
+            self._t_s = t_s
+            return None
+        dt_s = t_s - self._t_s
+        return dt_s if dt_s > 0.0 else None
+
+    def _model_changed(self, dt_s: float) -> bool:
+        """F/Q (and B) are rebuilt only when dt moves beyond the tolerance (nan at the start)."""
+        return not abs(dt_s - self._dt_model_s) <= _DT_REL_TOL * dt_s
     def __init__(self, dim_x: int, position_std_m: float, heading_std_rad: float,
                  velocity_meas_std_mps: float) -> None:
         self.position_std_m = float(position_std_m)
@@ -180,16 +197,10 @@ class KalmanEstimator(_PoseFixKalman):
 
     def predict(self, t_s: float) -> None:
         """Propagate to t_s; a non-positive step is a no-op (stale or repeated time)."""
-        if not math.isfinite(t_s):
-            self.rejected_samples += 1
+        dt_s = self._step_s(t_s)
+        if dt_s is None:
             return
-        if self._t_s is None:
-            self._t_s = t_s
-            return
-        dt_s = t_s - self._t_s
-        if dt_s <= 0.0:
-            return
-        if not abs(dt_s - self._dt_model_s) <= _DT_REL_TOL * dt_s:  # also true for the nan start
+        if self._model_changed(dt_s):
             F, Q = self._kf.F, self._kf.Q
             F[0, 3] = F[1, 4] = F[2, 5] = dt_s
             np.multiply(self._q_pp, dt_s ** 3 / 3.0, out=Q)
@@ -315,16 +326,10 @@ class InputKalmanEstimator(_PoseFixKalman):
 
     def predict(self, t_s: float) -> None:
         """Propagate to t_s under the held input; a non-positive step is a no-op."""
-        if not math.isfinite(t_s):
-            self.rejected_samples += 1
+        dt_s = self._step_s(t_s)
+        if dt_s is None:
             return
-        if self._t_s is None:
-            self._t_s = t_s
-            return
-        dt_s = t_s - self._t_s
-        if dt_s <= 0.0:
-            return
-        if not abs(dt_s - self._dt_model_s) <= _DT_REL_TOL * dt_s:  # also true for the nan start
+        if self._model_changed(dt_s):
             half_dt2 = 0.5 * dt_s * dt_s
             F, B = self._kf.F, self._kf.B
             F[self._F_T] = dt_s

@@ -50,20 +50,10 @@ def _trial(args) -> int:
 
 
 def _run(args) -> int:
-    from autopilot.runtime.process import setup_logging, stop_on_signals, write_json
+    from autopilot.runtime.process import run_service
     from simulator.hil import Simulator
 
-    setup_logging(args.log_level)
-    cfg = load_config(args.config, overrides=args.overrides)
-    stop = stop_on_signals()
-    simulator = Simulator(cfg)
-    try:
-        report = simulator.run(stop, duration_s=args.duration)
-    finally:
-        simulator.close()
-    if args.report:
-        write_json(args.report, report)
-    return 0
+    return run_service(args, Simulator)
 
 
 def build_parser() -> argparse.ArgumentParser:

@@ -45,3 +45,21 @@ def write_json(path: Path, payload: dict) -> None:
     tmp = path.with_suffix(path.suffix + ".tmp")
     tmp.write_text(json.dumps(_json_safe(payload), indent=2) + "\n")
     tmp.replace(path)
+
+
+def run_service(args, build) -> int:
+    """The body of `autopilot run` and `simulator run`: log, load the config, build the service,
+    run it until a signal or --duration, close it, write --report."""
+    from autopilot.config import load_config
+
+    setup_logging(args.log_level)
+    cfg = load_config(args.config, overrides=args.overrides)
+    stop = stop_on_signals()
+    service = build(cfg)
+    try:
+        report = service.run(stop, duration_s=args.duration)
+    finally:
+        service.close()
+    if args.report:
+        write_json(args.report, report)
+    return 0
