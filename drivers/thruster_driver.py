@@ -25,6 +25,7 @@ class ThrusterDriver:
         self.frames_tx = 0
         self.frames_rx = 0
         self.send_errors = 0
+        self.recv_errors = 0
         self.last_error = ""
         self.reassembler = TransferReassembler()
         # Per thruster: the latest esc.Status, stamped with its receive time on our clock.
@@ -46,7 +47,7 @@ class ThrusterDriver:
             for arbitration_id, data in frames:
                 self.bus.send(can.Message(arbitration_id=arbitration_id, data=data, is_extended_id=True))
                 self.frames_tx += 1
-        except can.CanError as exc:
+        except (can.CanError, OSError) as exc:  # e.g. ENETDOWN: the interface is down
             self.send_errors += 1
             self.last_error = str(exc)
             self.state = FAULTED
@@ -68,8 +69,12 @@ class ThrusterDriver:
         while not self._stop.is_set():
             try:
                 msg = self.bus.recv(timeout=0.05)
-            except can.CanError as exc:
+            except (can.CanError, OSError) as exc:
+                # SocketCAN reports an interface going down (ENETDOWN) once on each socket; the
+                # socket stays bound and receives again once it is up: keep polling.
+                self.recv_errors += 1
                 self.last_error = str(exc)
+                self._stop.wait(0.05)  # no busy loop should an error repeat
                 continue
             if msg is None:
                 continue

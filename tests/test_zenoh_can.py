@@ -64,16 +64,27 @@ def virtual_pair(channel: str, own: bool) -> tuple[can.BusABC, can.BusABC]:
 
 
 def socketcan_pair(channel: str, own: bool) -> tuple[can.BusABC, can.BusABC]:
-    return tuple(can.Bus(interface="socketcan", channel=SOCKETCAN_CHANNEL, receive_own_messages=own)
+    pair = tuple(can.Bus(interface="socketcan", channel=SOCKETCAN_CHANNEL, receive_own_messages=own)
                  for _ in range(2))
+    for bus in pair:  # room for a burst (test_order_preserved): the default holds ~280 frames
+        enlarge_receive_buffer(bus.socket)
+    return pair
+
+
+def enlarge_receive_buffer(sock: socket.socket, size: int = 4 << 20) -> None:
+    """SO_RCVBUFFORCE where permitted (root), else SO_RCVBUF (capped at net.core.rmem_max)."""
+    try:
+        sock.setsockopt(socket.SOL_SOCKET, getattr(socket, "SO_RCVBUFFORCE", 33), size)
+    except OSError:
+        sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, size)
 
 
 FACTORIES = [
     pytest.param(virtual_pair, id="virtual"),
     pytest.param(zenoh_pair, id="zenoh"),
-    pytest.param(socketcan_pair, id="socketcan", marks=pytest.mark.skipif(
+    pytest.param(socketcan_pair, id="socketcan", marks=[pytest.mark.socketcan, pytest.mark.skipif(
         not os.path.exists(f"/sys/class/net/{SOCKETCAN_CHANNEL}"),
-        reason="needs SocketCAN: see issue 7")),
+        reason=f"needs SocketCAN ({SOCKETCAN_CHANNEL}): tests/test_socketcan_vm.py runs these in a VM")]),
 ]
 
 
@@ -89,6 +100,8 @@ def make_pair(request):
         return pair
 
     make.channel = channel
+    # SocketCAN flags every frame sent from this host, by any socket, as Tx (MSG_DONTROUTE).
+    make.peer_frames_are_rx = factory is not socketcan_pair
     yield make
     for bus in buses:
         bus.shutdown()
@@ -137,7 +150,7 @@ class TestBackToBack:
             tx.send(sent)
             got = rx.recv(TIMEOUT)
             assert_same_frame(sent, got)
-            assert got.is_rx
+            assert got.is_rx is make_pair.peer_frames_are_rx
             assert str(got.channel) == make_pair.channel
             assert before - 1.0 <= got.timestamp <= time.time() + 1.0
 

@@ -8,6 +8,10 @@ esc.RawCommand, or, in the fault state, commands zero. States:
     waiting  no fresh position and heading yet: thrusters at zero
     active   controlling
     fault    a sensor is stale or not finite: thrusters at zero until fresh data returns
+
+A CAN send failure (the bus refused a frame, e.g. its interface is down) is a fault episode of
+its own, "can: send failed", reported while it lasts (log, telemetry `faults`, the report's
+`faults`); it ends at the next frame the bus takes.
 """
 from __future__ import annotations
 
@@ -29,6 +33,7 @@ from autopilot.runtime.sdnotify import SystemdNotifier
 from autopilot.runtime.supervisor import assess
 from drivers.can_bus import open_bus
 from drivers.sensor_link import Publisher, SensorSubscriber
+from drivers.thruster_driver import FAULTED as DRIVER_FAULTED
 from drivers.thruster_driver import ThrusterDriver
 from drivers.zenoh_session import open_session
 
@@ -36,6 +41,7 @@ log = logging.getLogger("autopilot")
 
 WAITING, ACTIVE, FAULT = "waiting", "active", "fault"
 SENSORS = ("position", "heading")
+CAN_FAULT = "can: send failed"
 
 
 class _Hold:
@@ -80,12 +86,15 @@ class Daemon:
         self.guidance_t0_s: float | None = None
         self._used = {name: None for name in SENSORS}  # the sample objects already fed in
         self._active_faults: tuple[str, ...] = ()
+        self._can_fault = False
+        self._can_errors_before = 0  # the driver's send_errors when the bus last worked
         self._last = {"nav": None, "ref": None, "n_rps": np.zeros(len(cfg.thrusters.names))}
         self.commands_sent = 0
         self.loop: FixedRateLoop | None = None
 
     # -- the control task --------------------------------------------------------------------
     def control(self, now_s: float) -> None:
+        self._note_can(now_s)
         samples = {name: self.mailboxes[name].get() for name in SENSORS}
         health = assess(now_s, samples, self.driver.status_times(), sensor_timeout_s=self.cfg.failsafe.sensor_timeout_s,
                         esc_timeout_s=self.cfg.esc.status_timeout_s, thruster_names=self.cfg.thrusters.names)
@@ -148,16 +157,29 @@ class Daemon:
             log.info("%s: recovered", warning.split(":")[0])
         self.warnings = set(health.warnings)
 
+    def _note_can(self, now_s: float) -> None:
+        """Start or end a CAN fault episode as the driver's last send failed or went through."""
+        faulted = self.driver.state == DRIVER_FAULTED
+        if faulted and not self._can_fault:
+            self.faults.append({"t_s": now_s, "reason": CAN_FAULT})
+            log.error("FAULT: %s: %s", CAN_FAULT, self.driver.last_error)
+        elif self._can_fault and not faulted:
+            log.warning("can: recovered (%d failed sends)", self.driver.send_errors - self._can_errors_before)
+        if not faulted:
+            self._can_errors_before = self.driver.send_errors
+        self._can_fault = faulted
+
     # -- slower tasks ------------------------------------------------------------------------
     def publish_telemetry(self, now_s: float) -> None:
         nav, ref = self._last["nav"], self._last["ref"]
         self.telemetry.put("telemetry", {
             "t_s": now_s, "state": self.state, "guidance": self.guidance_name, "guidance_t0_s": self.guidance_t0_s,
             "eta": None if nav is None else nav.eta.tolist(), "eta_d": None if ref is None else ref.eta_d.tolist(),
-            "n_cmd_rps": np.asarray(self._last["n_rps"]).tolist(), "faults": list(self._active_faults),
+            "n_cmd_rps": np.asarray(self._last["n_rps"]).tolist(),
+            "faults": list(self._active_faults) + ([CAN_FAULT] if self._can_fault else []),
             "warnings": sorted(self.warnings), "sensor_samples_rx": self.subscriber.samples_received,
             "sensor_samples_malformed": self.subscriber.malformed, "can_frames_rx": self.driver.frames_rx,
-            "can_bad_frames": self.driver.bad_frames})
+            "can_bad_frames": self.driver.bad_frames, "can_send_errors": self.driver.send_errors})
 
     def watchdog(self, now_s: float) -> None:
         self.notifier.watchdog()
