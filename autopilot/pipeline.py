@@ -5,6 +5,8 @@ samples come from and where the commands go differ.
 """
 from __future__ import annotations
 
+import numpy as np
+
 from autopilot.controllers.base import ControlOutput, Controller
 from autopilot.messages import HeadingSample, NavState, PositionFix, Reference
 
@@ -22,10 +24,24 @@ class ControlPipeline:
         self.estimator.update_heading(sample.t_s, sample.psi_rad)
 
     def tick(self, t_s: float, dt_s: float) -> tuple[NavState, Reference, ControlOutput]:
-        self.estimator.predict(t_s)
-        nav = self.estimator.state(t_s)
+        nav = self.estimate(t_s)
+        observe = getattr(self.guidance, "observe", None)
+        if observe is not None:  # guidance that depends on where the vessel is (a mission)
+            observe(nav, t_s)
         ref = self.guidance.reference(t_s)
+        return nav, ref, self.control(nav, ref, dt_s)
+
+    def estimate(self, t_s: float) -> NavState:
+        self.estimator.predict(t_s)
+        return self.estimator.state(t_s)
+
+    def control(self, nav: NavState, ref: Reference, dt_s: float) -> ControlOutput:
         out = self.controller.step(nav, ref, dt_s)
         if out.accel_cmd_ned is not None and hasattr(self.estimator, "set_input"):
             self.estimator.set_input(out.accel_cmd_ned)
-        return nav, ref, out
+        return out
+
+    def coast(self) -> None:
+        """The thrusters are off (disarmed, HOLD, a fault): the estimator's input is zero."""
+        if hasattr(self.estimator, "set_input"):
+            self.estimator.set_input(np.zeros(3))

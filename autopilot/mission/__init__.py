@@ -1,0 +1,1 @@
+"""Missions: items as MAVLink carries them, their checks, storage, plain-text plans and execution."""
