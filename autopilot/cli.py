@@ -131,6 +131,35 @@ def _run_robustness(args) -> int:
     return 0
 
 
+def _mission(args) -> int:
+    from autopilot.mavlink.client import ClientError, GroundClient
+    from autopilot.mavlink.link import load_signing_key
+    from autopilot.mission import wpl
+
+    key = load_signing_key(str(args.signing_key)) if args.signing_key else None
+    items = wpl.read(args.file) if args.mission_command == "upload" else None
+    with GroundClient(args.url, signing_key=key) as client:
+        try:
+            system, component = client.wait_vehicle(args.timeout)
+            if args.mission_command == "upload":
+                client.upload(items)
+                print(f"uploaded {len(items)} items from {args.file} to system {system} on {args.url}")
+                if args.start:
+                    from autopilot.modes import Mode
+
+                    client.arm(True)
+                    client.set_mode(Mode.AUTO)
+                    print("armed; AUTO: the mission is running")
+            else:
+                items = client.download()
+                wpl.write(args.file, items)
+                print(f"downloaded {len(items)} items from system {system} on {args.url} to {args.file}")
+        except ClientError as exc:
+            print(f"error: {exc}", file=sys.stderr)
+            return 1
+    return 0
+
+
 def _show_config(args) -> int:
     sys.stdout.write(to_toml(load_config(args.config, overrides=args.overrides)))
     return 0
@@ -174,6 +203,22 @@ def build_parser() -> argparse.ArgumentParser:
     demo.add_argument("--out", type=Path, default=Path("out/demo"), help="where report.json and the plot go")
     _add_config_arguments(demo)
     demo.set_defaults(handler=_run_demo)
+
+    mission = commands.add_parser("mission", help="upload or download a QGC WPL 110 plan over MAVLink, "
+                                  "as a ground station does")
+    mission_commands = mission.add_subparsers(dest="mission_command", required=True)
+    for name, direction, default_url in (("upload", "--to", "udpin://127.0.0.1:14550"),
+                                         ("download", "--from", "udpin://127.0.0.1:14550")):
+        sub = mission_commands.add_parser(name, help=f"{name} a plan (.waypoints, QGC WPL 110)")
+        sub.add_argument("file", type=Path, help="the plan file")
+        sub.add_argument(direction, dest="url", default=default_url,
+                         help=f"the link, as MAVSDK or MAVProxy write it (default {default_url}: where the "
+                              "daemon sends by default)")
+        sub.add_argument("--timeout", type=float, default=30.0, help="seconds to wait for the vehicle")
+        sub.add_argument("--signing-key", type=Path, help="file with the MAVLink 2 signing key (64 hex digits)")
+        if name == "upload":
+            sub.add_argument("--start", action="store_true", help="then arm and switch to AUTO")
+        sub.set_defaults(handler=_mission)
 
     config = commands.add_parser("config", help="print the effective configuration as TOML")
     _add_config_arguments(config)

@@ -278,12 +278,67 @@ class FailsafeConfig:
 class DaemonConfig:
     """The onboard daemon (`autopilot run`)."""
 
-    guidance: str = param("station_keeping", "", "what the daemon does once sensors are fresh: "
-                          "hold (thrusters off), station_keeping (where the first fix found it), "
-                          "circle (Experiment I)", choices=("hold", "station_keeping", "circle"))
+    guidance: str = param("hold", "", "what the daemon does once sensors are fresh: hold (stay "
+                          "disarmed, thrusters off, until a ground station arms it), station_keeping "
+                          "(arm and LOITER where the first fix found it), circle (arm and CIRCLE: "
+                          "Experiment I)", choices=("hold", "station_keeping", "circle"))
     telemetry_rate_hz: float = param(10.0, "Hz", "rate of the telemetry samples it publishes",
                                      gt=0, le=100)
     status_log_period_s: float = param(10.0, "s", "how often the log gets a status line", gt=0)
+
+
+@dataclass(frozen=True)
+class MavlinkConfig:
+    """The ground-station link (docs/mavlink.md)."""
+
+    endpoints: tuple[str, ...] = param(("udpout:127.0.0.1:14550",), "", "where ground stations are: "
+                                       "udpout:HOST:PORT (they listen there, as QGroundControl does on "
+                                       "14550) or udpin:HOST:PORT (we listen)")
+    system_id: int = param(1, "", "this vessel's MAVLink system id", ge=1, le=255)
+    component_id: int = param(1, "", "the autopilot's component id (MAV_COMP_ID_AUTOPILOT1)", ge=1, le=255)
+    signing_key_file: str = param("", "", "file with the 32-byte MAVLink 2 signing key as 64 hex digits; "
+                                  "empty: no signing")
+    origin_lat_deg: float = param(63.4389, "deg", "latitude of the local frame's origin (the tank of "
+                                  "NTNU's Marine Cybernetics Laboratory, Trondheim)", ge=-90, le=90)
+    origin_lon_deg: float = param(10.3990, "deg", "longitude of the local frame's origin", ge=-180, le=180)
+    stream_rate_hz: float = param(4.0, "Hz", "default rate of the position, attitude and status "
+                                  "streams (SET_MESSAGE_INTERVAL changes each)", gt=0, le=50)
+    gcs_timeout_s: float = param(5.0, "s", "FS_GCS_TIMEOUT: no ground-station heartbeat for this long "
+                                 "while armed in AUTO or GUIDED triggers the failsafe", gt=0)
+    gcs_failsafe_action: str = param("loiter", "", "FS_GCS_ACTION: what the failsafe does: hold "
+                                     "(thrusters off), loiter (station keeping where it is), rtl, continue",
+                                     choices=("hold", "loiter", "rtl", "continue"))
+    manual_max_force_n: tuple[float, ...] = param((2.0, 1.0, 0.5), "N, N, N m", "MANUAL mode: force "
+                                                  "at full stick [surge, sway, yaw]", length=3, ge=0)
+
+
+@dataclass(frozen=True)
+class MissionConfig:
+    """Mission checks and execution in AUTO (docs/mavlink.md)."""
+
+    max_items: int = param(1000, "", "largest mission accepted (more: MAV_MISSION_NO_SPACE)", ge=2, le=65535)
+    max_range_m: float = param(10_000.0, "m", "items farther from the local origin are refused", gt=0)
+    max_speed_mps: float = param(1.0, "m/s", "fastest DO_CHANGE_SPEED accepted", gt=0)
+    cruise_speed_mps: float = param(0.2, "m/s", "WP_SPEED: speed between waypoints until a "
+                                    "DO_CHANGE_SPEED", gt=0)
+    acceptance_radius_m: float = param(0.5, "m", "WP_RADIUS: a waypoint counts as reached within this "
+                                       "(when its item gives none)", gt=0)
+    accel_mps2: float = param(0.02, "m/s^2", "speed-up and slow-down of the reference along a leg", gt=0)
+    turn_rate_radps: float = param(0.1, "rad/s", "how fast the reference heading turns towards a new leg",
+                                   gt=0)
+    done_action: str = param("loiter", "", "MIS_DONE_BEHAVE: after the last item, loiter (station keeping) "
+                             "or hold (thrusters off)", choices=("loiter", "hold"))
+    item_timeout_s: float = param(1.5, "s", "upload: an item not received this long after its request "
+                                  "is requested again", gt=0)
+    item_retries: int = param(5, "", "upload: requests of one item before the upload is cancelled", ge=0)
+
+
+@dataclass(frozen=True)
+class StorageConfig:
+    """Where the daemon keeps what must survive a restart: the mission and parameters set over MAVLink."""
+
+    state_dir: str = param("~/.local/state/cybership-autopilot", "", "folder of mission.json and "
+                           "params.json (the systemd unit uses /var/lib/autopilot)")
 
 
 @dataclass(frozen=True)
@@ -317,6 +372,9 @@ class Config:
     link: LinkConfig = field(default_factory=LinkConfig)
     failsafe: FailsafeConfig = field(default_factory=FailsafeConfig)
     autopilot: DaemonConfig = field(default_factory=DaemonConfig)
+    mavlink: MavlinkConfig = field(default_factory=MavlinkConfig)
+    mission: MissionConfig = field(default_factory=MissionConfig)
+    storage: StorageConfig = field(default_factory=StorageConfig)
     simulator: SimulatorConfig = field(default_factory=SimulatorConfig)
 
 

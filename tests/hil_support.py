@@ -9,6 +9,7 @@ import signal
 import socket
 import subprocess
 import sys
+import tempfile
 import threading
 import time
 import uuid
@@ -26,12 +27,22 @@ def free_port() -> int:
         return s.getsockname()[1]
 
 
-def bench_overrides(extra=()) -> list[str]:
-    """--set values giving this rig its own endpoints and vessel id."""
+def free_udp_port() -> int:
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def bench_overrides(extra=(), state_dir: Path | None = None) -> list[str]:
+    """--set values giving this rig its own endpoints, vessel id, ground-station port and state
+    folder (so no test sees another's mission or parameters)."""
+    state_dir = state_dir or Path(tempfile.mkdtemp(prefix="autopilot-state-"))
     return [f"link.sensor_endpoint=tcp/127.0.0.1:{free_port()}",
             f"link.telemetry_endpoint=tcp/127.0.0.1:{free_port()}",
             f"can.zenoh_endpoint=tcp/127.0.0.1:{free_port()}",
-            f"link.vessel_id=test-{uuid.uuid4().hex[:8]}", *extra]
+            f"link.vessel_id=test-{uuid.uuid4().hex[:8]}",
+            f'mavlink.endpoints=["udpout:127.0.0.1:{free_udp_port()}"]',
+            f"storage.state_dir={state_dir}", *extra]
 
 
 def value(overrides, key: str) -> str:

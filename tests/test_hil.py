@@ -24,7 +24,8 @@ class Bench:
     """One simulator, one daemon, and the tools a bench engineer would attach."""
 
     def __init__(self, tmp_path, guidance="circle", with_simulator=True, extra=(), daemon_env=None):
-        self.overrides = bench_overrides(extra)
+        self.overrides = bench_overrides(extra, state_dir=tmp_path / "state")
+        self.guidance, self.with_simulator = guidance, with_simulator
         self.vessel = value(self.overrides, "link.vessel_id")
         sensor_ep = value(self.overrides, "link.sensor_endpoint")
         telemetry_ep = value(self.overrides, "link.telemetry_endpoint")
@@ -47,7 +48,9 @@ class Bench:
         self.log_dir = tmp_path
 
     def wait_active(self) -> dict:
-        sample = self.telemetry.wait_for(lambda s: s["state"] == "active", START_TIMEOUT_S)
+        """Controlling: with ESCs to answer (the simulator's), a start mode arms once its checks pass."""
+        armed = self.guidance != "hold" and self.with_simulator
+        sample = self.telemetry.wait_for(lambda s: s["state"] == "active" and s["armed"] >= armed, START_TIMEOUT_S)
         assert sample is not None, self.logs()
         return sample
 

@@ -39,8 +39,9 @@ from autopilot.mission.legs import Arc, Hold, Line, Turn
 from autopilot.model import wrap_angle
 
 DONE_ACTIONS = ("loiter", "hold")
-# Closer than this to a leg's target, the transit legs are left out (no bearing to turn to).
-_SAME_POINT_M = 1e-6
+# Closer than this to a leg's target, the transit legs are left out: there is no bearing worth
+# turning to, and the controller takes a step this small in its stride.
+_SAME_POINT_M = 0.05
 
 
 @dataclass(frozen=True)

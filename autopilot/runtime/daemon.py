@@ -2,30 +2,42 @@
 
 One fixed-rate loop (autopilot/runtime/loop.py) runs the schedule table below. Sensor samples
 arrive on Zenoh and ESC status on CAN, each into a latest-value mailbox on its own thread; the
-control task reads them, supervises, and either runs estimate -> guide -> control and writes
-esc.RawCommand, or, in the fault state, commands zero. States:
+ground-station link (autopilot/mavlink/server.py) runs on a thread of its own and queues requests
+(arm, mode, mission, parameters, targets) that the control task applies between ticks. The control
+task reads the mailboxes, supervises, estimates, and, armed in a mode with a reference, runs
+guide -> control and writes esc.RawCommand; otherwise it commands zero. States:
 
     waiting  no fresh position and heading yet: thrusters at zero
-    active   controlling
+    active   estimating (and controlling when armed)
     fault    a sensor is stale or not finite: thrusters at zero until fresh data returns
 
-A CAN send failure (the bus refused a frame, e.g. its interface is down) is a fault episode of
-its own, "can: send failed", reported while it lasts (log, telemetry `faults`, the report's
-`faults`); it ends at the next frame the bus takes.
+Modes and arming are autopilot/modes.py's (ArduPilot Rover's numbers). A CAN send failure (the bus
+refused a frame, e.g. its interface is down) is a fault episode of its own, "can: send failed",
+reported while it lasts (log, telemetry `faults`, the report's `faults`, STATUSTEXT); it ends at
+the next frame the bus takes.
 """
 from __future__ import annotations
 
 import logging
 import math
+import os
 import threading
+from collections import deque
+from pathlib import Path
 
 import numpy as np
 
+from autopilot import vehicle as v
+from autopilot.allocation import PseudoInverseAllocator, saturate, thrust_to_shaft_speed
 from autopilot.controllers import make_controller
 from autopilot.estimator import make_estimator
-from autopilot.guidance import CircleGuidance, StationKeepingGuidance
-from autopilot.messages import Reference
+from autopilot.mavlink.params import ParamStore, apply_stored
+from autopilot.mission.geo import LocalFrame
+from autopilot.mission.items import Limits
+from autopilot.mission.store import MissionStore
+from autopilot.modes import GcsFailsafe, Mode, VehicleHealth, mode_refusal, prearm_failures
 from autopilot.pipeline import ControlPipeline
+from autopilot.runtime.navigator import Navigator, mission_settings
 from autopilot.runtime.clock import MonotonicClock
 from autopilot.runtime.loop import FixedRateLoop, Task, divisor_rate
 from autopilot.runtime.mailbox import Mailbox
@@ -44,32 +56,39 @@ SENSORS = ("position", "heading")
 CAN_FAULT = "can: send failed"
 
 
-class _Hold:
-    """Guidance for `hold`: no reference; the daemon keeps the thrusters at zero."""
+START_MODES = {"hold": None, "station_keeping": Mode.LOITER, "circle": Mode.CIRCLE}
+MANUAL_TIMEOUT_S = 1.0  # sticks older than this count as released
 
 
-class _StartedGuidance:
-    """Guidance whose time starts when the daemon first has its sensors."""
+class _ManualMap:
+    """MANUAL mode: stick fractions -> force demand -> shaft speeds, open loop, through the
+    pseudo-inverse and the nominal thruster map (the paper's K_T): no controller, no learning."""
 
-    def __init__(self, guidance, t0_s: float):
-        self.guidance, self.t0_s = guidance, t0_s
+    def __init__(self, cfg):
+        self.max_force = np.array(cfg.mavlink.manual_max_force_n)
+        self.allocator = PseudoInverseAllocator(np.array(cfg.thrusters.configuration))
+        self.gain = np.array(cfg.pid.k_t_assumed) * cfg.vessel.rho_kgpm3 * np.asarray(cfg.thrusters.diameter_m) ** 4
+        self.limit_rps = min(cfg.plant.max_shaft_speed_rps, cfg.esc.full_scale_rps)
 
-    def reference(self, t_s: float) -> Reference:
-        return self.guidance.reference(t_s - self.t0_s)
+    def shaft_speeds(self, sticks) -> np.ndarray:
+        if sticks is None:
+            return np.zeros(len(self.gain))
+        tau = self.max_force * np.array([sticks.surge, sticks.sway, sticks.yaw])
+        n_rps, _ = saturate(thrust_to_shaft_speed(self.allocator.allocate(tau), self.gain), self.limit_rps)
+        return n_rps
 
 
-def make_guidance(name: str, eta):
-    if name == "circle":
-        return CircleGuidance(radius_m=10.0, speed_mps=0.2)  # Experiment I
-    if name == "station_keeping":
-        return StationKeepingGuidance(tuple(float(x) for x in eta))
-    return _Hold()
+def state_dir(cfg) -> Path:
+    return Path(cfg.storage.state_dir).expanduser()
 
 
 class Daemon:
     def __init__(self, cfg, clock=None, guidance: str | None = None):
+        self.params_store = ParamStore(state_dir(cfg))
+        cfg = apply_stored(cfg, self.params_store.load())  # values set over MAVLink survive restarts
         self.cfg = cfg
         self.clock = clock or MonotonicClock()
+        self.boot_t_s = self.clock.now_s()
         self.guidance_name = guidance or cfg.autopilot.guidance
         self.dt_s = 1.0 / cfg.loop.rate_hz
         self.state = WAITING
@@ -83,7 +102,7 @@ class Daemon:
                                      cfg.esc.full_scale_rps, self.clock)
         self.notifier = SystemdNotifier()
         self.pipeline: ControlPipeline | None = None
-        self.guidance_t0_s: float | None = None
+        self.guidance_t0_s: float | None = None  # when the start mode (or the last mode) began
         self._used = {name: None for name in SENSORS}  # the sample objects already fed in
         self._active_faults: tuple[str, ...] = ()
         self._can_fault = False
@@ -91,6 +110,54 @@ class Daemon:
         self._last = {"nav": None, "ref": None, "n_rps": np.zeros(len(cfg.thrusters.names))}
         self.commands_sent = 0
         self.loop: FixedRateLoop | None = None
+        # Vehicle state: armed, mode, home, mission; and the link to ground stations.
+        self.frame = LocalFrame(cfg.mavlink.origin_lat_deg, cfg.mavlink.origin_lon_deg)
+        self.mission_store = MissionStore(state_dir(cfg))
+        self.navigator = Navigator(self.frame, mission_settings(cfg))
+        self.navigator.mission = self.mission_store.load()
+        self.armed = False
+        self.mode_log: deque[dict] = deque(maxlen=1000)  # {"t_s", "mode", "armed", "why"}
+        self.reached: deque[int] = deque(maxlen=1000)  # mission items reached, in order (the latest 1000)
+        self.gcs_failsafe = GcsFailsafe(cfg.mavlink.gcs_timeout_s, cfg.mavlink.gcs_failsafe_action)
+        self._health = VehicleHealth(sensors_fresh=False, escs_alive=False)
+        self._sticks: v.ManualSticks | None = None
+        self._start_mode: Mode | None = None  # autopilot.guidance's mode, until it could arm
+        self._manual = _ManualMap(cfg)
+        self.snapshots: Mailbox = Mailbox()
+        self.requests, self.events = v.Inbox(), v.Inbox()
+        self.ground = self._open_ground_link() if cfg.mavlink.endpoints else None
+        if self.navigator.mission:
+            log.info("stored mission: %d items (%s)", len(self.navigator.mission), self.mission_store.path)
+
+    def _open_ground_link(self):
+        from autopilot.mavlink.link import MavlinkLink, load_signing_key
+        from autopilot.mavlink.mission_protocol import MissionServer
+        from autopilot.mavlink.params import ParamServer
+        from autopilot.mavlink.server import GroundLink
+
+        m = self.cfg.mavlink
+        key = load_signing_key(os.path.expanduser(m.signing_key_file)) if m.signing_key_file else None
+        link = MavlinkLink(list(m.endpoints), m.system_id, m.component_id, signing_key=key)
+        mc = self.cfg.mission
+        mission = MissionServer(self.navigator.mission, Limits(mc.max_items, mc.max_range_m, mc.max_speed_mps),
+                                save=self.mission_store.save, distance_m=self.frame.distance_m,
+                                home_item=self._home_item, on_change=lambda items: self.requests.put(v.NewMission(tuple(items))),
+                                item_timeout_s=mc.item_timeout_s, retries=mc.item_retries)
+        params = ParamServer(self.cfg, self.params_store.load(), save=self.params_store.save,
+                             on_change=lambda cfg, key: self.requests.put(v.NewConfig(cfg, key)))
+        log.info("MAVLink: system %d component %d, %s%s", m.system_id, m.component_id, ", ".join(m.endpoints),
+                 ", signing on" if key else "")
+        return GroundLink(self.cfg, link, self.frame, mission, params, self.snapshots, self.requests,
+                          self.events, self.clock)
+
+    def _home_item(self):
+        home = self.navigator.home_xy
+        if home is None:
+            return None
+        from autopilot.mission.items import FRAME_GLOBAL_INT, NAV_WAYPOINT, MissionItem
+
+        lat, lon = self.frame.to_global(*home)
+        return MissionItem(seq=0, frame=FRAME_GLOBAL_INT, command=NAV_WAYPOINT, x=round(lat * 1e7), y=round(lon * 1e7))
 
     # -- the control task --------------------------------------------------------------------
     def control(self, now_s: float) -> None:
@@ -99,25 +166,56 @@ class Daemon:
         health = assess(now_s, samples, self.driver.status_times(), sensor_timeout_s=self.cfg.failsafe.sensor_timeout_s,
                         esc_timeout_s=self.cfg.esc.status_timeout_s, thruster_names=self.cfg.thrusters.names)
         self._note_health(now_s, health)
+        nav = None
+        if health.ok:
+            fix, heading = samples["position"][0], samples["heading"][0]
+            if self.pipeline is None or self.state == FAULT:
+                self._start(now_s, fix, heading)
+            self._feed(fix, heading)
+            nav = self.pipeline.estimate(now_s)
+            self._last["nav"] = nav
+        self._health = VehicleHealth(sensors_fresh=nav is not None, escs_alive=not health.warnings,
+                                     faults=tuple(health.faults), warnings=tuple(health.warnings),
+                                     home_set=self.navigator.home_xy is not None,
+                                     mission_items=len(self.navigator.mission))
+        self._apply_requests(now_s, nav)
+        self._auto_start(now_s, nav)
+        self._check_gcs(now_s, nav)
         if not health.ok:
             self._command_zero(FAULT if self.state != WAITING else WAITING)
-            return
-        fix, heading = samples["position"][0], samples["heading"][0]
-        if self.pipeline is None or self.state == FAULT:
-            self._start(now_s, fix, heading)
-        if isinstance(self.pipeline.guidance, _Hold):
-            self._command_zero(ACTIVE)
-            return
+        else:
+            self.state = ACTIVE
+            self._steer(now_s, nav)
+        self._publish_events()
+
+    def _feed(self, fix, heading) -> None:
         if fix is not self._used["position"]:
             self.pipeline.on_position(fix)
             self._used["position"] = fix
         if heading is not self._used["heading"]:
             self.pipeline.on_heading(heading)
             self._used["heading"] = heading
-        nav, ref, out = self.pipeline.tick(now_s, self.dt_s)
-        self._last.update(nav=nav, ref=ref, n_rps=out.n_rps)
-        self.state = ACTIVE
-        self.driver.send(out.n_rps)
+
+    def _steer(self, now_s: float, nav) -> None:
+        """Armed: the mode's reference through the controller (or the sticks); else zero."""
+        ref = self.navigator.reference(nav, now_s) if self.armed else None
+        self._last["ref"] = ref
+        if self.armed and self.navigator.mode == Mode.MANUAL:
+            sticks = self._sticks if self._sticks and now_s - self._sticks.t_s <= MANUAL_TIMEOUT_S else None
+            n_rps = self._manual.shaft_speeds(sticks)
+            self._send(n_rps)
+            self.pipeline.coast()
+            return
+        if ref is None:
+            self.pipeline.coast()
+            self._command_zero(ACTIVE)
+            return
+        out = self.pipeline.control(nav, ref, self.dt_s)
+        self._send(out.n_rps)
+
+    def _send(self, n_rps) -> None:
+        self._last["n_rps"] = n_rps
+        self.driver.send(n_rps)
         self.commands_sent += 1
 
     def _start(self, now_s: float, fix, heading) -> None:
@@ -126,17 +224,167 @@ class Daemon:
         estimator = make_estimator(self.cfg.estimator)
         estimator.reset(max(fix.t_s, heading.t_s), eta)
         if self.pipeline is None:
-            self.guidance_t0_s = now_s
-            guidance = make_guidance(self.guidance_name, eta)
-            if not isinstance(guidance, _Hold):
-                guidance = _StartedGuidance(guidance, now_s)
-            self.pipeline = ControlPipeline(estimator, guidance, make_controller(self.cfg, self.dt_s))
-            log.info("sensors fresh: starting %s from [%.3f, %.3f, %.3f]", self.guidance_name, *eta)
+            self.pipeline = ControlPipeline(estimator, None, make_controller(self.cfg, self.dt_s))
+            self.navigator.home_xy = (float(eta[0]), float(eta[1]))  # as ArduPilot: home at the first fix
+            log.info("sensors fresh at [%.3f, %.3f, %.3f]; home set", *eta)
             self.notifier.ready(f"{self.guidance_name}")
+            # autopilot.guidance may ask to go without a ground station: as soon as the checks pass
+            self._start_mode = START_MODES[self.guidance_name]
         else:
             self.pipeline.estimator = estimator
             log.warning("fresh data again: leaving fault state")
         self._used = {"position": fix, "heading": heading}
+
+    # -- requests from the ground station (and the start mode), applied between ticks --------
+    def _apply_requests(self, now_s: float, nav) -> None:
+        for request in self.requests.drain():
+            try:
+                self._apply(request, now_s, nav)
+            except Exception:  # a request that cannot be applied must not stop the loop
+                log.exception("request %r failed", request)
+                self._say(3, f"{type(request).__name__} failed")
+
+    def _apply(self, r, now_s: float, nav) -> None:
+        if isinstance(r, v.Arm):
+            self._arm(r, now_s, nav)
+        elif isinstance(r, v.SetMode):
+            self._set_mode(r.mode, now_s, nav, r.why)
+        elif isinstance(r, v.NewMission):
+            self.navigator.set_mission(list(r.items), nav, now_s)
+            log.info("mission replaced: %d items", len(r.items))
+        elif isinstance(r, v.SetMissionCurrent):
+            self.navigator.set_current(r.seq, nav, now_s)
+            self._say(6, f"mission: current item {r.seq}")
+        elif isinstance(r, v.GuidedTarget):
+            if self.navigator.mode == Mode.GUIDED and nav is not None:
+                self.navigator.guided_target(r.x_n_m, r.y_e_m, r.psi_rad, nav, now_s)
+                log.info("GUIDED target [%.2f, %.2f]", r.x_n_m, r.y_e_m)
+        elif isinstance(r, v.ChangeSpeed):
+            self.navigator.change_speed(r.speed_mps)
+        elif isinstance(r, v.NewConfig):
+            self._retune(r.cfg, r.key)
+        elif isinstance(r, v.ManualSticks):
+            self._sticks = r
+
+    def _auto_start(self, now_s: float, nav) -> None:
+        if self._start_mode is None or self.armed or prearm_failures(self._health, self._start_mode):
+            return
+        why = f"autopilot.guidance = {self.guidance_name}"
+        self._set_mode(self._start_mode, now_s, nav, why)
+        self._arm(v.Arm(True, why=why), now_s, nav)
+        self._start_mode = None
+
+    def _arm(self, r: v.Arm, now_s: float, nav) -> None:
+        if r.armed == self.armed:
+            return
+        if r.armed:
+            failures = [] if r.force else prearm_failures(self._health, self.navigator.mode)
+            if failures:
+                self._say(4, "PreArm: " + "; ".join(failures))
+                return
+            if nav is not None:
+                self.navigator.home_xy = (float(nav.eta[0]), float(nav.eta[1]))
+        self.armed = r.armed
+        self.mode_log.append({"t_s": now_s, "mode": self.navigator.mode.name, "armed": self.armed, "why": r.why})
+        self._say(6 if r.armed else 5, f"{'Armed' if r.armed else 'Disarmed'} ({r.why})")
+        if r.armed:  # the mode starts afresh from where the vessel is now
+            self.navigator.enter(self.navigator.mode, nav, now_s)
+            self.guidance_t0_s = now_s
+
+    def _set_mode(self, mode: Mode, now_s: float, nav, why: str) -> None:
+        refusal = mode_refusal(mode, self._health)
+        if refusal:
+            self._say(4, f"Mode {mode.name} refused: {refusal}")
+            return
+        previous = self.navigator.mode
+        self.navigator.enter(mode, nav if self.armed else None, now_s)
+        if not self.armed:
+            self.navigator.guidance = None  # (re)entered when armed
+        self.guidance_t0_s = now_s
+        self.mode_log.append({"t_s": now_s, "mode": mode.name, "armed": self.armed, "why": why})
+        if mode != previous:
+            self._say(6, f"Mode {mode.name} ({why})")
+
+    def _retune(self, cfg, key: str) -> None:
+        """A parameter set over MAVLink: live gains go into the running controller."""
+        section, name = key.split(".")
+        self.cfg = cfg
+        controller = self.pipeline.controller if self.pipeline else None
+        if section == "robust" and controller is not None and hasattr(controller, "p"):
+            controller.p = cfg.robust
+        elif section in ("controller", "pid") and controller is not None and hasattr(controller, name):
+            setattr(controller, name, float(getattr(getattr(cfg, section), name)))
+        elif section == "mission":
+            self.navigator.settings = mission_settings(cfg)
+        elif key.startswith("mavlink.gcs"):
+            self.gcs_failsafe.timeout_s, self.gcs_failsafe.action = (cfg.mavlink.gcs_timeout_s,
+                                                                     cfg.mavlink.gcs_failsafe_action)
+        if self.ground is not None:
+            self.ground.cfg = cfg
+
+    def _check_gcs(self, now_s: float, nav) -> None:
+        if self.ground is None:
+            return
+        if self.ground.gcs_last_heard_s is not None:
+            self.gcs_failsafe.heard(self.ground.gcs_last_heard_s)
+        mode = self.gcs_failsafe.check(now_s, self.armed, self.navigator.mode)
+        if mode is None:
+            return
+        self.faults.append({"t_s": now_s, "reason": "ground station lost"})
+        log.error("FAILSAFE: no ground-station heartbeat for %.1f s: %s", self.cfg.mavlink.gcs_timeout_s,
+                  self.cfg.mavlink.gcs_failsafe_action)
+        self._say(2, f"Failsafe: GCS lost, {self.cfg.mavlink.gcs_failsafe_action}")
+        if mode != self.navigator.mode:
+            self._set_mode(mode, now_s, nav, "GCS failsafe")
+
+    # -- what the link sees ------------------------------------------------------------------
+    def _say(self, severity: int, text: str) -> None:
+        (log.warning if severity <= 4 else log.info)("%s", text)
+        self.events.put(v.StatusText(severity, text))
+
+    def _publish_events(self) -> None:
+        for kind, seq in self.navigator.events():
+            if kind == "reached":
+                self.reached.append(seq)
+                self.events.put(v.ItemReached(seq))
+                log.info("mission item %d reached", seq)
+            elif kind == "finished":
+                self._say(6, f"Mission complete (item {seq})")
+
+    def publish_snapshot(self, now_s: float) -> None:
+        """The vehicle as the ground-station link sees it (a task of its own: 20 Hz is plenty)."""
+        nav = self._last["nav"] if self.state == ACTIVE else None
+        eta = eta_dot = None
+        if nav is not None:
+            psi = float(nav.eta[2])
+            c, s_ = math.cos(psi), math.sin(psi)
+            u, vv, r = (float(x) for x in nav.nu)
+            eta, eta_dot = tuple(float(x) for x in nav.eta), (c * u - s_ * vv, s_ * u + c * vv, r)
+        ref = self._last["ref"]
+        nav_ = self.navigator
+        total = len(nav_.mission)
+        state = (v.MISSION_STATE_NO_MISSION if total < 2 else v.MISSION_STATE_COMPLETE if nav_.mission_finished
+                 else v.MISSION_STATE_ACTIVE if nav_.mode == Mode.AUTO and self.armed
+                 else v.MISSION_STATE_PAUSED if nav_.mission_seq > 1 else v.MISSION_STATE_NOT_STARTED)
+        self.snapshots.put(v.VehicleSnapshot(
+            t_s=now_s, boot_t_s=self.boot_t_s, armed=self.armed, mode=nav_.mode, state=self.state,
+            health=self._health, eta=eta, eta_dot=eta_dot, eta_d=None if ref is None else tuple(map(float, ref.eta_d)),
+            home_xy=nav_.home_xy, mission_seq=nav_.mission_seq if total else 0, mission_total=total,
+            mission_state=state, n_cmd_rps=tuple(float(x) for x in self._last["n_rps"]),
+            n_limit_rps=min(self.cfg.plant.max_shaft_speed_rps, self.cfg.esc.full_scale_rps),
+            escs=self._esc_readings(now_s), loop_load=self._loop_load()), now_s)
+
+    def _esc_readings(self, now_s: float):
+        readings = []
+        for mailbox in self.driver.esc_status:
+            status, t_s = mailbox.get()
+            readings.append(None if status is None else v.EscReading(
+                status.rpm, status.voltage_v, status.current_a, status.temperature_k, now_s - t_s))
+        return tuple(readings)
+
+    def _loop_load(self) -> float:
+        stats = self.loop.stats if self.loop else None
+        return stats.work_total_s / stats.ticks / self.dt_s if stats and stats.ticks else 0.0
 
     def _command_zero(self, state: str) -> None:
         self.state = state
@@ -150,9 +398,14 @@ class Daemon:
             for reason in new_faults:
                 self.faults.append({"t_s": now_s, "reason": reason})
                 log.error("FAULT: %s: thrusters stopped", reason)
+                self.events.put(v.StatusText(2, f"Fault: {reason}: thrusters stopped"))
+        if self._active_faults and not health.faults and self.pipeline is not None:
+            self.events.put(v.StatusText(5, "Sensors fresh again"))
         self._active_faults = health.faults
         for warning in set(health.warnings) - self.warnings:
             log.warning("%s", warning)
+            if self.pipeline is not None:
+                self.events.put(v.StatusText(4, warning))
         for warning in self.warnings - set(health.warnings):
             log.info("%s: recovered", warning.split(":")[0])
         self.warnings = set(health.warnings)
@@ -163,6 +416,7 @@ class Daemon:
         if faulted and not self._can_fault:
             self.faults.append({"t_s": now_s, "reason": CAN_FAULT})
             log.error("FAULT: %s: %s", CAN_FAULT, self.driver.last_error)
+            self.events.put(v.StatusText(2, f"Fault: {CAN_FAULT}"))
         elif self._can_fault and not faulted:
             log.warning("can: recovered (%d failed sends)", self.driver.send_errors - self._can_errors_before)
         if not faulted:
@@ -172,6 +426,7 @@ class Daemon:
     # -- slower tasks ------------------------------------------------------------------------
     def publish_telemetry(self, now_s: float) -> None:
         nav, ref = self._last["nav"], self._last["ref"]
+        leg = self.navigator.leg() if self.armed else None
         self.telemetry.put("telemetry", {
             "t_s": now_s, "state": self.state, "guidance": self.guidance_name, "guidance_t0_s": self.guidance_t0_s,
             "eta": None if nav is None else nav.eta.tolist(), "eta_d": None if ref is None else ref.eta_d.tolist(),
@@ -179,7 +434,11 @@ class Daemon:
             "faults": list(self._active_faults) + ([CAN_FAULT] if self._can_fault else []),
             "warnings": sorted(self.warnings), "sensor_samples_rx": self.subscriber.samples_received,
             "sensor_samples_malformed": self.subscriber.malformed, "can_frames_rx": self.driver.frames_rx,
-            "can_bad_frames": self.driver.bad_frames, "can_send_errors": self.driver.send_errors})
+            "can_bad_frames": self.driver.bad_frames, "can_send_errors": self.driver.send_errors,
+            "armed": self.armed, "mode": self.navigator.mode.name, "mission_seq": self.navigator.mission_seq,
+            "mission_items": len(self.navigator.mission), "mission_finished": self.navigator.mission_finished,
+            "reached": list(self.reached)[-20:], "leg": type(leg).__name__ if leg is not None else None,
+            "leg_t0_s": getattr(leg, "t0_s", None)})
 
     def watchdog(self, now_s: float) -> None:
         self.notifier.watchdog()
@@ -198,6 +457,8 @@ class Daemon:
                  Task("telemetry", divisor_rate(self.cfg.autopilot.telemetry_rate_hz, rate), 0.002, self.publish_telemetry),
                  Task("status_log", divisor_rate(1.0 / self.cfg.autopilot.status_log_period_s, rate), 0.002,
                       self.status_line)]
+        if self.ground is not None:
+            tasks.append(Task("mavlink_snapshot", divisor_rate(20.0, rate), 0.002, self.publish_snapshot))
         if self.notifier.watchdog_period_s:
             tasks.append(Task("watchdog", divisor_rate(1.0 / self.notifier.watchdog_period_s, rate), 0.001,
                               self.watchdog))
@@ -205,6 +466,8 @@ class Daemon:
 
     def run(self, stop_event: threading.Event, duration_s: float | None = None) -> dict:
         self.driver.start()
+        if self.ground is not None:
+            self.ground.start()
         self.loop = FixedRateLoop(self.clock, self.cfg.loop.rate_hz, self.schedule(), stop_event=stop_event)
         log.info("autopilot running at %g Hz (%s, %s); CAN %s/%s; sensors from %s", self.cfg.loop.rate_hz,
                  self.cfg.controller.type, self.guidance_name, self.cfg.can.interface, self.cfg.can.channel,
@@ -214,6 +477,8 @@ class Daemon:
         finally:
             self.notifier.stopping()
             self.driver.stop()
+            if self.ground is not None:
+                self.ground.stop()
             log.info("thrusters commanded to zero; schedule:\n%s", self.loop.format_table())
         return self.report()
 
@@ -230,7 +495,9 @@ class Daemon:
             "sensor_samples_malformed": self.subscriber.malformed, "faults": self.faults,
             "warnings": sorted(self.warnings), "state": self.state, "guidance": self.guidance_name,
             "guidance_t0_s": self.guidance_t0_s, "commands_sent": self.commands_sent,
-            "tasks": stats.get("tasks", {}),
+            "tasks": stats.get("tasks", {}), "armed": self.armed, "mode": self.navigator.mode.name,
+            "modes": list(self.mode_log), "reached": list(self.reached), "mission_items": len(self.navigator.mission),
+            "mavlink": None if self.ground is None else self.ground.counters(),
         }
 
     def close(self) -> None:
@@ -238,3 +505,5 @@ class Daemon:
         self.telemetry.close()
         self.driver.close()
         self.session.close()
+        if self.ground is not None:
+            self.ground.link.close()

@@ -224,7 +224,9 @@ class _Commander:
 # the failsafe timeouts widened against the stalls of a loaded host. The wires are the same.
 VM_RATES = ("simulator.rate_hz=100", "simulator.truth_rate_hz=10", "sensors.position_rate_hz=50",
             "sensors.heading_rate_hz=50", "esc.status_rate_hz=10", "loop.rate_hz=50",
-            "esc.status_timeout_s=2.0", "failsafe.sensor_timeout_s=2.0")
+            "esc.status_timeout_s=2.0", "failsafe.sensor_timeout_s=2.0",
+            # No ground-station link: these tests are about CAN, and the emulated CPU is scarce.
+            "mavlink.endpoints=[]")
 DAEMON_NODE, TEST_NODE = 10, 11  # the daemon's DroneCAN node id (the default), and this test's driver
 
 
@@ -257,7 +259,7 @@ class VcanRig:
 
     def wait_active(self) -> dict:
         """The latest telemetry, or the next, that says the daemon controls and hears every ESC."""
-        sample = self.telemetry.wait_for(lambda s: s["state"] == "active" and not s["warnings"] and not s["faults"],
+        sample = self.telemetry.wait_for(lambda s: s["state"] == "active" and s["armed"] and not s["warnings"] and not s["faults"],
                                          START_TIMEOUT_S, after=max(0, self.telemetry.count() - 1))
         assert sample is not None, self.logs()
         return sample

@@ -1,0 +1,187 @@
+"""The MAVLink parameter protocol over a chosen set of configuration keys.
+
+Each MAVLink parameter (16 characters at most, ArduPilot-style names where ArduPilot has one) is a
+configuration key; a PARAM_SET is validated by the configuration's own checks, so a parameter has
+exactly the range docs/configuration.md gives its key. A refused set is answered with the old
+value (and a STATUSTEXT saying why). Accepted values are written to params.json in the state
+folder, atomically, and applied as a layer over the configuration at the next start.
+
+Values travel as float (MAV_PROTOCOL_CAPABILITY_PARAM_FLOAT); choices are sent as their index.
+Pure apart from the `save` callback: handle(...) returns the messages to send.
+"""
+from __future__ import annotations
+
+import json
+import logging
+import math
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Callable
+
+from autopilot.config import Config, ConfigError, get_value, with_values
+from autopilot.mavlink.mission_protocol import Address, Out
+from autopilot.mission.store import write_json_atomic
+
+log = logging.getLogger("autopilot.mavlink")
+
+REAL32, INT32 = 9, 6  # MAV_PARAM_TYPE
+
+
+@dataclass(frozen=True)
+class ParamSpec:
+    name: str
+    key: str
+    choices: tuple[str, ...] = ()  # a str key: the value is the index of the choice
+    integer: bool = False
+
+    @property
+    def param_type(self) -> int:
+        return INT32 if self.choices or self.integer else REAL32
+
+
+PARAMS = (
+    ParamSpec("ANN_K", "controller.k"),
+    ParamSpec("ANN_MU", "controller.mu"),
+    ParamSpec("ANN_GAMMA", "controller.gamma"),
+    ParamSpec("PID_KP", "pid.k_p"),
+    ParamSpec("PID_KD", "pid.k_d"),
+    ParamSpec("PID_KI", "pid.k_i"),
+    ParamSpec("PID_KM", "pid.k_m"),
+    ParamSpec("RBST_LOOKAHEAD", "robust.lookahead_s"),
+    ParamSpec("RBST_KV", "robust.k_v"),
+    ParamSpec("RBST_GAMMA", "robust.gamma"),
+    ParamSpec("RBST_FORCE_TC", "robust.force_filter_s"),
+    ParamSpec("WP_SPEED", "mission.cruise_speed_mps"),
+    ParamSpec("WP_RADIUS", "mission.acceptance_radius_m"),
+    ParamSpec("WP_ACCEL", "mission.accel_mps2"),
+    ParamSpec("WP_TURN_RATE", "mission.turn_rate_radps"),
+    ParamSpec("MIS_DONE_BEHAVE", "mission.done_action", choices=("hold", "loiter")),
+    ParamSpec("FS_GCS_TIMEOUT", "mavlink.gcs_timeout_s"),
+    ParamSpec("FS_GCS_ACTION", "mavlink.gcs_failsafe_action", choices=("hold", "loiter", "rtl", "continue")),
+    ParamSpec("FS_SENSOR_TMO", "failsafe.sensor_timeout_s"),
+    ParamSpec("ESC_STATUS_TMO", "esc.status_timeout_s"),
+)
+BY_NAME = {p.name: p for p in PARAMS}
+
+
+def to_float(spec: ParamSpec, value) -> float:
+    if spec.choices:
+        return float(spec.choices.index(value))
+    return float(value)
+
+
+def from_float(spec: ParamSpec, value: float):
+    """The configuration value a MAVLink float stands for; ValueError when none."""
+    if not math.isfinite(value):
+        raise ValueError(f"{value} is not a number")
+    if spec.choices or spec.integer:
+        if value != int(value):
+            raise ValueError(f"{value} is not a whole number")
+        if spec.choices:
+            if not 0 <= int(value) < len(spec.choices):
+                raise ValueError(f"{int(value)} is not one of 0..{len(spec.choices) - 1} "
+                                 f"({', '.join(spec.choices)})")
+            return spec.choices[int(value)]
+        return int(value)
+    return value
+
+
+class ParamStore:
+    """params.json: the values set over MAVLink, by configuration key."""
+
+    def __init__(self, state_dir: Path):
+        self.path = Path(state_dir) / "params.json"
+
+    def load(self) -> dict:
+        if not self.path.exists():
+            return {}
+        try:
+            values = json.loads(self.path.read_text())
+            if not isinstance(values, dict):
+                raise ValueError("not a table")
+            return {k: v for k, v in values.items() if any(p.key == k for p in PARAMS)}
+        except ValueError as exc:
+            log.error("stored parameters %s unreadable (%s): using the configuration's", self.path, exc)
+            return {}
+
+    def save(self, values: dict) -> None:
+        write_json_atomic(self.path, values)
+
+
+def apply_stored(cfg: Config, stored: dict) -> Config:
+    """The configuration with the stored parameter values on top; a value the current schema no
+    longer accepts is dropped with an error in the log, not fatal."""
+    for key, value in stored.items():
+        try:
+            cfg = with_values(cfg, {key: value}, source="params.json")
+        except ConfigError as exc:
+            log.error("%s", exc)
+    return cfg
+
+
+class ParamServer:
+    def __init__(self, cfg: Config, stored: dict, save: Callable[[dict], None],
+                 on_change: Callable[[Config, str], None] = lambda cfg, key: None,
+                 statustext: Callable[[int, str], None] = lambda severity, text: None):
+        self.cfg, self.stored, self.save = cfg, dict(stored), save
+        self.on_change, self.statustext = on_change, statustext
+        self.counters = {"sets_accepted": 0, "sets_refused": 0, "unknown": 0}
+
+    def handle(self, name: str, msg, source: Address, now_s: float) -> list[Out]:
+        if name == "PARAM_REQUEST_LIST":
+            return [self._value(i) for i in range(len(PARAMS))]
+        if name == "PARAM_REQUEST_READ":
+            index = msg.param_index if msg.param_index >= 0 else self._index(_param_id(msg))
+            if index is None or not 0 <= index < len(PARAMS):
+                self.counters["unknown"] += 1
+                return []
+            return [self._value(index)]
+        if name == "PARAM_SET":
+            return self._set(_param_id(msg), msg.param_value)
+        return []
+
+    def _set(self, param_id: str, value: float) -> list[Out]:
+        index = self._index(param_id)
+        if index is None:
+            self.counters["unknown"] += 1
+            self.statustext(4, f"PARAM_SET {param_id[:16]}: no such parameter")
+            return []
+        spec = PARAMS[index]
+        try:
+            new_value = from_float(spec, value)
+            new_cfg = with_values(self.cfg, {spec.key: new_value}, source=f"PARAM_SET {spec.name}")
+        except (ValueError, ConfigError) as exc:
+            self.counters["sets_refused"] += 1
+            reason = str(exc).split(": ", 2)[-1]
+            log.warning("PARAM_SET %s = %r refused: %s", spec.name, value, reason)
+            self.statustext(4, f"{spec.name} refused: {reason}"[:50])
+            return [self._value(index)]  # the old value: the ground station shows what holds
+        stored = {**self.stored, spec.key: new_value}
+        try:
+            self.save(stored)
+        except OSError as exc:
+            self.counters["sets_refused"] += 1
+            self.statustext(3, f"{spec.name}: cannot store: {exc}"[:50])
+            return [self._value(index)]
+        self.cfg, self.stored = new_cfg, stored
+        self.counters["sets_accepted"] += 1
+        log.info("parameter %s (%s) = %r", spec.name, spec.key, new_value)
+        self.on_change(new_cfg, spec.key)
+        return [self._value(index)]
+
+    def _index(self, param_id: str) -> int | None:
+        spec = BY_NAME.get(param_id)
+        return None if spec is None else PARAMS.index(spec)
+
+    def _value(self, index: int) -> Out:
+        spec = PARAMS[index]
+        return Out((0, 0), "param_value", {
+            "param_id": spec.name.encode(), "param_value": to_float(spec, get_value(self.cfg, spec.key)),
+            "param_type": spec.param_type, "param_count": len(PARAMS), "param_index": index})
+
+
+def _param_id(msg) -> str:
+    raw = msg.param_id
+    if isinstance(raw, bytes):
+        raw = raw.decode("ascii", "replace")
+    return raw.split("\x00", 1)[0]

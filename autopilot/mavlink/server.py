@@ -1,0 +1,248 @@
+"""The ground-station link: one thread that owns MAVLink, beside the control loop.
+
+It reads every endpoint, answers the mission and parameter protocols and commands from the loop's
+latest VehicleSnapshot, queues requests for the loop (applied between ticks), sends the telemetry
+streams, and turns the loop's events into STATUSTEXT and MISSION_ITEM_REACHED. Disk writes (the
+mission, parameters) happen here, never on the loop's thread.
+
+Messages addressed to another system are ignored; every message that cannot be parsed, fails its
+signature, or carries values that make no sense is counted (`counters`) and answered where the
+protocol has an answer, never raised.
+"""
+from __future__ import annotations
+
+import logging
+import math
+import select
+import threading
+from collections import Counter
+
+from autopilot.mavlink import commands, telemetry
+from autopilot.mavlink.link import MavlinkLink, Received, mavlink as mv
+from autopilot.mavlink.mission_protocol import MissionServer, Out
+from autopilot.mavlink.params import ParamServer
+from autopilot.mission.geo import LocalFrame
+from autopilot.runtime.mailbox import Mailbox
+from autopilot.vehicle import Inbox, ItemReached, ManualSticks, SetMissionCurrent, SetMode, StatusText
+
+log = logging.getLogger("autopilot.mavlink")
+
+MISSION_MESSAGES = frozenset({"MISSION_COUNT", "MISSION_ITEM_INT", "MISSION_ITEM", "MISSION_REQUEST_LIST",
+                              "MISSION_REQUEST_INT", "MISSION_REQUEST", "MISSION_CLEAR_ALL"})
+PARAM_MESSAGES = frozenset({"PARAM_REQUEST_LIST", "PARAM_REQUEST_READ", "PARAM_SET"})
+
+
+class GroundLink:
+    def __init__(self, cfg, link: MavlinkLink, frame: LocalFrame, mission: MissionServer, params: ParamServer,
+                 snapshots: Mailbox, requests: Inbox, events: Inbox, clock):
+        self.cfg, self.link, self.frame = cfg, link, frame
+        self.mission, self.params = mission, params
+        self.snapshots, self.requests, self.events, self.clock = snapshots, requests, events, clock
+        self.streams = telemetry.Streams(cfg.mavlink.stream_rate_hz)
+        self.gcs_last_heard_s: float | None = None  # read by the loop for the GCS failsafe
+        self.ignored = Counter()  # why messages went unanswered, by reason
+        self._routes: dict[tuple[int, int], tuple] = {}  # (sys, comp) -> (endpoint, address)
+        self._last_home = None
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._run, name="mavlink", daemon=True)
+        params.statustext = self.statustext
+
+    # -- lifecycle ---------------------------------------------------------------------------
+    def start(self) -> None:
+        self._thread.start()
+
+    def stop(self) -> None:
+        self._stop.set()
+        if self._thread.is_alive():
+            self._thread.join(timeout=2.0)
+
+    def _run(self) -> None:
+        socks = {ep.sock: ep for ep in self.link.endpoints}
+        while not self._stop.is_set():
+            try:
+                ready, _, _ = select.select(list(socks), [], [], 0.02)  # streams are <= 50 Hz
+                for sock in ready:
+                    for received in self.link.receive(socks[sock]):
+                        self._dispatch(received)
+                self._periodic(self.clock.now_s())
+            except Exception:  # the link must outlive any one bad message: log it and go on
+                self.ignored["internal error"] += 1
+                log.exception("MAVLink link: unexpected error (counted, link continues)")
+
+    # -- inbound -----------------------------------------------------------------------------
+    def _dispatch(self, rec: Received) -> None:
+        msg, name = rec.msg, rec.msg.get_type()
+        source = (msg.get_srcSystem(), msg.get_srcComponent())
+        if source == (self.cfg.mavlink.system_id, self.cfg.mavlink.component_id):
+            self.ignored["own echo"] += 1
+            return
+        if not self._for_us(msg):
+            self.ignored["for another system"] += 1
+            return
+        self._routes[source] = (rec.endpoint, rec.address)
+        now_s = self.clock.now_s()
+        if name == "HEARTBEAT":
+            if msg.type == mv.MAV_TYPE_GCS:
+                self.gcs_last_heard_s = now_s
+            return
+        if name in MISSION_MESSAGES:
+            self._send_outs(self.mission.handle(name, msg, source, now_s))
+        elif name in PARAM_MESSAGES:
+            self._send_outs(self.params.handle(name, msg, source, now_s))
+        elif name in ("COMMAND_LONG", "COMMAND_INT"):
+            self._command(msg, name, rec)
+        elif name == "MISSION_SET_CURRENT":
+            self._set_current(msg)
+        elif name == "SET_MODE":  # legacy (MAVProxy's `mode`): no ACK in the protocol
+            if msg.base_mode & mv.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED:
+                self._apply(commands.handle(commands.Command(mv.MAV_CMD_DO_SET_MODE,
+                                                             (float(msg.base_mode), float(msg.custom_mode), 0, 0, 0, 0, 0)),
+                                            self._snapshot(), self.frame, **self._limits()))
+        elif name in ("SET_POSITION_TARGET_LOCAL_NED", "SET_POSITION_TARGET_GLOBAL_INT"):
+            self._position_target(msg, name)
+        elif name == "MANUAL_CONTROL":
+            values = (msg.x, msg.y, msg.r)
+            self.requests.put(ManualSticks(now_s, *(max(-1.0, min(1.0, v / 1000.0)) for v in values)))
+        elif name == "MISSION_ACK":
+            pass  # the end of a download: nothing to do
+        else:
+            self.ignored[f"unhandled {name}"] += 1
+
+    def _for_us(self, msg) -> bool:
+        target = getattr(msg, "target_system", 0)
+        component = getattr(msg, "target_component", 0)
+        return target in (0, self.cfg.mavlink.system_id) and component in (0, self.cfg.mavlink.component_id)
+
+    def _snapshot(self):
+        return self.snapshots.get()[0]
+
+    def _limits(self) -> dict:
+        return {"max_range_m": self.cfg.mission.max_range_m, "max_speed_mps": self.cfg.mission.max_speed_mps}
+
+    def _command(self, msg, name: str, rec: Received) -> None:
+        snapshot = self._snapshot()
+        cmd = commands.Command.from_long(msg) if name == "COMMAND_LONG" else commands.Command.from_int(msg)
+        after = []  # replies that follow the ACK
+        if snapshot is None:
+            outcome = commands.Outcome(commands.FAILED, text="autopilot starting")
+        elif cmd.command == mv.MAV_CMD_SET_MESSAGE_INTERVAL:
+            ok = math.isfinite(cmd.params[0]) and self.streams.set_interval(int(cmd.params[0]), cmd.params[1])
+            outcome = commands.Outcome(commands.ACCEPTED if ok else commands.UNSUPPORTED)
+        elif cmd.command == mv.MAV_CMD_GET_MESSAGE_INTERVAL:
+            msg_id = int(cmd.params[0]) if math.isfinite(cmd.params[0]) else -1
+            outcome = commands.Outcome(commands.ACCEPTED if self.streams.supports(msg_id) else commands.UNSUPPORTED)
+            if self.streams.supports(msg_id):
+                after.append(("message_interval", {"message_id": msg_id, "interval_us": self.streams.interval_us(msg_id)}))
+        else:
+            outcome = commands.handle(cmd, snapshot, self.frame, **self._limits(), supports_stream=self.streams.supports)
+        self._reply(rec, "command_ack", {"command": cmd.command, "result": outcome.result, "progress": 0,
+                                         "result_param2": 0, "target_system": msg.get_srcSystem(),
+                                         "target_component": msg.get_srcComponent()})
+        self._apply(outcome)
+        for reply in after:
+            self._reply(rec, *reply)
+        for msg_id in outcome.messages:
+            self._send_message_id(msg_id, snapshot, rec)
+
+    def _apply(self, outcome: commands.Outcome) -> None:
+        for request in outcome.requests:
+            self.requests.put(request)
+        if outcome.text:
+            self.statustext(mv.MAV_SEVERITY_WARNING if outcome.result else mv.MAV_SEVERITY_INFO, outcome.text)
+
+    def _set_current(self, msg) -> None:
+        snapshot = self._snapshot()
+        total = 0 if snapshot is None else snapshot.mission_total
+        if 1 <= msg.seq < total:
+            self.requests.put(SetMissionCurrent(msg.seq))
+        else:
+            self.statustext(mv.MAV_SEVERITY_WARNING, f"no mission item {msg.seq}")
+            if snapshot is not None:  # the protocol's answer to a bad seq: the unchanged current item
+                self.link.send("mission_current", telemetry.mission_current(snapshot))
+
+    def _position_target(self, msg, name: str) -> None:
+        snapshot = self._snapshot()
+        if snapshot is None or snapshot.mode.name != "GUIDED":
+            self.ignored["position target outside GUIDED"] += 1
+            return
+        convert = commands.guided_target_local if name.endswith("LOCAL_NED") else commands.guided_target_global
+        target = convert(msg, self.frame, self.cfg.mission.max_range_m)
+        if isinstance(target, str):
+            self.statustext(mv.MAV_SEVERITY_WARNING, target)
+        else:
+            self.requests.put(target)
+
+    # -- outbound ----------------------------------------------------------------------------
+    def statustext(self, severity: int, text: str) -> None:
+        self.link.send("statustext", {"severity": severity, "text": text.encode("utf-8", "replace")[:50],
+                                      "id": 0, "chunk_seq": 0})
+
+    def _reply(self, rec: Received, name: str, fields: dict) -> None:
+        self.link.send(name, fields, rec.endpoint, rec.address)
+
+    def _send_outs(self, outs: list[Out]) -> None:
+        for out in outs:
+            fields = dict(out.fields)
+            if out.name.startswith("mission_"):
+                fields.update(target_system=out.target[0], target_component=out.target[1])
+            route = self._routes.get(out.target)
+            if route is None or out.target == (0, 0):
+                self.link.send(out.name, fields)
+            else:
+                self.link.send(out.name, fields, *route)
+
+    def _periodic(self, now_s: float) -> None:
+        self._send_outs(self.mission.poll(now_s))
+        for event in self.events.drain():
+            if isinstance(event, StatusText):
+                self.statustext(event.severity, event.text)
+            elif isinstance(event, ItemReached):
+                self.link.send("mission_item_reached", {"seq": event.seq})
+        snapshot = self._snapshot()
+        if snapshot is None:
+            return
+        if snapshot.home_xy != self._last_home and snapshot.home_xy is not None:
+            self._last_home = snapshot.home_xy
+            self._send_message_id(mv.MAVLINK_MSG_ID_HOME_POSITION, snapshot)
+        for msg_id in self.streams.due(now_s):
+            self._send_message_id(msg_id, snapshot)
+
+    def _send_message_id(self, msg_id: int, s, rec: Received | None = None) -> None:
+        fields = self._build(msg_id, s)
+        for name, f in fields.items():
+            if rec is None:
+                self.link.send(name, f)
+            else:
+                self._reply(rec, name, f)
+
+    def _build(self, msg_id: int, s) -> dict[str, dict]:
+        if msg_id == mv.MAVLINK_MSG_ID_AUTOPILOT_VERSION:
+            return {"autopilot_version": telemetry.autopilot_version(self.cfg.mavlink.system_id)}
+        if s is None:
+            return {}
+        if msg_id == mv.MAVLINK_MSG_ID_HEARTBEAT:
+            return {"heartbeat": telemetry.heartbeat(s)}
+        if msg_id == mv.MAVLINK_MSG_ID_SYS_STATUS:
+            return {"sys_status": telemetry.sys_status(s, self.link.counters.bad_frames)}
+        if msg_id == mv.MAVLINK_MSG_ID_MISSION_CURRENT:
+            return {"mission_current": telemetry.mission_current(s)}
+        if msg_id == mv.MAVLINK_MSG_ID_HOME_POSITION:
+            home = telemetry.home_position(s, self.frame)
+            return {"home_position": home} if home else {}
+        if msg_id == mv.MAVLINK_MSG_ID_ESC_TELEMETRY_1_TO_4:
+            esc = telemetry.esc_telemetry(s)
+            return {"esc_telemetry_1_to_4": esc} if esc else {}
+        names = {mv.MAVLINK_MSG_ID_GLOBAL_POSITION_INT: "global_position_int",
+                 mv.MAVLINK_MSG_ID_LOCAL_POSITION_NED: "local_position_ned",
+                 mv.MAVLINK_MSG_ID_ATTITUDE: "attitude", mv.MAVLINK_MSG_ID_VFR_HUD: "vfr_hud"}
+        if msg_id in names:
+            msg = telemetry.position_messages(s, self.frame).get(names[msg_id])
+            return {names[msg_id]: msg} if msg else {}
+        return {}
+
+    def counters(self) -> dict:
+        c = self.link.counters
+        return {"mavlink_rx": c.messages_rx, "mavlink_tx": c.messages_tx, "mavlink_bad_frames": c.bad_frames,
+                "mavlink_bad_signatures": c.bad_signatures, "mavlink_send_errors": c.send_errors,
+                "mavlink_ignored": dict(self.ignored), "mission": dict(self.mission.counters),
+                "params": dict(self.params.counters)}
