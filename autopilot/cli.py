@@ -147,7 +147,7 @@ def _mission(args) -> int:
                 if args.start:
                     from autopilot.modes import Mode
 
-                    client.arm(True)
+                    client.arm_when_ready(args.timeout)
                     client.set_mode(Mode.AUTO)
                     print("armed; AUTO: the mission is running")
             else:

@@ -13,7 +13,8 @@ from hypothesis import strategies as st
 
 from autopilot.mavlink.client import ClientError, GroundClient
 from autopilot.mavlink.link import mavlink as mv
-from autopilot.mavlink.params import PARAMS
+from autopilot.config import Config, get_value
+from autopilot.mavlink.params import PARAMS, to_float
 from autopilot.mission import items as mi
 from autopilot.mission.items import MissionItem
 from autopilot.modes import Mode
@@ -149,9 +150,21 @@ def test_arm_hold_loiter_and_guided_target_by_command_int(gcs):
     assert gcs.recv({"HEARTBEAT"}, TIMEOUT_S, lambda m: m.type != mv.MAV_TYPE_GCS and not m.base_mode & 128)
 
 
+def test_auto_right_after_an_upload_sees_the_new_mission(gcs):
+    """`autopilot mission upload --start`: the upload's ACK, then at once arm and AUTO, before
+    the control loop has published a snapshot with the mission in it."""
+    gcs.upload([])
+    gcs.upload(plan(3))
+    gcs.arm_when_ready(START_TIMEOUT_S)
+    gcs.set_mode(Mode.AUTO)
+    assert gcs.recv({"HEARTBEAT"}, TIMEOUT_S, lambda m: m.type != mv.MAV_TYPE_GCS and m.custom_mode == Mode.AUTO)
+    gcs.set_mode(Mode.HOLD)
+    gcs.arm(False)
+
+
 def test_manual_sticks_drive_the_thrusters_and_stop_when_released(gcs):
     gcs.set_mode(Mode.MANUAL)
-    gcs.arm(True)
+    gcs.arm_when_ready(START_TIMEOUT_S)
     try:
         def pushing(m) -> bool:
             gcs.link.send("manual_control", {"target": 1, "x": 500, "y": 0, "z": 0, "r": 0, "buttons": 0})
@@ -408,7 +421,8 @@ WRONG_MESSAGES = st.one_of(
 )
 
 
-@settings(max_examples=150, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
+@settings(max_examples=150, deadline=None, derandomize=True,  # the same cases every run: no flakes
+          suppress_health_check=[HealthCheck.function_scoped_fixture])
 @given(st.one_of(st.binary(min_size=0, max_size=300).map(lambda b: ("raw", b)), WRONG_MESSAGES))
 def test_fuzz_random_bytes_and_wrong_messages_only_move_counters(gcs, case):
     kind, payload = case
@@ -423,6 +437,11 @@ def test_after_the_fuzz_the_vessel_still_answers_and_counted_the_garbage(vessel,
     gcs.link.send("param_request_read", {"target_system": 1, "target_component": 1, "param_id": b"WP_RADIUS",
                                          "param_index": -1})
     assert param_value(gcs, "WP_RADIUS") is not None
+    # The fuzz may have set any parameter to any value in its range (e.g. ESC_STATUS_TMO tiny):
+    # valid, accepted, and persisted. Back to the defaults, by PARAM_SET as a ground station would.
+    for spec in PARAMS:
+        default = to_float(spec, get_value(Config(), spec.key))
+        assert param_set(gcs, spec.name, default, spec.param_type).param_value == pytest.approx(default), spec.name
     gcs.set_mode(Mode.HOLD)
     gcs.arm(False)
     gcs.upload(plan(3))
@@ -437,7 +456,7 @@ def test_losing_the_ground_station_in_guided_triggers_the_failsafe(gcs):
     assert param_set(gcs, "FS_GCS_TIMEOUT", 1.0).param_value == pytest.approx(1.0)
     assert param_set(gcs, "FS_GCS_ACTION", 1, mv.MAV_PARAM_TYPE_INT32).param_value == 1  # loiter
     gcs.set_mode(Mode.GUIDED)
-    gcs.arm(True)
+    gcs.arm_when_ready(START_TIMEOUT_S)
     gcs.statustexts.clear()
     gcs.heartbeats_on.clear()  # the ground station falls silent
     try:

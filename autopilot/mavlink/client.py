@@ -177,3 +177,16 @@ class GroundClient:
 
     def arm(self, armed: bool = True) -> None:
         self._require("arm" if armed else "disarm", self.command(mv.MAV_CMD_COMPONENT_ARM_DISARM, 1.0 if armed else 0.0))
+
+    def arm_when_ready(self, timeout_s: float = 30.0) -> None:
+        """Arm as soon as the pre-arm checks pass (a vessel just started needs a moment for its
+        ESCs to report); ClientError if they still fail after timeout_s."""
+        deadline = time.monotonic() + timeout_s
+        while True:
+            try:
+                self.arm(True)
+                return
+            except ClientError:
+                if time.monotonic() > deadline:
+                    raise
+                self.recv(set(), 0.5)  # let the vessel's status come in meanwhile

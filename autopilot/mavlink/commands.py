@@ -93,8 +93,7 @@ def _arm(want: float, force: bool, s: VehicleSnapshot) -> Outcome:
         return Outcome(DENIED, text=f"arm: param1 {want:g} is neither 0 nor 1")
     if want == 0.0:
         return Outcome(ACCEPTED, [Arm(False, force)])
-    if s.armed:
-        return Outcome(ACCEPTED)
+    # Queued even if the snapshot says armed: it may be a tick old (a disarm still in the queue).
     failures = [] if force else prearm_failures(s.health, s.mode)
     if failures:
         return Outcome(FAILED, text="PreArm: " + "; ".join(failures))

@@ -16,6 +16,7 @@ import math
 import select
 import threading
 from collections import Counter
+from dataclasses import replace
 
 from autopilot.mavlink import commands, telemetry
 from autopilot.mavlink.link import MavlinkLink, Received, mavlink as mv
@@ -114,7 +115,13 @@ class GroundLink:
         return target in (0, self.cfg.mavlink.system_id) and component in (0, self.cfg.mavlink.component_id)
 
     def _snapshot(self):
-        return self.snapshots.get()[0]
+        """The loop's latest snapshot, with the mission as this thread knows it: an upload just
+        ACKed is the mission a command right after it must see, before the loop has published."""
+        snapshot = self.snapshots.get()[0]
+        if snapshot is None:
+            return None
+        n = len(self.mission.items)
+        return replace(snapshot, mission_total=n, health=replace(snapshot.health, mission_items=n))
 
     def _limits(self) -> dict:
         return {"max_range_m": self.cfg.mission.max_range_m, "max_speed_mps": self.cfg.mission.max_speed_mps}

@@ -23,6 +23,7 @@ import math
 import os
 import threading
 from collections import deque
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -266,6 +267,12 @@ class Daemon:
         elif isinstance(r, v.ManualSticks):
             self._sticks = r
 
+    def _live_health(self) -> VehicleHealth:
+        """This tick's health with the mission and home as they are now (a request earlier in the
+        same tick may just have changed them)."""
+        return replace(self._health, mission_items=len(self.navigator.mission),
+                       home_set=self.navigator.home_xy is not None)
+
     def _auto_start(self, now_s: float, nav) -> None:
         if self._start_mode is None or self.armed or prearm_failures(self._health, self._start_mode):
             return
@@ -278,7 +285,7 @@ class Daemon:
         if r.armed == self.armed:
             return
         if r.armed:
-            failures = [] if r.force else prearm_failures(self._health, self.navigator.mode)
+            failures = [] if r.force else prearm_failures(self._live_health(), self.navigator.mode)
             if failures:
                 self._say(4, "PreArm: " + "; ".join(failures))
                 return
@@ -292,7 +299,7 @@ class Daemon:
             self.guidance_t0_s = now_s
 
     def _set_mode(self, mode: Mode, now_s: float, nav, why: str) -> None:
-        refusal = mode_refusal(mode, self._health)
+        refusal = mode_refusal(mode, self._live_health())
         if refusal:
             self._say(4, f"Mode {mode.name} refused: {refusal}")
             return

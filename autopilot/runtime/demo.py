@@ -118,7 +118,7 @@ def run_demo(duration_s: float, out_dir: Path, config: Path | None, overrides: l
         client.wait_vehicle(START_TIMEOUT_S)
         client.upload(mission)
         print(f"mission uploaded over MAVLink: {len(mission)} items (the circle for {duration_s:g} s)")
-        _arm_when_ready(client)
+        client.arm_when_ready(START_TIMEOUT_S)
         client.set_mode(Mode.AUTO)
         print("armed, AUTO: sailing ...", flush=True)
         last = mission[-1].seq
@@ -159,19 +159,6 @@ def _free_udp_port() -> int:
     with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
         s.bind(("127.0.0.1", 0))
         return s.getsockname()[1]
-
-
-def _arm_when_ready(client: GroundClient) -> None:
-    """Arm as soon as the pre-arm checks pass (the ESCs report within a second of start)."""
-    deadline = time.monotonic() + START_TIMEOUT_S
-    while True:
-        try:
-            client.arm(True)
-            return
-        except ClientError:
-            if time.monotonic() > deadline:
-                raise
-            client.recv(set(), 0.5)  # let the vessel's status come in
 
 
 def _circle_start(watcher) -> float:
