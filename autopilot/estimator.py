@@ -358,7 +358,8 @@ class InputKalmanEstimator(_PoseFixKalman):
             psi_dot += a_psi * dt_s
             t_state_s = t_s
         return NavState(t_s=t_state_s, eta=np.array([x_n_m, y_e_m, wrap_angle_rad(psi_rad)]),
-                        nu=_body_velocity(psi_rad, x_dot, y_dot, psi_dot))
+                        nu=_body_velocity(psi_rad, x_dot, y_dot, psi_dot),
+                        accel_bias_ned=np.array([b_x, b_y, b_psi]))
 
 
 class DifferenceEstimator:

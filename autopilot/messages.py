@@ -33,11 +33,15 @@ class NavState:
     """Estimated vessel state.
 
     eta: [x_n_m, y_e_m, psi_rad]; nu: body velocity [u_mps, v_mps, r_radps].
+    accel_bias_ned: the estimator's bias acceleration [m/s^2, m/s^2, rad/s^2] in the local
+    frame, what moves the vessel beyond the commanded acceleration (current, stream force,
+    thrust and model error); None when the estimator has no bias state.
     """
 
     t_s: float
     eta: np.ndarray
     nu: np.ndarray
+    accel_bias_ned: np.ndarray | None = None
 
 
 @dataclass(frozen=True, slots=True)
