@@ -123,7 +123,10 @@ class RobustConfig:
     lookahead_s: float = param(3.0, "s", "look-ahead T_la: position error becomes a speed demand "
                                "error / T_la", gt=0)
     k_v: float = param(1.0, "1/s", "speed-error gain: acceleration asked per m/s of error", gt=0)
-    force_filter_s: float = param(1.3, "s", "time constant of the low-pass on the force demand", ge=0)
+    heading_lookahead_s: float = param(1.5, "s", "look-ahead of the heading: heading error becomes "
+                                       "a yaw-rate demand error / T_la,psi", gt=0)
+    heading_k_v: float = param(2.0, "1/s", "yaw-rate error gain", gt=0)
+    force_filter_s: float = param(1.6, "s", "time constant of the low-pass on the force demand", ge=0)
     gamma: float = param(0.002, "1/N/s", "learning rate of the thruster gain corrections", ge=0)
     n_ref_rps: float = param(10.0, "rps", "shaft speed that normalises the learning features", gt=0)
     gain_min: float = param(0.3, "", "smallest learned gain (true n per nominal n)", gt=0)
@@ -133,6 +136,17 @@ class RobustConfig:
                                            per_thruster=True)
     constrained_allocation: bool = param(True, "", "allocate within thruster limits using the null "
                                          "space of T (else the pseudo-inverse, clipped)")
+    allocation_yaw_weight: float = param(1.0e4, "1/m^2", "beyond capacity, the allocation weighs a "
+                                         "yaw-moment error against a force error by this", gt=0)
+    kt_zero_advance_ratio: float = param(1.0, "", "the open-water curve the controller assumes: "
+                                         "advance ratio J at which K_T falls to zero (inf = K_T constant)",
+                                         gt=0, inf_ok=True)
+    wake_fraction: float = param(0.1, "", "the wake fraction w the controller assumes in "
+                                 "J = (1 - w) V_a / (|n| D)", ge=0, lt=1)
+    bias_feedforward: bool = param(True, "", "subtract the estimator's bias force (kalman_input): "
+                                   "integral action against current, stream force and thrust error")
+    weathervane_either_end: bool = param(True, "", "heading-free station keeping points the bow or "
+                                         "the stern, whichever is nearer, along the demanded force")
     weathervane_min_force_n: float = param(0.05, "N", "heading-free station keeping turns the bow "
                                            "only towards a demanded force larger than this", ge=0)
     weathervane_rate_radps: float = param(0.02, "rad/s", "how fast the weathervane heading may "

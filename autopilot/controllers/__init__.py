@@ -31,7 +31,8 @@ def _robust(cfg, dt_s: float) -> Controller:
     if cfg.robust.constrained_allocation:
         from autopilot.allocation import ConstrainedAllocator
 
-        allocator = ConstrainedAllocator(np.array(cfg.thrusters.configuration))
+        allocator = ConstrainedAllocator(np.array(cfg.thrusters.configuration),
+                                         dof_weights=(1.0, 1.0, cfg.robust.allocation_yaw_weight))
     return RobustAdaptiveController(
         cfg.robust, VesselModel.from_config(cfg.vessel), np.array(cfg.thrusters.configuration),
         cfg.thrusters.diameter_m, cfg.vessel.rho_kgpm3, cfg.plant.max_shaft_speed_rps, allocator=allocator,

@@ -3,15 +3,17 @@ thrusters (docs/robust_controller.md has the reasoning and the evidence).
 
     V_d    = R^T (eta_d_dot + (eta_d - eta) / T_la)            look-ahead T_la, not the loop period
     e_s    = V_d - V
-    tau    = lowpass_Tf( M (k_v e_s + dV_ff/dt) + C(V) V + D(V) V )
+    tau    = lowpass_Tf( M (k_v e_s + dV_ff/dt) + C(V) V + D(V) V ) - M R^T b
+                                                               b: the estimator's bias acceleration
     f      = constrained allocation of tau within the thrust the thrusters have (null space of T)
-    n_nom  = sign(f) sqrt(|f| / (K_T,nom rho D^4))             the known part g'^-1 of eq. (48)
-    n      = a+ . max(n_nom, 0) - a- . max(-n_nom, 0)         the learned part: forward and
-                                                               reverse gains per thruster
-    a_dot  = gamma [n_nom+, -n_nom-] (T^+ M e_s) / n_ref        eq. (33)'s corrected update, frozen
-                                                               while a thruster is clipped, boxed
-Heading-free station keeping (weathervaning) turns the bow towards the force the vessel has to
-make, so the main propellers hold it against the current instead of the weak tunnel thrusters.
+    n      = g'^-1(f, V_a): the known open-water curve T = K_T(J) rho D^4 |n| n, with the
+             paper's (wrong) K_T0 and J = (1 - w) V_a / (|n| D), inverted; a+ (ahead) and
+             a- (astern) per thruster scale it: the learned part of eq. (48)
+    a_dot  = gamma (dn/da) (T^+ M e_s) / n_ref                  eq. (33)'s corrected update, frozen
+                                                               while a thruster is at a limit, boxed
+Heading-free station keeping (weathervaning) turns the line of the main propellers, bow or
+stern, towards the force the vessel has to make, so the main propellers hold it against the
+current instead of the weak tunnel thrusters.
 """
 from __future__ import annotations
 
@@ -25,6 +27,50 @@ from autopilot.messages import NavState, Reference
 from autopilot.model import VesselModel, wrap_angle
 
 
+class KnownThrusterMap:
+    """The controller's model of its thrusters: T = (g / a^2) k(J) |n| n ahead and
+    -(g / a^2) k(J) n^2 astern, where g = K_T0,nominal rho D^4 and k(J) = clip(1 - J/J0, 0, 1)
+    is the straight-line open-water curve, J = (1 - w) V_a / (|n| D), V_a the speed of the water
+    into the propeller along its thrust direction. a (one ahead, one astern, per thruster) is
+    the learned correction, in true shaft speed per shaft speed the nominal map would give.
+
+    With u0 = (1 - w) V_a / (D J0) (rev/s; positive when the inflow unloads the blade),
+    T = (g / a^2) (|n|^2 - u0 |n|) for |n| >= u0 and no thrust below: the inverse is
+    |n| = (u0 + sqrt(u0^2 + 4 a^2 |T| / g)) / 2 (with u0 <= 0 clipped to 0: K_T is not
+    taken to rise above K_T0 with the flow against the blade). J0 = inf is a constant K_T.
+    """
+
+    def __init__(self, gain_n_per_rps2, diameter_m, zero_advance_ratio: float, wake_fraction: float):
+        self.gain = np.asarray(gain_n_per_rps2, dtype=float)
+        diameter = np.asarray(diameter_m, dtype=float)
+        self.speed_to_rps = ((1.0 - wake_fraction) / (diameter * zero_advance_ratio)
+                             if math.isfinite(zero_advance_ratio) else np.zeros_like(diameter))
+
+    def unloading_rps(self, axial_mps: np.ndarray) -> np.ndarray:
+        """u0 per thruster for ahead thrust; astern it is -u0 (the inflow loads the blade)."""
+        return self.speed_to_rps * axial_mps
+
+    def limits(self, unloading_rps, gain_forward, gain_reverse, max_rps: float) -> tuple[np.ndarray, np.ndarray]:
+        """The thrust (lower, upper) each thruster has at +-max_rps, by this map."""
+        n2 = max_rps * max_rps
+        upper = self.gain / gain_forward**2 * n2 * np.clip(1.0 - unloading_rps / max_rps, 0.0, 1.0)
+        lower = -self.gain / gain_reverse**2 * n2 * np.clip(1.0 + unloading_rps / max_rps, 0.0, 1.0)
+        return lower, upper
+
+    def shaft_speed(self, thrust_n, unloading_rps, gain_forward, gain_reverse) -> tuple[np.ndarray, np.ndarray]:
+        """Shaft speeds for the thrusts, and dn/da: how much more shaft speed a larger learned
+        gain gives (>= 0 ahead; <= 0 astern, where a larger gain means more reverse speed)."""
+        ahead = thrust_n > 0.0
+        a = np.where(ahead, gain_forward, gain_reverse)
+        u0 = np.maximum(np.where(ahead, unloading_rps, -unloading_rps), 0.0)
+        q = np.abs(thrust_n) * a * a / self.gain  # |n|^2 - u0 |n|
+        root = np.sqrt(u0 * u0 + 4.0 * q)
+        speed = np.where(thrust_n != 0.0, 0.5 * (u0 + root), 0.0)
+        slope = np.where(root > 0.0, 2.0 * q / (a * np.where(root > 0.0, root, 1.0)), 0.0)
+        sign = np.sign(thrust_n)
+        return sign * speed, sign * slope
+
+
 class RobustAdaptiveController:
     def __init__(self, params, model: VesselModel, configuration: np.ndarray, diameter_m, rho_kgpm3: float,
                  limit_rps: float, allocator=None):
@@ -36,28 +82,31 @@ class RobustAdaptiveController:
         self.pinv = PseudoInverseAllocator(self.configuration).pinv
         self.allocator = allocator
         self.gain_nominal = np.asarray(params.k_t_nominal) * rho_kgpm3 * np.asarray(diameter_m, dtype=float) ** 4
+        self.thruster_map = KnownThrusterMap(self.gain_nominal, diameter_m, params.kt_zero_advance_ratio,
+                                             params.wake_fraction)
         self.limit_rps = float(limit_rps)
+        self.k_v = np.array([params.k_v, params.k_v, params.heading_k_v])
         self.reset()
 
     def reset(self) -> None:
         m = self.configuration.shape[1]
-        self.gain_forward = np.ones(m)  # a+ : true n per nominal n, forward
-        self.gain_reverse = np.ones(m)  # a- : the same in reverse
+        self.gain_forward = np.ones(m)  # a+ : true n per nominal n, ahead
+        self.gain_reverse = np.ones(m)  # a- : the same astern
         self.tau_filtered: np.ndarray | None = None
         self.previous_v_ff: np.ndarray | None = None
         self.weathervane_psi: float | None = None
         self.weathervane_force: np.ndarray | None = None
         self.demand_beyond_capacity = False
 
-    def _heading_reference(self, ref: Reference, psi: float, dt_s: float) -> float:
+    def _heading_reference(self, ref: Reference, psi: float, force_body: np.ndarray | None, dt_s: float) -> float:
         if not ref.heading_free:
             self.weathervane_psi = self.weathervane_force = None
             return float(ref.eta_d[2])
         if self.weathervane_psi is None:
             self.weathervane_psi = psi
-        if self.tau_filtered is not None:
+        if force_body is not None:
             c, s = math.cos(psi), math.sin(psi)
-            fx, fy = self.tau_filtered[0], self.tau_filtered[1]
+            fx, fy = force_body[0], force_body[1]
             force_ned = np.array([c * fx - s * fy, s * fx + c * fy])  # demanded force, local frame
             # Only the steady part says where the weather comes from; position corrections swing.
             if self.weathervane_force is None:
@@ -67,6 +116,8 @@ class RobustAdaptiveController:
             fn, fe = self.weathervane_force
             if math.hypot(fn, fe) > self.p.weathervane_min_force_n:
                 step = wrap_angle(math.atan2(fe, fn) - self.weathervane_psi)
+                if self.p.weathervane_either_end and abs(step) > 0.5 * math.pi:
+                    step = wrap_angle(step + math.pi)  # the stern is nearer: push astern
                 limit = self.p.weathervane_rate_radps * dt_s
                 self.weathervane_psi = wrap_angle(self.weathervane_psi + max(-limit, min(limit, step)))
         return self.weathervane_psi
@@ -75,38 +126,46 @@ class RobustAdaptiveController:
         p = self.p
         eta, nu = nav.eta, nav.nu
         psi = float(eta[2])
-        psi_d = self._heading_reference(ref, psi, dt_s)
         c, s = math.cos(psi), math.sin(psi)
+        bias_force = None
+        if p.bias_feedforward and nav.accel_bias_ned is not None:
+            bx, by, bpsi = (float(b) for b in nav.accel_bias_ned)
+            bias_force = self.mass @ np.array([c * bx + s * by, -s * bx + c * by, bpsi])
+        psi_d = self._heading_reference(ref, psi, self._weather_force(bias_force), dt_s)
         dx, dy = float(ref.eta_d[0] - eta[0]), float(ref.eta_d[1] - eta[1])
         dpsi = wrap_angle(psi_d - psi)
         xd, yd, rd = (float(v) for v in ref.eta_d_dot)
         v_ff = np.array([c * xd + s * yd, -s * xd + c * yd, rd])
-        v_d = v_ff + np.array([c * dx + s * dy, -s * dx + c * dy, dpsi]) / p.lookahead_s
+        v_d = v_ff + np.array([(c * dx + s * dy) / p.lookahead_s, (-s * dx + c * dy) / p.lookahead_s,
+                               dpsi / p.heading_lookahead_s])
         e_s = v_d - nu
         a_ff = np.zeros(3) if self.previous_v_ff is None else (v_ff - self.previous_v_ff) / dt_s
         self.previous_v_ff = v_ff
         hydro = self.model.hydro_force(nu)
-        tau_raw = self.mass @ (p.k_v * e_s + a_ff) + hydro
+        tau_raw = self.mass @ (self.k_v * e_s + a_ff) + hydro
         if self.tau_filtered is None:
             self.tau_filtered = tau_raw
         else:
             self.tau_filtered = self.tau_filtered + (dt_s / (p.force_filter_s + dt_s)) * (tau_raw - self.tau_filtered)
-        tau = self.tau_filtered
+        # The bias is already a slow estimate: it is compensated after the filter, not through it.
+        tau = self.tau_filtered if bias_force is None else self.tau_filtered - bias_force
 
-        thrust, achieved, at_limit = self._allocate(tau)
-        n_nom = np.sign(thrust) * np.sqrt(np.abs(thrust) / self.gain_nominal)
-        n_plus, n_minus = np.maximum(n_nom, 0.0), np.maximum(-n_nom, 0.0)
-        n_cmd = self.gain_forward * n_plus - self.gain_reverse * n_minus
+        unloading = self.thruster_map.unloading_rps(self.configuration.T @ nu)
+        thrust, achieved, at_limit = self._allocate(tau, unloading)
+        n_cmd, slope = self.thruster_map.shaft_speed(thrust, unloading, self.gain_forward, self.gain_reverse)
         # A thruster the allocator has put at its limit is as saturated as a clipped one: its
         # gain must not learn from an error it cannot act on (anti-windup).
         saturated = (np.abs(n_cmd) > self.limit_rps) | at_limit
         n_rps = np.clip(n_cmd, -self.limit_rps, self.limit_rps)
 
         drive = self.pinv @ (self.mass @ e_s)
-        learning = ~saturated
+        # Beyond capacity the error says nothing about the map: every thruster gives what the
+        # allocation asked and the vessel still falls short.
+        learning = ~saturated & (not self.demand_beyond_capacity)
         rate = p.gamma * dt_s / p.n_ref_rps
-        self.gain_forward = np.where(learning, self.gain_forward + rate * n_plus * drive, self.gain_forward)
-        self.gain_reverse = np.where(learning, self.gain_reverse - rate * n_minus * drive, self.gain_reverse)
+        ahead = slope > 0.0
+        self.gain_forward = np.where(learning & ahead, self.gain_forward + rate * slope * drive, self.gain_forward)
+        self.gain_reverse = np.where(learning & ~ahead, self.gain_reverse + rate * slope * drive, self.gain_reverse)
         np.clip(self.gain_forward, p.gain_min, p.gain_max, out=self.gain_forward)
         np.clip(self.gain_reverse, p.gain_min, p.gain_max, out=self.gain_reverse)
 
@@ -117,14 +176,19 @@ class RobustAdaptiveController:
         accel_ned = np.array([c * a_x - s * a_y, s * a_x + c * a_y, a_body[2]])
         return ControlOutput(n_rps=n_rps, tau_n=tau, thrust_n=thrust, saturated=saturated, accel_cmd_ned=accel_ned)
 
-    def _allocate(self, tau: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    def _weather_force(self, bias_force: np.ndarray | None) -> np.ndarray | None:
+        """The force (body frame) the weathervane turns to: the steady part of the demand."""
+        if self.tau_filtered is None:
+            return None
+        return self.tau_filtered if bias_force is None else self.tau_filtered - bias_force
+
+    def _allocate(self, tau: np.ndarray, unloading_rps: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """Thrust per thruster, the force it gives, and which thrusters sit at a limit."""
         if self.allocator is None:
             self.demand_beyond_capacity = False
             return self.pinv @ tau, tau, np.zeros(self.configuration.shape[1], dtype=bool)
         # The thrust each thruster has at its shaft-speed limit, by the map learned so far.
-        upper = self.gain_nominal / self.gain_forward**2 * self.limit_rps**2
-        lower = -self.gain_nominal / self.gain_reverse**2 * self.limit_rps**2
+        lower, upper = self.thruster_map.limits(unloading_rps, self.gain_forward, self.gain_reverse, self.limit_rps)
         allocation = self.allocator.allocate(tau, lower, upper)
         self.demand_beyond_capacity = not allocation.feasible
         thrust = allocation.thrust_n
