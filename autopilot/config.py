@@ -120,13 +120,16 @@ class ControllerConfig:
 class RobustConfig:
     """The robust adaptive controller (docs/robust_controller.md): Corollary 1 made practical."""
 
-    lookahead_s: float = param(3.0, "s", "look-ahead T_la: position error becomes a speed demand "
+    lookahead_s: float = param(4.0, "s", "look-ahead T_la: position error becomes a speed demand "
                                "error / T_la", gt=0)
     k_v: float = param(1.0, "1/s", "speed-error gain: acceleration asked per m/s of error", gt=0)
     heading_lookahead_s: float = param(1.5, "s", "look-ahead of the heading: heading error becomes "
                                        "a yaw-rate demand error / T_la,psi", gt=0)
     heading_k_v: float = param(2.0, "1/s", "yaw-rate error gain", gt=0)
-    force_filter_s: float = param(1.6, "s", "time constant of the low-pass on the force demand", ge=0)
+    force_filter_s: float = param(2.0, "s", "time constant of the low-pass on the surge and sway "
+                                  "force demand", ge=0)
+    moment_filter_s: float = param(0.6, "s", "time constant of the low-pass on the yaw moment "
+                                   "demand", ge=0)
     gamma: float = param(0.002, "1/N/s", "learning rate of the thruster gain corrections", ge=0)
     n_ref_rps: float = param(10.0, "rps", "shaft speed that normalises the learning features", gt=0)
     gain_min: float = param(0.3, "", "smallest learned gain (true n per nominal n)", gt=0)

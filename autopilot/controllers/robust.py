@@ -86,6 +86,7 @@ class RobustAdaptiveController:
                                              params.wake_fraction)
         self.limit_rps = float(limit_rps)
         self.k_v = np.array([params.k_v, params.k_v, params.heading_k_v])
+        self.filter_s = np.array([params.force_filter_s, params.force_filter_s, params.moment_filter_s])
         self.reset()
 
     def reset(self) -> None:
@@ -146,7 +147,7 @@ class RobustAdaptiveController:
         if self.tau_filtered is None:
             self.tau_filtered = tau_raw
         else:
-            self.tau_filtered = self.tau_filtered + (dt_s / (p.force_filter_s + dt_s)) * (tau_raw - self.tau_filtered)
+            self.tau_filtered = self.tau_filtered + dt_s / (self.filter_s + dt_s) * (tau_raw - self.tau_filtered)
         # The bias is already a slow estimate: it is compensated after the filter, not through it.
         tau = self.tau_filtered if bias_force is None else self.tau_filtered - bias_force
 
