@@ -132,6 +132,8 @@ def test_constant_unknown_acceleration_is_learned_as_bias():
     nav = est.state(120.0)
     v_ned = accel_mps2 * 120.0
     assert body_velocity_error(nav, psi_rad, (v_ned, 0.0)) < 0.01
+    # the state it hands the controller carries the same bias (integral action for it)
+    np.testing.assert_array_equal(nav.accel_bias_ned, bias)
 
 
 def test_predict_is_the_exact_discretisation_and_rate_invariant():
