@@ -110,9 +110,13 @@ def markdown_table(cfg, current_ned_mps, headings_rad) -> str:
 
 
 def main(argv: list[str]) -> int:
-    config = argv[0] if argv else REPO_CONFIGS / "realistic.toml"
+    config = argv[0] if argv else "configs/realistic.toml"
+    if not argv:
+        config_path = REPO_CONFIGS / "realistic.toml"
+    else:
+        config_path = config
     current = [float(v) for v in argv[1:3]] if len(argv) >= 3 else [0.1, 0.1]
-    cfg = load_config(config)
+    cfg = load_config(config_path)
     c = capacity(cfg, current, 1.57)
     print(f"config {config}, current {current} m/s, at rest, limits at +-{cfg.plant.max_shaft_speed_rps:g} rps")
     print("thrust limits at 1.57 rad (N): lower " + ", ".join(f"{x:.3f}" for x in c.lower_n)
