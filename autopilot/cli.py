@@ -61,7 +61,9 @@ def _run_experiment(args) -> int:
     sweep = args.name == "k-sweep"
     experiment = EXPERIMENTS["circle" if sweep else args.name]
     overrides = list(args.overrides) + ([f"controller.type={args.controller}"] if args.controller else [])
-    cfg = load_config(args.config, overrides=overrides, presets=experiment.presets)
+    # The k-sweep is of the paper's gain k (Fig. 6): the paper-faithful controller unless asked.
+    presets = {**experiment.presets, **({"controller.type": "adaptive"} if sweep else {})}
+    cfg = load_config(args.config, overrides=overrides, presets=presets)
     setup = experiment.build(args.duration, args.track)
     controller = cfg.controller.type
     header = {"experiment": args.name, "controller": controller, "duration_s": setup.duration_s,

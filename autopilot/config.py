@@ -95,9 +95,11 @@ class ThrustersConfig:
 
 @dataclass(frozen=True)
 class ControllerConfig:
-    """Adaptive neural-network controller (Algorithms 1 and 2)."""
+    """Which controller runs, and the paper's adaptive neural-network controller (Algorithms 1 and 2)."""
 
-    type: str = param("adaptive", "", "which controller runs", choices=("adaptive", "robust", "pid"))
+    type: str = param("robust", "", "which controller runs: the robust adaptive one "
+                      "(docs/robust_controller.md), the paper's adaptive NN, or its PID baseline",
+                      choices=("adaptive", "robust", "pid"))
     k: float = param(500.0, "", "gain K of the control law (eq. 64)", gt=0)
     mu: float = param(0.1, "", "weight leakage mu (eq. 33)", ge=0)
     gamma: float = param(1.0, "", "learning rate: Gamma = gamma * I", gt=0)

@@ -10,6 +10,7 @@ from autopilot.config import load_config
 from autopilot.controllers import CONTROLLERS, make_controller
 from autopilot.controllers.adaptive_nn import UPDATE_SIGNS, AdaptiveNNController, activation
 from autopilot.controllers.pid import PIDController
+from autopilot.controllers.robust import RobustAdaptiveController
 from autopilot.messages import NavState, Reference
 from autopilot.model import VesselModel, rotation, wrap_angle
 
@@ -31,7 +32,7 @@ def ahead(eta, body_offset) -> list[float]:
 
 
 def adaptive(overrides=(), dt=DT) -> AdaptiveNNController:
-    ctrl = make_controller(load_config(overrides=list(overrides)), dt)
+    ctrl = make_controller(load_config(overrides=["controller.type=adaptive", *overrides]), dt)
     assert isinstance(ctrl, AdaptiveNNController)
     return ctrl
 
@@ -363,5 +364,7 @@ def test_registry_covers_the_config_choices():
 
     choices = next(f for f in fields(ControllerConfig) if f.name == "type").metadata["choices"]
     assert set(CONTROLLERS) == set(choices)
-    assert load_config().controller.type == "adaptive"
-    assert isinstance(make_controller(load_config(), DT), AdaptiveNNController)
+    assert load_config().controller.type == "robust"
+    assert isinstance(make_controller(load_config(), DT), RobustAdaptiveController)
+    assert isinstance(make_controller(load_config(overrides=["controller.type=adaptive"]), DT),
+                      AdaptiveNNController)

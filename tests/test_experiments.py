@@ -45,7 +45,7 @@ def assert_healthy(result, duration_s: float):
 # run_closed_loop
 
 def test_adaptive_circle_tracks():
-    cfg, result = run("circle", 30.0)
+    cfg, result = run("circle", 30.0, ["controller.type=adaptive"])
     assert cfg.controller.type == "adaptive" and cfg.controller.update_sign == "corrected"
     assert_healthy(result, 30.0)
     s = result.summary
@@ -58,7 +58,7 @@ def test_adaptive_circle_tracks():
 
 
 def test_printed_update_sign_diverges():
-    _, result = run("circle", 40.0, ["controller.update_sign=printed"])
+    _, result = run("circle", 40.0, ["controller.type=adaptive", "controller.update_sign=printed"])
     assert result.diverged is True and result.summary["diverged"] is True
     assert 5.0 < result.diverged_at_s < 30.0
     assert result.summary["diverged_at_s"] == result.diverged_at_s
@@ -133,20 +133,20 @@ def test_cli_experiment_writes_json_and_png(tmp_path, capsys):
     assert code == 0
     payload = json.loads(json_path.read_text())
     assert SUMMARY_KEYS <= payload.keys()
-    assert payload["experiment"] == "circle" and payload["controller"] == "adaptive"
+    assert payload["experiment"] == "circle" and payload["controller"] == "robust"  # the default
     assert payload["duration_s"] == 20.0 and payload["control_period_s"] == pytest.approx(
         1.0 / load_config().loop.rate_hz)
     assert payload["diverged"] is False
     assert png_path.read_bytes()[:8] == PNG_SIGNATURE
     out = capsys.readouterr().out
-    assert "circle (adaptive)" in out and f"plot: {png_path}" in out
+    assert "circle (robust)" in out and f"plot: {png_path}" in out
 
 
 def test_cli_json_has_no_nan(tmp_path):
     # A diverged run has NaN/inf-free JSON: non-finite numbers become null.
     path = tmp_path / "p.json"
     assert cli.main(["experiment", "circle", "--duration", "40", "--quiet", "--json", str(path),
-                     "--set", "controller.update_sign=printed"]) == 0
+                     "--controller", "adaptive", "--set", "controller.update_sign=printed"]) == 0
     text = path.read_text()
     assert "NaN" not in text and "Infinity" not in text
     payload = json.loads(text)
@@ -165,6 +165,7 @@ def test_cli_k_sweep(tmp_path):
     assert cli.main(["experiment", "k-sweep", "--duration", "10", "--json", str(path)]) == 0
     payload = json.loads(path.read_text())
     assert payload["experiment"] == "k-sweep"
+    assert payload["controller"] == "adaptive"  # the paper's k, whatever the default controller
     assert len(payload["runs"]) == 4
     assert [r["k"] for r in payload["runs"]] == list(K_SWEEP_VALUES)
     assert payload["k_values"] == list(K_SWEEP_VALUES)

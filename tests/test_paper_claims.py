@@ -14,11 +14,12 @@ from autopilot.experiments.runner import run_closed_loop
 from autopilot.experiments.scenarios import EXPERIMENTS, K_SWEEP_VALUES
 
 RUNS = {
-    "circle/adaptive": ("circle", []),
+    "circle/adaptive": ("circle", ["controller.type=adaptive"]),
     "circle/pid": ("circle", ["controller.type=pid"]),
-    "dp/adaptive": ("dp", []),
+    "dp/adaptive": ("dp", ["controller.type=adaptive"]),
     "dp/pid": ("dp", ["controller.type=pid"]),
-    **{f"k-sweep/{k:g}": ("circle", [f"controller.k={k}"]) for k in K_SWEEP_VALUES if k != 500.0},
+    **{f"k-sweep/{k:g}": ("circle", ["controller.type=adaptive", f"controller.k={k}"])
+       for k in K_SWEEP_VALUES if k != 500.0},
 }
 
 
