@@ -152,7 +152,7 @@ class RobustConfig:
                                    "integral action against current, stream force and thrust error")
     weathervane_either_end: bool = param(True, "", "heading-free station keeping points the bow or "
                                          "the stern, whichever is nearer, along the demanded force")
-    weathervane_min_force_n: float = param(0.05, "N", "heading-free station keeping turns the bow "
+    weathervane_min_force_n: float = param(0.05, "N", "heading-free station keeping turns "
                                            "only towards a demanded force larger than this", ge=0)
     weathervane_rate_radps: float = param(0.02, "rad/s", "how fast the weathervane heading may "
                                           "turn", gt=0)

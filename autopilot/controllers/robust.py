@@ -1,16 +1,22 @@
 """A robust variant of the adaptive controller: the paper's Corollary 1 made to survive real
 thrusters (docs/robust_controller.md has the reasoning and the evidence).
 
-    V_d    = R^T (eta_d_dot + (eta_d - eta) / T_la)            look-ahead T_la, not the loop period
+    V_d    = R^T eta_d_dot + [e_x / T_la, e_y / T_la, e_psi / T_psi]   body-frame errors; look-
+                                                               aheads, not the loop period
     e_s    = V_d - V
-    tau    = lowpass_Tf( M (k_v e_s + dV_ff/dt) + C(V) V + D(V) V ) - M R^T b
-                                                               b: the estimator's bias acceleration
-    f      = constrained allocation of tau within the thrust the thrusters have (null space of T)
+    tau    = lowpass_Tf( M (K e_s + dV_ff/dt) + C(V) V + D(V) V ) - M R^T b
+                                                               K = diag(k_v, k_v, k_psi); T_f one
+                                                               for surge and sway, a shorter one
+                                                               for yaw; b: the estimator's bias
+                                                               acceleration (integral action)
+    f      = constrained allocation of tau within the thrust the thrusters have (null space of T),
+             the heading first when the demand is beyond them
     n      = g'^-1(f, V_a): the known open-water curve T = K_T(J) rho D^4 |n| n, with the
              paper's (wrong) K_T0 and J = (1 - w) V_a / (|n| D), inverted; a+ (ahead) and
              a- (astern) per thruster scale it: the learned part of eq. (48)
     a_dot  = gamma (dn/da) (T^+ M e_s) / n_ref                  eq. (33)'s corrected update, frozen
-                                                               while a thruster is at a limit, boxed
+                                                               while a thruster is at a limit and
+                                                               beyond capacity, boxed
 Heading-free station keeping (weathervaning) turns the line of the main propellers, bow or
 stern, towards the force the vessel has to make, so the main propellers hold it against the
 current instead of the weak tunnel thrusters.
