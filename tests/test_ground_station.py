@@ -11,7 +11,7 @@ import time
 
 import pytest
 
-from autopilot.mavlink.client import ClientError, GroundClient
+from autopilot.mavlink.client import ClientError
 from autopilot.mavlink.link import mavlink as mv
 from autopilot.mission import items as mi
 from autopilot.mission import wpl

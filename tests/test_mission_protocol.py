@@ -189,8 +189,8 @@ def test_a_bad_item_ends_the_upload_and_the_old_mission_stays(bad, result):
 
 def test_nan_position_in_a_legacy_item_is_refused():
     v = Vehicle(items=mission(3))
-    outs = v.send(count(3))
-    outs = v.send(as_message(mission(3)[0]))
+    v.send(count(3))
+    assert v.send(as_message(mission(3)[0]))[-1].fields["seq"] == 1
     msg = as_message(mission(3)[1], legacy=True)
     msg.x = math.nan
     assert ack_of(v.send(msg)) == mi.INVALID_PARAM5_X and v.server.items == mission(3)

@@ -24,7 +24,8 @@ from autopilot.mavlink.mission_protocol import MissionServer, Out
 from autopilot.mavlink.params import ParamServer
 from autopilot.mission.geo import LocalFrame
 from autopilot.runtime.mailbox import Mailbox
-from autopilot.vehicle import Inbox, ItemReached, ManualSticks, SetMissionCurrent, SetMode, StatusText
+from autopilot.modes import Mode
+from autopilot.vehicle import Inbox, ItemReached, ManualSticks, SetMissionCurrent, StatusText
 
 log = logging.getLogger("autopilot.mavlink")
 
@@ -95,10 +96,10 @@ class GroundLink:
         elif name == "MISSION_SET_CURRENT":
             self._set_current(msg)
         elif name == "SET_MODE":  # legacy (MAVProxy's `mode`): no ACK in the protocol
-            if msg.base_mode & mv.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED:
-                self._apply(commands.handle(commands.Command(mv.MAV_CMD_DO_SET_MODE,
-                                                             (float(msg.base_mode), float(msg.custom_mode), 0, 0, 0, 0, 0)),
-                                            self._snapshot(), self.frame, **self._limits()))
+            snapshot = self._snapshot()
+            if snapshot is not None and msg.base_mode & mv.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED:
+                as_command = commands.Command(mv.MAV_CMD_DO_SET_MODE, (msg.base_mode, msg.custom_mode, 0, 0, 0, 0, 0))
+                self._apply(commands.handle(as_command, snapshot, self.frame, **self._limits()))
         elif name in ("SET_POSITION_TARGET_LOCAL_NED", "SET_POSITION_TARGET_GLOBAL_INT"):
             self._position_target(msg, name)
         elif name == "MANUAL_CONTROL":
@@ -169,7 +170,7 @@ class GroundLink:
 
     def _position_target(self, msg, name: str) -> None:
         snapshot = self._snapshot()
-        if snapshot is None or snapshot.mode.name != "GUIDED":
+        if snapshot is None or snapshot.mode != Mode.GUIDED:
             self.ignored["position target outside GUIDED"] += 1
             return
         convert = commands.guided_target_local if name.endswith("LOCAL_NED") else commands.guided_target_global
