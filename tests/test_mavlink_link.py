@@ -150,6 +150,13 @@ def test_arm_hold_loiter_and_guided_target_by_command_int(gcs):
     assert gcs.recv({"HEARTBEAT"}, TIMEOUT_S, lambda m: m.type != mv.MAV_TYPE_GCS and not m.base_mode & 128)
 
 
+def test_legacy_set_mode_as_mavproxy_sends_it(gcs):
+    gcs.link.send("set_mode", {"target_system": 1, "base_mode": mv.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED,
+                               "custom_mode": Mode.LOITER})
+    assert gcs.recv({"HEARTBEAT"}, TIMEOUT_S, lambda m: m.type != mv.MAV_TYPE_GCS and m.custom_mode == Mode.LOITER)
+    gcs.set_mode(Mode.HOLD)
+
+
 def test_auto_right_after_an_upload_sees_the_new_mission(gcs):
     """`autopilot mission upload --start`: the upload's ACK, then at once arm and AUTO, before
     the control loop has published a snapshot with the mission in it."""
