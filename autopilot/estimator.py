@@ -49,14 +49,13 @@ def _body_velocity(psi_rad: float, x_dot_mps: float, y_dot_mps: float, r_radps: 
     return np.array([c * x_dot_mps + s * y_dot_mps, -s * x_dot_mps + c * y_dot_mps, r_radps])
 
 
-class _PoseFixKalman:
-    """What the Kalman estimators share: the measurement side and the sample bookkeeping.
+class _FilterClock:
+    """The time bookkeeping every Kalman estimator shares (filterpy-backed or not): `_t_s` is
+    the time the state is at, `_dt_model_s` the step the cached model matrices were built for."""
 
-    The state vector starts with [x, y, psi, x_dot, y_dot, psi_dot] (local frame); what follows
-    and how it moves (`predict`, `reset`, `state`) is the subclass's model. Position fixes come
-    with their Remark 2 difference quotient, headings are fused on the branch nearest the state.
-    """
-
+    rejected_samples: int
+    _t_s: float | None
+    _dt_model_s: float
 
     def _step_s(self, t_s: float) -> float | None:
         """The step to propagate to t_s, or None: a non-finite time is rejected and counted,
@@ -74,6 +73,16 @@ class _PoseFixKalman:
     def _model_changed(self, dt_s: float) -> bool:
         """F/Q (and B) are rebuilt only when dt moves beyond the tolerance (nan at the start)."""
         return not abs(dt_s - self._dt_model_s) <= _DT_REL_TOL * dt_s
+
+
+class _PoseFixKalman(_FilterClock):
+    """What the filterpy Kalman estimators share: the measurement side.
+
+    The state vector starts with [x, y, psi, x_dot, y_dot, psi_dot] (local frame); what follows
+    and how it moves (`predict`, `reset`, `state`) is the subclass's model. Position fixes come
+    with their Remark 2 difference quotient, headings are fused on the branch nearest the state.
+    """
+
     def __init__(self, dim_x: int, position_std_m: float, heading_std_rad: float,
                  velocity_meas_std_mps: float) -> None:
         self.position_std_m = float(position_std_m)
@@ -151,6 +160,11 @@ class _PoseFixKalman:
     def covariance(self) -> np.ndarray:
         """Copy of the state covariance (6x6 or 9x9, for logging and tests)."""
         return self._kf.P.copy()
+
+    @property
+    def state_vector(self) -> np.ndarray:
+        """Copy of the state vector (6 or 9 entries, for logging and tests)."""
+        return self._kf.x[:, 0].copy()
 
 
 class KalmanEstimator(_PoseFixKalman):
@@ -413,18 +427,24 @@ class DifferenceEstimator:
                                           self._r_radps))
 
 
-def make_estimator(cfg) -> KalmanEstimator | InputKalmanEstimator | DifferenceEstimator:
-    """Build the estimator named by cfg.type ("kalman", "kalman_input" or "difference").
+def make_estimator(cfg):
+    """Build the estimator named by cfg.type: "kalman", "kalman_filterpy", "kalman_input" or
+    "difference".
 
-    Attribute access only; "kalman_input" also reads the optional bias_std_mps2 and
+    "kalman" is the constant-velocity filter run per axis in scalars
+    (autopilot/decoupled_kalman.py); "kalman_filterpy" is the same filter on filterpy's
+    KalmanFilter, the reference it is tested against (agreement to 1e-12), several times
+    slower. Attribute access only; "kalman_input" also reads the optional bias_std_mps2 and
     yaw_bias_std_radps2 (random-walk rates of the bias, per sqrt(s)).
     """
     kind = str(cfg.type).strip().lower()
-    if kind == "kalman":
-        return KalmanEstimator(position_std_m=cfg.position_std_m, heading_std_rad=cfg.heading_std_rad,
-                               accel_std_mps2=cfg.accel_std_mps2,
-                               yaw_accel_std_radps2=cfg.yaw_accel_std_radps2,
-                               velocity_meas_std_mps=cfg.velocity_meas_std_mps)
+    if kind in ("kalman", "kalman_filterpy"):
+        from autopilot.decoupled_kalman import DecoupledKalmanEstimator  # imports this module
+
+        cls = DecoupledKalmanEstimator if kind == "kalman" else KalmanEstimator
+        return cls(position_std_m=cfg.position_std_m, heading_std_rad=cfg.heading_std_rad,
+                   accel_std_mps2=cfg.accel_std_mps2, yaw_accel_std_radps2=cfg.yaw_accel_std_radps2,
+                   velocity_meas_std_mps=cfg.velocity_meas_std_mps)
     if kind == "kalman_input":
         return InputKalmanEstimator(
             position_std_m=cfg.position_std_m, heading_std_rad=cfg.heading_std_rad,
@@ -435,4 +455,4 @@ def make_estimator(cfg) -> KalmanEstimator | InputKalmanEstimator | DifferenceEs
     if kind == "difference":
         return DifferenceEstimator()
     raise ValueError(f"unknown estimator type {cfg.type!r}; "
-                     "expected 'kalman', 'kalman_input' or 'difference'")
+                     "expected 'kalman', 'kalman_filterpy', 'kalman_input' or 'difference'")

@@ -8,6 +8,7 @@ import numpy as np
 import pytest
 from filterpy.common import Q_continuous_white_noise
 
+from autopilot.decoupled_kalman import DecoupledKalmanEstimator
 from autopilot.estimator import (DifferenceEstimator, KalmanEstimator, make_estimator,
                                  wrap_angle_rad)
 
@@ -25,11 +26,21 @@ def make_kalman() -> KalmanEstimator:
                            VEL_MEAS_STD_MPS)
 
 
+def make_decoupled() -> DecoupledKalmanEstimator:
+    return DecoupledKalmanEstimator(POS_STD_M, HDG_STD_RAD, ACCEL_STD_MPS2, YAW_ACCEL_STD_RADPS2,
+                                    VEL_MEAS_STD_MPS)
+
+
+# The filterpy reference and the per-axis filter the runtime uses: every Kalman test runs on both.
+KALMANS = [make_kalman, make_decoupled]
+
+
 def rms(values) -> float:
     return float(np.sqrt(np.mean(np.square(values))))
 
 
-def test_converges_on_noisy_circle():
+@pytest.mark.parametrize("make", KALMANS)
+def test_converges_on_noisy_circle(make):
     radius_m, speed_mps = 10.0, 0.2
     yaw_rate_radps = speed_mps / radius_m
 
@@ -38,7 +49,7 @@ def test_converges_on_noisy_circle():
         return radius_m * math.sin(a), radius_m * (1.0 - math.cos(a)), a
 
     rng = np.random.default_rng(20240611)
-    kalman, diff = make_kalman(), DifferenceEstimator()
+    kalman, diff = make(), DifferenceEstimator()
     kalman.reset(0.0, truth(0.0))
     diff.reset(0.0, truth(0.0))
     pos_err, fix_err, speed_err, diff_speed_err, hdg_err, yaw_rate_err = [], [], [], [], [], []
@@ -82,10 +93,11 @@ def test_converges_on_noisy_circle():
     assert rms(yaw_rate_err) < 0.25 * yaw_rate_radps
 
 
+@pytest.mark.parametrize("make", KALMANS)
 @pytest.mark.parametrize("yaw_rate_radps", [0.2, -0.2])
-def test_heading_wrap_has_no_jump(yaw_rate_radps):
+def test_heading_wrap_has_no_jump(yaw_rate_radps, make):
     rng = np.random.default_rng(7)
-    kalman = make_kalman()
+    kalman = make()
     psi0_rad = math.copysign(math.pi - 0.5, yaw_rate_radps)  # crosses +-pi after 2.5 s
     kalman.reset(0.0, (1.0, 2.0, psi0_rad))
     prev_psi_rad = psi0_rad
@@ -103,7 +115,7 @@ def test_heading_wrap_has_no_jump(yaw_rate_radps):
         assert abs(wrap_angle_rad(psi_rad - true_psi_rad)) < math.radians(3.0)
         prev_psi_rad = psi_rad
     assert abs(kalman.state(5.0).nu[2] - yaw_rate_radps) < 0.02
-    assert abs(kalman._kf.x[2, 0] - (psi0_rad + 5.0 * yaw_rate_radps)) < 0.05  # unwrapped inside
+    assert abs(kalman.state_vector[2] - (psi0_rad + 5.0 * yaw_rate_radps)) < 0.05  # unwrapped inside
 
 
 def test_wrap_angle_range():
@@ -113,7 +125,7 @@ def test_wrap_angle_range():
     assert wrap_angle_rad(-7.0) == pytest.approx(-7.0 + 2 * math.pi)
 
 
-@pytest.mark.parametrize("factory", [make_kalman, DifferenceEstimator])
+@pytest.mark.parametrize("factory", [*KALMANS, DifferenceEstimator])
 def test_nonfinite_samples_rejected_and_counted(factory):
     est = factory()
     est.reset(0.0, (1.0, 2.0, 0.5))
@@ -176,7 +188,7 @@ def test_difference_exact_on_turn_across_pi():
     assert math.atan2(nu[1], nu[0]) == pytest.approx(-half_step_rad, abs=1e-9)
 
 
-@pytest.mark.parametrize("factory", [make_kalman, DifferenceEstimator])
+@pytest.mark.parametrize("factory", [*KALMANS, DifferenceEstimator])
 def test_body_velocity_is_rotation_into_body_frame(factory):
     psi_rad, x_dot_mps, y_dot_mps = 1.57, 0.3, 0.1  # pointing ~east, moving north-north-east
     est = factory()
@@ -195,8 +207,9 @@ def test_body_velocity_is_rotation_into_body_frame(factory):
     assert abs(nu[2]) < 1e-4
 
 
-def test_predict_uses_continuous_white_noise_and_skips_non_positive_dt():
-    est = make_kalman()
+@pytest.mark.parametrize("make", KALMANS)
+def test_predict_uses_continuous_white_noise_and_skips_non_positive_dt(make):
+    est = make()
     est.reset(0.0, (0.0, 0.0, 0.0))
     p0 = est.covariance
     est.predict(0.0)
@@ -211,7 +224,7 @@ def test_predict_uses_continuous_white_noise_and_skips_non_positive_dt():
     est.predict(dt_s)
     np.testing.assert_allclose(est.covariance, f @ p0 @ f.T + q, rtol=1e-12, atol=1e-18)
     # rate invariance: two half steps give the same covariance as one whole step
-    split = make_kalman()
+    split = make()
     split.reset(0.0, (0.0, 0.0, 0.0))
     split.predict(dt_s / 2)
     split.predict(dt_s)
@@ -223,8 +236,10 @@ def test_make_estimator_picks_type():
                           accel_std_mps2=ACCEL_STD_MPS2, yaw_accel_std_radps2=YAW_ACCEL_STD_RADPS2,
                           velocity_meas_std_mps=VEL_MEAS_STD_MPS)
     kalman = make_estimator(cfg)
-    assert isinstance(kalman, KalmanEstimator)
+    assert isinstance(kalman, DecoupledKalmanEstimator)
     assert kalman.position_std_m == POS_STD_M
+    cfg.type = "kalman_filterpy"
+    assert type(make_estimator(cfg)) is KalmanEstimator
     cfg.type = "difference"
     assert isinstance(make_estimator(cfg), DifferenceEstimator)
     cfg.type = "particle"

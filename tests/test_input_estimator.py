@@ -256,5 +256,5 @@ def test_make_estimator_picks_input_kalman():
     est = make_estimator(cfg)
     assert isinstance(est, InputKalmanEstimator)
     assert est.bias_std_mps2_per_sqrt_s == 0.002 and est.yaw_bias_std == 0.003
-    cfg.type = "kalman"
+    cfg.type = "kalman_filterpy"
     assert type(make_estimator(cfg)) is KalmanEstimator
