@@ -32,7 +32,9 @@ def saturate(n_rps: np.ndarray, limit_rps: float) -> tuple[np.ndarray, np.ndarra
     finite = np.isfinite(n_rps)
     n = np.where(finite, n_rps, 0.0)
     clipped = ~finite | (np.abs(n) > limit_rps)
-    return np.clip(n, -limit_rps, limit_rps), clipped
+    # min(max(n, -limit), limit) is np.clip's result for non-NaN n, without np.clip's
+    # Python-level argument handling (half of this function's cost at 4 thrusters).
+    return np.minimum(np.maximum(n, -limit_rps), limit_rps), clipped
 
 
 # --------------------------------------------------------------------------------------------

@@ -122,11 +122,15 @@ class VesselModel:
 
     def hydro_force(self, nu: np.ndarray) -> np.ndarray:
         """C(nu) nu + D(nu) nu: the known part f(x) the controller cancels in eq. (64)."""
-        u, v, r = float(nu[0]), float(nu[1]), float(nu[2])
+        u, v, r = nu.tolist() if isinstance(nu, np.ndarray) else (float(x) for x in nu)
+        return np.array(self.hydro_force_xyn(u, v, r))
+
+    def hydro_force_xyn(self, u: float, v: float, r: float) -> tuple[float, float, float]:
+        """`hydro_force` as three floats [X N, Y N, N N m], for callers working in scalars."""
         cx, cy, cn = self.coriolis_rigid_body_force(u, v, r)
         ax, ay, an = self.coriolis_added_mass_force(u, v, r)
         dx, dy, dn = self.damping_force(u, v, r)
-        return np.array([cx + ax + dx, cy + ay + dy, cn + an + dn])
+        return cx + ax + dx, cy + ay + dy, cn + an + dn
 
     def kinetic_energy_j(self, nu: np.ndarray) -> float:
         return 0.5 * float(nu @ self.mass_matrix() @ nu)

@@ -48,6 +48,12 @@ class AdaptiveNNController:
         # resolve small demands; together they shape an odd, monotone map tau_d -> n.
         self.input_gain = float(params.input_scale_per_n) * np.arange(1, neurons + 1)[:, None] / neurons
         self.weights = np.zeros((neurons, actuators))
+        # Work buffers for step(), so that a tick allocates no (N, m) arrays, and the input
+        # gains laid out as (N, m): a contiguous operand broadcasts much faster than (N, 1).
+        self._input_gain_nm = np.ascontiguousarray(np.broadcast_to(self.input_gain, self.weights.shape))
+        self._psi_nn = np.empty_like(self.weights)
+        self._dw = np.empty_like(self.weights)
+        self._leak = np.empty_like(self.weights)
         self.state_network = None
         if params.state_uncertainty:
             self.state_network = StateUncertaintyNetwork(
@@ -60,25 +66,45 @@ class AdaptiveNNController:
             self.state_network.reset()
 
     def step(self, nav: NavState, ref: Reference, dt_s: float) -> ControlOutput:
-        eta, nu = nav.eta, nav.nu
-        psi = float(eta[2])
-        dx, dy = float(ref.eta_d[0] - eta[0]), float(ref.eta_d[1] - eta[1])
-        dpsi = wrap_angle(float(ref.eta_d[2]) - psi)
+        # The 3-vectors are done in float scalars (numpy's per-call cost dwarfs 3 flops), the
+        # (N, m) network in numpy into preallocated buffers. Every operation and its order is
+        # the one the formulas above state, so results are bit for bit those of the plain
+        # numpy expressions (elementwise float64 arithmetic is the same in both).
+        x, y, psi = nav.eta.tolist()
+        u, v, r = nav.nu.tolist()
+        x_d, y_d, psi_d = ref.eta_d.tolist()
+        dx, dy = x_d - x, y_d - y
+        dpsi = wrap_angle(psi_d - psi)
         c, s = math.cos(psi), math.sin(psi)
-        v_d = np.array([c * dx + s * dy, -s * dx + c * dy, dpsi]) / self.lookahead_s
-        e_s = v_d - nu
-        tau = self.k * e_s + self.model.hydro_force(nu)
+        lookahead_s = self.lookahead_s
+        e_u = (c * dx + s * dy) / lookahead_s - u           # eq. (62)-(63): e_s = V_d - V
+        e_v = (-s * dx + c * dy) / lookahead_s - v
+        e_r = dpsi / lookahead_s - r
+        f_x, f_y, f_n = self.model.hydro_force_xyn(u, v, r)
+        k = self.k
+        e_s = np.array([e_u, e_v, e_r])
+        tau = np.array([k * e_u + f_x, k * e_v + f_y, k * e_r + f_n])  # eq. (64)
         if self.state_network is not None:
-            tau = tau + self.state_network.output(nu)
+            tau = tau + self.state_network.output(nav.nu)
         tau_d = self.allocator.allocate(tau)
-        psi_nn = activation(self.input_gain * tau_d, self.activation_gain)
+        psi_nn = self._psi_nn                                # activation(input_gain * tau_d)
+        np.multiply(self._input_gain_nm, tau_d, out=psi_nn)
+        np.multiply(psi_nn, 0.5, out=psi_nn)
+        np.tanh(psi_nn, out=psi_nn)
+        np.multiply(psi_nn, self.activation_gain, out=psi_nn)
         n_cmd = np.einsum("ij,ij->j", self.weights, psi_nn)
         n_rps, saturated = saturate(n_cmd, self.limit_rps)
 
-        drive = self.allocator.allocate(e_s)
-        self.weights += (dt_s * self.gamma) * (self.sign * psi_nn * drive - self.mu * self.weights)
+        drive = self.allocator.allocate(e_s)                 # eq. (67), in place:
+        dw, leak = self._dw, self._leak                      # W += dt gamma (s psi drive - mu W)
+        np.multiply(psi_nn, self.sign, out=dw)
+        np.multiply(dw, drive, out=dw)
+        np.multiply(self.weights, self.mu, out=leak)
+        np.subtract(dw, leak, out=dw)
+        np.multiply(dw, dt_s * self.gamma, out=dw)
+        self.weights += dw
         if self.state_network is not None:
-            self.state_network.update(nu, e_s, dt_s)
+            self.state_network.update(nav.nu, e_s, dt_s)
         return ControlOutput(n_rps=n_rps, tau_n=tau, thrust_n=tau_d, saturated=saturated)
 
 
