@@ -64,5 +64,19 @@ class ThrusterBank:
             thrust.append(force if n > 0.0 else force * self._reverse_ratio)
         return thrust
 
+    @property
+    def inflow_dependent(self) -> bool:
+        """Whether thrust depends on the velocity through the water (K_T falls with J)."""
+        return bool(self._inv_j0)
+
+    def force_xyn(self, u_r: float, v_r: float, r: float) -> tuple[float, float, float]:
+        """The thrusters' generalised force T f = [X N, Y N, N N m] at the current shaft speeds."""
+        tx = ty = tn = 0.0
+        for f, (cx, cy, cn) in zip(self.thrust_n(u_r, v_r, r), self.columns):
+            tx += cx * f
+            ty += cy * f
+            tn += cn * f
+        return tx, ty, tn
+
     def shaft_speeds(self) -> np.ndarray:
         return np.array(self.n_rps)

@@ -361,6 +361,42 @@ def test_constant_thrust_reaches_steady_surge_speed(n_rps, overrides):
     assert np.sum(plant.thrust_n()[:2]) == pytest.approx(thrust, rel=1e-12)
 
 
+def _derivative_from_the_model(plant: Plant, psi, u, v, r):
+    """The plant equation (simulator/plant.py docstring) composed from VesselModel's methods."""
+    model = plant.model
+    c, s = math.cos(psi), math.sin(psi)
+    u_c = c * plant.current_n_mps + s * plant.current_e_mps
+    v_c = -s * plant.current_n_mps + c * plant.current_e_mps
+    u_r, v_r = u - u_c, v - v_c
+    rb = model.coriolis_rigid_body_force(u, v, r)
+    ca = model.coriolis_added_mass_force(u_r, v_r, r)
+    dm = model.damping_force(u_r, v_r, r)
+    tx, ty, tn = plant.thrusters.force_xyn(u_r, v_r, r)
+    added = model.added_mass()
+    ma = (added[0, 0] * r * v_c, added[1, 1] * (-r * u_c), added[2, 1] * (-r * u_c))
+    fx = tx + c * plant.force_x_n + s * plant.force_y_n - rb[0] - ca[0] - dm[0] + ma[0]
+    fy = ty - s * plant.force_x_n + c * plant.force_y_n - rb[1] - ca[1] - dm[1] + ma[1]
+    fn = tn + plant.moment_nm - rb[2] - ca[2] - dm[2] + ma[2]
+    mi = np.linalg.inv(model.mass_matrix()).tolist()
+    return (c * u - s * v, s * u + c * v, r, *(row[0] * fx + row[1] * fy + row[2] * fn for row in mi))
+
+
+@pytest.mark.parametrize("overrides", [
+    [], ["current.velocity_mps=[0.1,-0.05]", "disturbance.force_n=[0.1,-0.1,0.02]", "plant.mass_scale=1.2"],
+    ["plant.kt_zero_advance_ratio=1.0", "plant.reverse_ratio=0.5", "current.velocity_mps=[0.1,0.1]"]])
+def test_the_plants_written_out_derivative_is_the_models_bit_for_bit(overrides):
+    plant = Plant(load_config(overrides=overrides))
+    rng = np.random.default_rng(3)
+    for _ in range(200):
+        plant.command(rng.normal(0.0, 20.0, 4))
+        plant.thrusters.advance(1.0)
+        psi, u, v, r = rng.uniform(-4.0, 4.0), *rng.normal(0.0, 0.2, 3)
+        expected = _derivative_from_the_model(plant, psi, u, v, r)
+        assert plant._derivative(psi, u, v, r, None) == expected
+        if not plant.thrusters.inflow_dependent:  # the thrust force held over a step
+            assert plant._derivative(psi, u, v, r, plant.thrusters.force_xyn(0.0, 0.0, 0.0)) == expected
+
+
 def _trajectory(step_s: float) -> np.ndarray:
     cfg = load_config(overrides=[f"plant.integration_step_s={step_s}"])
     plant = Plant(cfg, eta0=(1.0, -2.0, 0.4), nu0=(0.1, 0.02, -0.05))
