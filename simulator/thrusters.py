@@ -38,7 +38,8 @@ class ThrusterBank:
         if len(n_rps) != self.count:
             raise ValueError(f"expected {self.count} shaft-speed commands, got {len(n_rps)}")
         limit = self._max_rps
-        self.target_rps = [min(max(float(n), -limit), limit) for n in n_rps]
+        values = n_rps.tolist() if isinstance(n_rps, np.ndarray) else n_rps  # floats, fast
+        self.target_rps = [min(max(float(n), -limit), limit) for n in values]
 
     def advance(self, dt_s: float) -> None:
         """Move actual shaft speeds towards their targets (exact first-order lag over dt)."""

@@ -24,27 +24,36 @@ class TrackingMetrics:
         self.error_max_m = 0.0
         self.last_unsettled_s: float | None = None
         self.shaft_speed_abs_max_rps = 0.0
-        self._previous_n: np.ndarray | None = None
+        self._previous_n: list[float] | None = None
         self._steady_accel_sum = 0.0
         self._steady_accel_samples = 0
         self.final_error_m = math.nan
 
-    def add(self, t_s: float, error_m: float, n_rps: np.ndarray, dt_s: float) -> None:
+    def add(self, t_s: float, error_m: float, n_rps, dt_s: float) -> None:
+        """One tick: position error (m) and actual shaft speeds (rps, a sequence or an array).
+
+        Float scalars throughout: at 4 thrusters numpy's per-call cost is most of the work,
+        and the sums below are the ones np.max/np.mean form for so few values.
+        """
+        n = n_rps.tolist() if isinstance(n_rps, np.ndarray) else [float(x) for x in n_rps]
         self.samples += 1
         self.final_error_m = error_m
         self.error_max_m = max(self.error_max_m, error_m)
         if error_m > SETTLED_ERROR_M:
             self.last_unsettled_s = t_s
-        self.shaft_speed_abs_max_rps = max(self.shaft_speed_abs_max_rps, float(np.max(np.abs(n_rps))))
+        self.shaft_speed_abs_max_rps = max(self.shaft_speed_abs_max_rps, max(map(abs, n)))
         steady = t_s >= self.steady_from_s - 1e-9
         if steady:
             self.steady_samples += 1
             self.steady_error_sum_m += error_m
             self.steady_error_max_m = max(self.steady_error_max_m, error_m)
             if self._previous_n is not None:
-                self._steady_accel_sum += float(np.mean(np.abs(n_rps - self._previous_n))) / dt_s
+                change_sum = 0.0
+                for a, b in zip(n, self._previous_n):
+                    change_sum += abs(a - b)
+                self._steady_accel_sum += change_sum / len(n) / dt_s
                 self._steady_accel_samples += 1
-        self._previous_n = np.array(n_rps, dtype=float)
+        self._previous_n = n
 
     def summary(self) -> dict:
         steady_mean = self.steady_error_sum_m / self.steady_samples if self.steady_samples else math.nan

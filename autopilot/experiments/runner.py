@@ -77,9 +77,11 @@ def run_closed_loop(cfg, guidance, eta0, duration_s: float, record_period_s: flo
         if heading is not None:
             pipeline.on_heading(heading)
         _, ref, out = pipeline.tick(t_s, dt_s)
-        error_m = math.hypot(true_eta[0] - ref.eta_d[0], true_eta[1] - ref.eta_d[1])
-        n_actual = plant.thrusters.shaft_speeds()
-        if not (error_m < DIVERGED_ERROR_M and np.all(np.isfinite(out.n_rps))):
+        x_d, y_d, _ = ref.eta_d.tolist()
+        error_m = math.hypot(true_eta[0] - x_d, true_eta[1] - y_d)
+        n_actual = list(plant.thrusters.n_rps)
+        n_cmd = out.n_rps.tolist()
+        if not (error_m < DIVERGED_ERROR_M and all(map(math.isfinite, n_cmd))):
             diverged_at = t_s
             loop.stop()
             return
@@ -88,8 +90,8 @@ def run_closed_loop(cfg, guidance, eta0, duration_s: float, record_period_s: flo
             recording.t_s.append(t_s)
             recording.eta.append(list(true_eta))
             recording.eta_d.append(ref.eta_d.tolist())
-            recording.n_cmd_rps.append(out.n_rps.tolist())
-            recording.n_rps.append(n_actual.tolist())
+            recording.n_cmd_rps.append(n_cmd)
+            recording.n_rps.append(n_actual)
             recording.thrust_n.append(plant.thrust_n().tolist())
             recording.error_m.append(error_m)
         if i == ticks:
