@@ -23,6 +23,7 @@ from autopilot.guidance import CircleGuidance, StationKeepingGuidance
 from autopilot.messages import Reference
 from autopilot.pipeline import ControlPipeline
 from autopilot.runtime.clock import MonotonicClock
+from autopilot.runtime.latency import SensorToCommandLatency
 from autopilot.runtime.loop import FixedRateLoop, Task, divisor_rate
 from autopilot.runtime.mailbox import Mailbox
 from autopilot.runtime.sdnotify import SystemdNotifier
@@ -82,6 +83,7 @@ class Daemon:
         self._active_faults: tuple[str, ...] = ()
         self._last = {"nav": None, "ref": None, "n_rps": np.zeros(len(cfg.thrusters.names))}
         self.commands_sent = 0
+        self.latency = SensorToCommandLatency()
         self.loop: FixedRateLoop | None = None
 
     # -- the control task --------------------------------------------------------------------
@@ -99,17 +101,21 @@ class Daemon:
         if isinstance(self.pipeline.guidance, _Hold):
             self._command_zero(ACTIVE)
             return
+        fresh_t_s = []  # stamps of the samples this tick's command answers
         if fix is not self._used["position"]:
             self.pipeline.on_position(fix)
             self._used["position"] = fix
+            fresh_t_s.append(fix.t_s)
         if heading is not self._used["heading"]:
             self.pipeline.on_heading(heading)
             self._used["heading"] = heading
+            fresh_t_s.append(heading.t_s)
         nav, ref, out = self.pipeline.tick(now_s, self.dt_s)
         self._last.update(nav=nav, ref=ref, n_rps=out.n_rps)
         self.state = ACTIVE
         self.driver.send(out.n_rps)
         self.commands_sent += 1
+        self.latency.answered(fresh_t_s, self.clock.now_s())
 
     def _start(self, now_s: float, fix, heading) -> None:
         """(Re)start estimation from the fresh samples; the controller keeps what it learned."""
@@ -208,7 +214,7 @@ class Daemon:
             "sensor_samples_malformed": self.subscriber.malformed, "faults": self.faults,
             "warnings": sorted(self.warnings), "state": self.state, "guidance": self.guidance_name,
             "guidance_t0_s": self.guidance_t0_s, "commands_sent": self.commands_sent,
-            "tasks": stats.get("tasks", {}),
+            "tasks": stats.get("tasks", {}), **self.latency.summary(),
         }
 
     def close(self) -> None:
