@@ -15,7 +15,6 @@ from __future__ import annotations
 import math
 
 import numpy as np
-from filterpy.kalman import KalmanFilter
 
 from autopilot.messages import NavState
 
@@ -89,6 +88,10 @@ class _PoseFixKalman(_FilterClock):
         self.heading_std_rad = float(heading_std_rad)
         self.velocity_meas_std_mps = float(velocity_meas_std_mps)
         self.rejected_samples = 0
+        # Imported here, not at the top: filterpy brings scipy (about 1 s and 60 MiB), which a
+        # daemon running the per-axis filter (autopilot/decoupled_kalman.py) does not need.
+        from filterpy.kalman import KalmanFilter
+
         self._kf = KalmanFilter(dim_x=dim_x, dim_z=4)
         # Measurement models, preallocated; z buffers are safe to reuse (filterpy deep-copies z).
         self._H_pos = np.zeros((2, dim_x))
