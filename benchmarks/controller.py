@@ -1,0 +1,105 @@
+"""Per-call cost of the control algorithms, on the inputs of a real closed-loop run.
+
+- controller step: guidance reference + the adaptive NN controller (N = 300, 4 thrusters:
+  desired speed, force law, pseudo-inverse allocation, network, saturation, weight update), as
+  the pipeline calls them once a tick;
+- estimator update: one tick's estimator work (fuse a position fix with its quotient and a
+  heading, each predicting to its stamp, then predict to the tick and read the state), for the
+  per-axis filter the daemon uses and for filterpy's KalmanFilter (the reference).
+
+Both are timed inside the loop of Experiment I's circle at the defaults (plant, sensors,
+estimator, controller in-process), so weights, errors and covariances are those of real
+operation, not of a cold start.
+"""
+from __future__ import annotations
+
+import time
+
+import numpy as np
+
+from autopilot.config import load_config
+from autopilot.controllers import make_controller
+from autopilot.estimator import KalmanEstimator, make_estimator
+from autopilot.experiments.scenarios import EXPERIMENTS
+from benchmarks.common import Context, Figure, median, percentile
+from simulator.plant import Plant
+from simulator.sensors import SensorSuite
+
+SECONDS = {"full": 120.0, "quick": 30.0, "smoke": 5.0}   # simulated seconds of the circle
+WARMUP_S = 2.0                                           # the first ticks are not timed
+
+
+def _circle_run(cfg, seconds: float):
+    """Run the circle in-process, timing the estimator's and the controller's part of each tick;
+    returns (estimator us, controller us, the sensor samples fed in, per tick)."""
+    dt_s = 1.0 / cfg.loop.rate_hz
+    setup = EXPERIMENTS["circle"].build(seconds, None)
+    plant, sensors = Plant(cfg, eta0=setup.eta0), SensorSuite(cfg.sensors)
+    estimator = make_estimator(cfg.estimator)
+    estimator.reset(0.0, np.array(setup.eta0))
+    controller, guidance = make_controller(cfg, dt_s), setup.guidance
+    clock = time.perf_counter
+    est_us, ctl_us, samples = [], [], []
+    for k in range(int(round(seconds / dt_s))):
+        t_s = k * dt_s
+        fix, heading = sensors.sample(t_s, plant.state[:3])
+        start = clock()
+        if fix is not None:
+            estimator.update_position(fix.t_s, fix.x_n_m, fix.y_e_m)
+        if heading is not None:
+            estimator.update_heading(heading.t_s, heading.psi_rad)
+        estimator.predict(t_s)
+        nav = estimator.state(t_s)
+        middle = clock()
+        ref = guidance.reference(t_s)
+        out = controller.step(nav, ref, dt_s)
+        end = clock()
+        if t_s >= WARMUP_S:
+            est_us.append((middle - start) * 1e6)
+            ctl_us.append((end - middle) * 1e6)
+        samples.append((t_s, fix, heading))
+        plant.command(out.n_rps)
+        plant.step(dt_s)
+    return est_us, ctl_us, samples
+
+
+def _replay_us(estimator, samples) -> list[float]:
+    """The same per-tick estimator work on recorded samples, for another implementation."""
+    clock = time.perf_counter
+    estimator.reset(0.0, (samples[0][1].x_n_m, samples[0][1].y_e_m, samples[0][2].psi_rad))
+    out = []
+    for t_s, fix, heading in samples:
+        start = clock()
+        if fix is not None:
+            estimator.update_position(fix.t_s, fix.x_n_m, fix.y_e_m)
+        if heading is not None:
+            estimator.update_heading(heading.t_s, heading.psi_rad)
+        estimator.predict(t_s)
+        estimator.state(t_s)
+        if t_s >= WARMUP_S:
+            out.append((clock() - start) * 1e6)
+    return out
+
+
+def run(ctx: Context) -> list[Figure]:
+    cfg = load_config()
+    seconds = SECONDS[ctx.mode]
+    est_us, ctl_us, samples = _circle_run(cfg, seconds)
+    e = cfg.estimator
+    reference = KalmanEstimator(e.position_std_m, e.heading_std_rad, e.accel_std_mps2, e.yaw_accel_std_radps2,
+                                e.velocity_meas_std_mps)
+    filterpy_us = _replay_us(reference, samples)
+    n = len(ctl_us)
+    where = f"{n} ticks of the in-process circle (defaults, N = {cfg.controller.neurons})"
+    return [
+        Figure("controller_step_us_median", median(ctl_us), "us",
+               f"guidance + adaptive NN step incl. allocation and saturation; median of {where}"),
+        Figure("controller_step_us_p99", percentile(ctl_us, 0.99), "us", f"99th percentile of the same {n} steps"),
+        Figure("estimator_update_us_median", median(est_us), "us",
+               f"per-axis Kalman filter (estimator.type = kalman, the daemon's): fix + heading + predict + "
+               f"state per tick; median of {where}"),
+        Figure("estimator_update_us_p99", percentile(est_us, 0.99), "us", "99th percentile of the same"),
+        Figure("estimator_filterpy_update_us_median", median(filterpy_us), "us",
+               "the same work on filterpy's KalmanFilter (estimator.type = kalman_filterpy, the reference), "
+               "on the same recorded samples"),
+    ]

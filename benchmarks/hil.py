@@ -1,0 +1,79 @@
+"""Hardware-in-the-loop timing: real `simulator run` and `autopilot run` processes on loopback,
+as tests/hil_support.py runs them (own free ports and vessel id via --set, explicit
+tcp/127.0.0.1 Zenoh endpoints, scouting off), flying Experiment I's circle.
+
+From the daemon's --report: tick lateness (wake-up minus deadline) p50/p99/max and the share
+of overrun ticks, at loop.rate_hz = 100 and 200 Hz, and the sensor-to-command latency (a
+sample's own stamp to the esc.RawCommand that answers it; autopilot/runtime/latency.py).
+"""
+from __future__ import annotations
+
+import json
+import time
+
+from benchmarks.common import Context, Figure
+from tests.hil_support import bench_overrides, spawn, stop
+
+SECONDS = {"full": 60.0, "quick": 20.0, "smoke": 3.0}
+RATES_HZ = (100, 200)
+EXIT_GRACE_S = 90.0   # start-up on a loaded machine, plus the report
+
+
+def run_bench(work_dir, rate_hz: float, seconds: float, extra=()) -> dict:
+    """One daemon run of `seconds` against a simulator; returns the daemon's report."""
+    work_dir.mkdir(parents=True, exist_ok=True)
+    tag = f"{rate_hz:g}hz"
+    overrides = bench_overrides([f"loop.rate_hz={rate_hz}", *extra])
+    report_path = work_dir / f"daemon_{tag}.json"
+    report_path.unlink(missing_ok=True)
+    simulator = spawn("simulator.cli", ["run"], overrides, work_dir / f"simulator_{tag}.log")
+    daemon = spawn("autopilot.cli", ["run", "--guidance", "circle", "--duration", f"{seconds:g}",
+                                     "--report", str(report_path)], overrides, work_dir / f"autopilot_{tag}.log")
+    try:
+        deadline = time.monotonic() + seconds + EXIT_GRACE_S
+        while daemon.poll() is None and time.monotonic() < deadline:
+            time.sleep(0.2)
+    finally:
+        stop(daemon)
+        stop(simulator)
+    if not report_path.exists():
+        raise RuntimeError(f"the daemon wrote no report; see {work_dir}/autopilot_{tag}.log")
+    report = json.loads(report_path.read_text())
+    if not report["commands_sent"]:
+        raise RuntimeError(f"the daemon never controlled (state {report['state']}); see {work_dir}/*_{tag}.log")
+    return report
+
+
+def run(ctx: Context) -> list[Figure]:
+    seconds = SECONDS[ctx.mode]
+    note = "" if seconds == 60.0 else f"{ctx.mode} mode: {seconds:g} s runs instead of 60 s"
+    figures = []
+    for rate in RATES_HZ:
+        r = run_bench(ctx.work_dir / "hil", rate, seconds)
+        control = r["tasks"].get("control", {})
+        ctx.log(f"  {rate} Hz: {r['ticks']} ticks, {r['overruns']} overruns, lateness p50/p99/max "
+                f"{r['tick_lateness_p50_ms']:.3f}/{r['tick_lateness_p99_ms']:.3f}/{r['tick_lateness_max_ms']:.3f} ms, "
+                f"control task mean {control.get('mean_ms', float('nan')):.3f} ms")
+        how = f"`autopilot run` at {rate} Hz against `simulator run`, {seconds:g} s, circle; daemon report"
+        p = f"hil_{rate}hz"
+        figures += [
+            Figure(f"{p}_lateness_p50_ms", r["tick_lateness_p50_ms"], "ms", f"tick lateness median: {how}", note),
+            Figure(f"{p}_lateness_p99_ms", r["tick_lateness_p99_ms"], "ms", "tick lateness 99th percentile, same run"),
+            Figure(f"{p}_lateness_max_ms", r["tick_lateness_max_ms"], "ms", "largest tick lateness, same run"),
+            Figure(f"{p}_overrun_fraction", r["overrun_fraction"], "fraction",
+                   f"ticks whose work ran past the next deadline ({r['overruns']} of {r['ticks']})"),
+            Figure(f"{p}_control_task_ms_mean", control.get("mean_ms"), "ms", "mean duration of the control task"),
+        ]
+        if rate == 100:
+            figures += [
+                Figure("sensor_to_command_ms_p50", r["sensor_to_command_ms_p50"], "ms",
+                       "sensor sample stamp to the esc.RawCommand answering it, median (100 Hz run): link + wait "
+                       "for the next tick (up to 10 ms) + the tick's work"),
+                Figure("sensor_to_command_ms_p99", r["sensor_to_command_ms_p99"], "ms",
+                       f"the same, 99th percentile over {r['sensor_to_command_samples']} samples"),
+                Figure("sensor_to_command_ms_max", r["sensor_to_command_ms_max"], "ms", "the same, largest"),
+            ]
+        else:
+            figures.append(Figure(f"{p}_sensor_to_command_ms_p99", r["sensor_to_command_ms_p99"], "ms",
+                                  "sensor-to-command latency, 99th percentile, 200 Hz run"))
+    return figures
