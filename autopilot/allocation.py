@@ -29,12 +29,26 @@ def saturate(n_rps: np.ndarray, limit_rps: float) -> tuple[np.ndarray, np.ndarra
     Non-finite commands become 0 and count as clipped: a thruster must never be sent NaN or inf,
     and the caller must hear that its demand was not met.
     """
+    n_rps = np.asarray(n_rps, dtype=float)
+    if n_rps.ndim == 1 and n_rps.size <= _SCALAR_SATURATE_MAX:
+        # One float per thruster: a Python loop beats eight numpy calls, same values
+        # (min/max of two floats are exact, as np.minimum/np.maximum are).
+        out, clipped = [], []
+        for n in n_rps.tolist():
+            if not math.isfinite(n):
+                out.append(0.0)
+                clipped.append(True)
+            else:
+                out.append(min(max(n, -limit_rps), limit_rps))
+                clipped.append(abs(n) > limit_rps)
+        return np.array(out), np.array(clipped, dtype=bool)
     finite = np.isfinite(n_rps)
     n = np.where(finite, n_rps, 0.0)
     clipped = ~finite | (np.abs(n) > limit_rps)
-    # min(max(n, -limit), limit) is np.clip's result for non-NaN n, without np.clip's
-    # Python-level argument handling (half of this function's cost at 4 thrusters).
     return np.minimum(np.maximum(n, -limit_rps), limit_rps), clipped
+
+
+_SCALAR_SATURATE_MAX = 16  # thrusters; larger arrays take the vectorised path
 
 
 # --------------------------------------------------------------------------------------------

@@ -35,6 +35,8 @@ class Plant:
         self.force_x_n, self.force_y_n, self.moment_nm = (float(f) for f in cfg.disturbance.force_n)
         self._derivative = _make_derivative(self.model, self.thrusters, (self.current_n_mps, self.current_e_mps),
                                             (self.force_x_n, self.force_y_n, self.moment_nm))
+        self._thrust_n_rps: list[float] | None = None  # shaft speeds _thrust was computed for
+        self._thrust = (0.0, 0.0, 0.0)
         self.t_s = 0.0
         self.state = [float(x) for x in (*eta0, *nu0)]
 
@@ -72,7 +74,7 @@ class Plant:
         """One classical RK4 step of length h. The derivative depends on psi, u, v, r only, so
         the stages carry those four; the shaft speeds are held over the step."""
         x, y, psi, u, v, r = self.state
-        thrust = None if self.thrusters.inflow_dependent else self.thrusters.force_xyn(0.0, 0.0, 0.0)
+        thrust = None if self.thrusters.inflow_dependent else self._held_thrust()
         deriv = self._derivative
         half_h = 0.5 * h
         a1, b1, c1, d1, e1, f1 = deriv(psi, u, v, r, thrust)
@@ -83,6 +85,16 @@ class Plant:
         self.state = [x + w * (a1 + 2.0 * a2 + 2.0 * a3 + a4), y + w * (b1 + 2.0 * b2 + 2.0 * b3 + b4),
                       psi + w * (c1 + 2.0 * c2 + 2.0 * c3 + c4), u + w * (d1 + 2.0 * d2 + 2.0 * d3 + d4),
                       v + w * (e1 + 2.0 * e2 + 2.0 * e3 + e4), r + w * (f1 + 2.0 * f2 + 2.0 * f3 + f4)]
+
+
+    def _held_thrust(self) -> tuple[float, float, float]:
+        """T f at the current shaft speeds, when it does not depend on the flow; recomputed
+        only when a shaft speed has changed (the substeps of one command share it)."""
+        n_rps = self.thrusters.n_rps
+        if n_rps != self._thrust_n_rps:
+            self._thrust = self.thrusters.force_xyn(0.0, 0.0, 0.0)
+            self._thrust_n_rps = list(n_rps)
+        return self._thrust
 
 
 def _make_derivative(model: VesselModel, thrusters: ThrusterBank, current_ne_mps, force_ne_n):

@@ -79,6 +79,20 @@ def test_saturate(n, limit, expected, clipped):
     assert np.all(np.isfinite(out))
 
 
+def test_saturate_scalar_and_vectorised_paths_agree_bit_for_bit():
+    # Up to 16 thrusters saturate() loops over floats; larger or 2-D arrays go through numpy.
+    rng = np.random.default_rng(4)
+    for _ in range(500):
+        n = rng.normal(0.0, 40.0, 4)
+        n[rng.random(4) < 0.1] = rng.choice([np.nan, np.inf, -np.inf, 0.0, -0.0, 30.0, -30.0])
+        limit = float(rng.choice([30.0, 5.0, np.inf]))
+        out, flags = saturate(n, limit)
+        out2, flags2 = saturate(n.reshape(1, -1), limit)
+        assert out.tobytes() == out2[0].tobytes()
+        np.testing.assert_array_equal(flags, flags2[0])
+        assert out.dtype == out2.dtype and flags.dtype == flags2.dtype == bool
+
+
 def test_saturate_does_not_modify_its_input():
     n = np.array([np.nan, 20.0])
     saturate(n, 10.0)

@@ -97,8 +97,11 @@ class AdaptiveNNController:
 
         drive = self.allocator.allocate(e_s)                 # eq. (67), in place:
         dw, leak = self._dw, self._leak                      # W += dt gamma (s psi drive - mu W)
-        np.multiply(psi_nn, self.sign, out=dw)
-        np.multiply(dw, drive, out=dw)
+        if self.sign == 1.0:                                 # (x * 1.0 is x exactly)
+            np.multiply(psi_nn, drive, out=dw)
+        else:
+            np.multiply(psi_nn, self.sign, out=dw)
+            np.multiply(dw, drive, out=dw)
         np.multiply(self.weights, self.mu, out=leak)
         np.subtract(dw, leak, out=dw)
         np.multiply(dw, dt_s * self.gamma, out=dw)
