@@ -12,6 +12,7 @@ cost grows.
 from __future__ import annotations
 
 import gc
+import time
 import tracemalloc
 
 from autopilot.config import load_config
@@ -27,10 +28,15 @@ DURATIONS_S = {"full": (100.0, 200.0, 400.0, 800.0), "quick": (50.0, 100.0, 200.
 
 
 def _run(name: str, duration_s: float | None, overrides=()):
+    """One experiment run; its summary gains cpu_time_s (this process's CPU time over the run:
+    unlike the wall time, it does not count the time other processes had the CPU)."""
     experiment = EXPERIMENTS[name]
     cfg = load_config(overrides=list(overrides), presets=experiment.presets)
     setup = experiment.build(duration_s, None)
-    return run_closed_loop(cfg, setup.guidance, setup.eta0, setup.duration_s)
+    cpu_start = time.process_time()
+    result = run_closed_loop(cfg, setup.guidance, setup.eta0, setup.duration_s)
+    result.summary["cpu_time_s"] = time.process_time() - cpu_start
+    return result
 
 
 def _heap_profile(duration_s: float) -> dict:
@@ -87,11 +93,14 @@ def run(ctx: Context) -> list[Figure]:
                f"`autopilot experiment circle`: {circle_s:g} s simulated / wall s, best of {repeats}",
                "" if circle_s == 400.0 else f"{mode} mode: {circle_s:g} s instead of 400 s"),
         Figure("circle_wall_s", best.summary["wall_time_s"], "s", "wall time of that run"),
+        Figure("circle_cpu_s", best.summary["cpu_time_s"], "s", "its CPU time"),
         Figure("circle_rse_steady_mean_m", best.summary["rse_steady_mean_m"], "m",
                "its steady mean position error (the README's 0.066 m: the speed-ups must not change it)"),
         Figure("river_wall_s", river_wall_full, "s",
                f"`autopilot experiment river`: wall time of the {full_river_s:.0f} s voyage", river_note),
         Figure("river_realtime_factor", river_sim_s / river_wall, "x", "simulated s / wall s of the same run"),
+        Figure("river_cpu_s", river.summary["cpu_time_s"] * full_river_s / river_sim_s, "s",
+               "CPU time of the same run (what the wall time would be on an idle core)", river_note),
         Figure("river_rse_steady_mean_m", river.summary["rse_steady_mean_m"] if RIVER_S[mode] is None else None,
                "m", "its steady mean position error (README: 0.076 m)",
                "" if RIVER_S[mode] is None else "not a full voyage in this mode"),

@@ -1,6 +1,7 @@
 """What every long-running command needs: logging, and SIGINT/SIGTERM turned into a stop event."""
 from __future__ import annotations
 
+import gc
 import json
 import logging
 import math
@@ -56,6 +57,12 @@ def run_service(args, build) -> int:
     cfg = load_config(args.config, overrides=args.overrides)
     stop = stop_on_signals()
     service = build(cfg)
+    # Everything imported and built so far lives as long as the process: move it out of the
+    # cyclic collector's sight, so that a full collection during the fixed-rate loop scans only
+    # what the loop itself allocates (without this, one full pass over the ~10^5 start-up
+    # objects stalls a tick by milliseconds).
+    gc.collect()
+    gc.freeze()
     try:
         report = service.run(stop, duration_s=args.duration)
     finally:
