@@ -60,7 +60,7 @@ def _circle_run(cfg, seconds: float):
         samples.append((t_s, fix, heading))
         plant.command(out.n_rps)
         plant.step(dt_s)
-    return est_us, ctl_us, samples
+    return est_us, ctl_us, samples, type(estimator).__name__
 
 
 def _replay_us(estimator, samples) -> list[float]:
@@ -84,7 +84,7 @@ def _replay_us(estimator, samples) -> list[float]:
 def run(ctx: Context) -> list[Figure]:
     cfg = load_config()
     seconds = SECONDS[ctx.mode]
-    est_us, ctl_us, samples = _circle_run(cfg, seconds)
+    est_us, ctl_us, samples, estimator_class = _circle_run(cfg, seconds)
     e = cfg.estimator
     reference = KalmanEstimator(e.position_std_m, e.heading_std_rad, e.accel_std_mps2, e.yaw_accel_std_radps2,
                                 e.velocity_meas_std_mps)
@@ -96,8 +96,8 @@ def run(ctx: Context) -> list[Figure]:
                f"guidance + adaptive NN step incl. allocation and saturation; median of {where}"),
         Figure("controller_step_us_p99", percentile(ctl_us, 0.99), "us", f"99th percentile of the same {n} steps"),
         Figure("estimator_update_us_median", median(est_us), "us",
-               f"per-axis Kalman filter (estimator.type = kalman, the daemon's): fix + heading + predict + "
-               f"state per tick; median of {where}"),
+               f"{estimator_class} (estimator.type = {cfg.estimator.type}, what the daemon runs): fix + heading "
+               f"+ predict + state per tick; median of {where}"),
         Figure("estimator_update_us_p99", percentile(est_us, 0.99), "us", "99th percentile of the same"),
         Figure("estimator_filterpy_update_us_median", median(filterpy_us), "us",
                "the same work on filterpy's KalmanFilter (estimator.type = kalman_filterpy, the reference), "

@@ -4,8 +4,9 @@ cost grows.
 - circle: Experiment I, 400 s; real-time factor = simulated s / wall s (best of a few runs:
   the typical speed on a machine shared with other work);
 - river: Experiment III, the whole synthetic voyage (~6400 s), wall time;
-- growth with the neuron count N (50 to 2000): wall time per simulated second of the circle;
-- growth with duration: wall time (linear expected) and Python heap (tracemalloc) peak, split
+- growth with the neuron count N (50 to 2000): wall time per tick of station keeping (dp; the
+  circle diverges at N = 2000 with the default gains, the station does not);
+- growth with duration: CPU time (linear expected) and Python heap (tracemalloc) peak, split
   into the recorded log (rows every 0.1 s, kept for plots) and everything else, which must
   not grow with run length.
 """
@@ -74,17 +75,20 @@ def run(ctx: Context) -> list[Figure]:
 
     neuron_rows = []
     for n in NEURONS:
-        r = _run("circle", NEURON_RUN_S[mode], [f"controller.neurons={n}"]).summary
-        neuron_rows.append({"neurons": n, "simulated_s": r["duration_s"], "wall_s": r["wall_time_s"],
-                            "us_per_tick": r["wall_time_s"] / r["duration_s"] * r["control_period_s"] * 1e6,
+        r = _run("dp", NEURON_RUN_S[mode], [f"controller.neurons={n}"]).summary
+        simulated_s = r["diverged_at_s"] if r["diverged"] else r["duration_s"]
+        ticks = simulated_s / r["control_period_s"]
+        neuron_rows.append({"neurons": n, "simulated_s": simulated_s, "diverged": r["diverged"],
+                            "wall_s": r["wall_time_s"], "us_per_tick": r["wall_time_s"] / ticks * 1e6,
+                            "cpu_us_per_tick": r["cpu_time_s"] / ticks * 1e6,
                             "realtime_factor": r["realtime_factor"]})
     ctx.table("cost_vs_neurons", neuron_rows)
 
     duration_rows = []
     for d in DURATIONS_S[mode]:
         r = _run("circle", d).summary
-        duration_rows.append({"simulated_s": d, "wall_s": r["wall_time_s"],
-                              "wall_us_per_simulated_s": r["wall_time_s"] / d * 1e6, **_heap_profile(d)})
+        duration_rows.append({"simulated_s": d, "wall_s": r["wall_time_s"], "cpu_s": r["cpu_time_s"],
+                              "cpu_us_per_simulated_s": r["cpu_time_s"] / d * 1e6, **_heap_profile(d)})
     ctx.table("cost_vs_duration", duration_rows)
 
     first, last = duration_rows[0], duration_rows[-1]
@@ -102,12 +106,12 @@ def run(ctx: Context) -> list[Figure]:
         Figure("river_cpu_s", river.summary["cpu_time_s"] * full_river_s / river_sim_s, "s",
                "CPU time of the same run (what the wall time would be on an idle core)", river_note),
         Figure("river_rse_steady_mean_m", river.summary["rse_steady_mean_m"] if RIVER_S[mode] is None else None,
-               "m", "its steady mean position error (README: 0.076 m)",
+               "m", "its steady mean position error (README: 0.075 m)",
                "" if RIVER_S[mode] is None else "not a full voyage in this mode"),
         Figure("cost_n2000_over_n300", _ratio(neuron_rows, 2000, 300), "x",
-               "wall time per tick with N = 2000 neurons / with N = 300 (table cost_vs_neurons)"),
-        Figure("cost_per_simulated_s_growth", last["wall_us_per_simulated_s"] / first["wall_us_per_simulated_s"],
-               "x", f"wall per simulated second at {last['simulated_s']:g} s / at {first['simulated_s']:g} s "
+               "CPU time per tick with N = 2000 neurons / with N = 300 (station keeping; table cost_vs_neurons)"),
+        Figure("cost_per_simulated_s_growth", last["cpu_us_per_simulated_s"] / first["cpu_us_per_simulated_s"],
+               "x", f"CPU time per simulated second at {last['simulated_s']:g} s / at {first['simulated_s']:g} s "
                     "(1 = linear in duration; table cost_vs_duration)"),
         Figure("heap_beyond_log_growth_mib", last["heap_peak_beyond_log_mib"] - first["heap_peak_beyond_log_mib"],
                "MiB", f"Python heap peak less the recorded log, {last['simulated_s']:g} s run minus "
@@ -116,22 +120,23 @@ def run(ctx: Context) -> list[Figure]:
 
 
 def _ratio(rows, a: int, b: int) -> float:
-    by_n = {row["neurons"]: row["us_per_tick"] for row in rows}
+    by_n = {row["neurons"]: row["cpu_us_per_tick"] for row in rows}
     return by_n[a] / by_n[b]
 
 
 def format_tables(tables: dict) -> list[str]:
     lines = []
     if "cost_vs_neurons" in tables:
-        lines += ["", "cost against neuron count N (circle):",
-                  f"  {'N':>6} {'simulated s':>12} {'wall s':>8} {'us/tick':>9} {'x real time':>12}"]
+        lines += ["", "cost against neuron count N (station keeping, dp):",
+                  f"  {'N':>6} {'simulated s':>12} {'wall s':>8} {'us/tick':>9} {'cpu us/tick':>12} {'x real time':>12}"]
         lines += [f"  {r['neurons']:>6} {r['simulated_s']:>12g} {r['wall_s']:>8.2f} {r['us_per_tick']:>9.1f} "
-                  f"{r['realtime_factor']:>12.0f}" for r in tables["cost_vs_neurons"]]
+                  f"{r['cpu_us_per_tick']:>12.1f} {r['realtime_factor']:>12.0f}"
+                  + ("  (diverged)" if r["diverged"] else "") for r in tables["cost_vs_neurons"]]
     if "cost_vs_duration" in tables:
         lines += ["", "cost against duration (circle; heap = tracemalloc, log = the recorded rows for plots):",
-                  f"  {'simulated s':>12} {'wall s':>8} {'wall us/sim s':>14} {'log rows':>9} {'log MiB':>8} "
-                  f"{'heap peak MiB':>14} {'peak beyond log':>16}"]
-        lines += [f"  {r['simulated_s']:>12g} {r['wall_s']:>8.2f} {r['wall_us_per_simulated_s']:>14.0f} "
+                  f"  {'simulated s':>12} {'wall s':>8} {'cpu s':>7} {'cpu us/sim s':>13} {'log rows':>9} "
+                  f"{'log MiB':>8} {'heap peak MiB':>14} {'peak beyond log':>16}"]
+        lines += [f"  {r['simulated_s']:>12g} {r['wall_s']:>8.2f} {r['cpu_s']:>7.2f} {r['cpu_us_per_simulated_s']:>13.0f} "
                   f"{r['log_rows']:>9} {r['log_mib']:>8.2f} {r['heap_peak_mib']:>14.2f} "
                   f"{r['heap_peak_beyond_log_mib']:>16.2f}" for r in tables["cost_vs_duration"]]
     return lines

@@ -64,16 +64,17 @@ def run(ctx: Context) -> list[Figure]:
                    f"ticks whose work ran past the next deadline ({r['overruns']} of {r['ticks']})"),
             Figure(f"{p}_control_task_ms_mean", control.get("mean_ms"), "ms", "mean duration of the control task"),
         ]
+        latency_note = "" if "sensor_to_command_ms_p99" in r else "this daemon does not report it"
         if rate == 100:
             figures += [
-                Figure("sensor_to_command_ms_p50", r["sensor_to_command_ms_p50"], "ms",
+                Figure("sensor_to_command_ms_p50", r.get("sensor_to_command_ms_p50"), "ms",
                        "sensor sample stamp to the esc.RawCommand answering it, median (100 Hz run): link + wait "
-                       "for the next tick (up to 10 ms) + the tick's work"),
-                Figure("sensor_to_command_ms_p99", r["sensor_to_command_ms_p99"], "ms",
-                       f"the same, 99th percentile over {r['sensor_to_command_samples']} samples"),
-                Figure("sensor_to_command_ms_max", r["sensor_to_command_ms_max"], "ms", "the same, largest"),
+                       "for the next tick (up to 10 ms) + the tick's work", latency_note),
+                Figure("sensor_to_command_ms_p99", r.get("sensor_to_command_ms_p99"), "ms",
+                       f"the same, 99th percentile over {r.get('sensor_to_command_samples')} samples", latency_note),
+                Figure("sensor_to_command_ms_max", r.get("sensor_to_command_ms_max"), "ms", "the same, largest"),
             ]
         else:
-            figures.append(Figure(f"{p}_sensor_to_command_ms_p99", r["sensor_to_command_ms_p99"], "ms",
+            figures.append(Figure(f"{p}_sensor_to_command_ms_p99", r.get("sensor_to_command_ms_p99"), "ms",
                                   "sensor-to-command latency, 99th percentile, 200 Hz run"))
     return figures
