@@ -38,12 +38,14 @@ def value(overrides, key: str) -> str:
     return next(o.split("=", 1)[1] for o in reversed(overrides) if o.startswith(key + "="))
 
 
-def spawn(module: str, args, overrides, log_path: Path, env_extra=None) -> subprocess.Popen:
+def spawn(module: str, args, overrides, log_path: Path, env_extra=None, preexec_fn=None) -> subprocess.Popen:
+    """`python -m module args --set ...` with output to log_path; preexec_fn runs in the child
+    before exec (the benchmarks use it to start a process under SCHED_FIFO)."""
     sets = [a for o in overrides for a in ("--set", o)]
     log = open(log_path, "w")
     env = dict(os.environ, PYTHONUNBUFFERED="1", **(env_extra or {}))
     return subprocess.Popen([sys.executable, "-m", module, *args, *sets], stdout=log, stderr=subprocess.STDOUT,
-                            cwd=ROOT, env=env)
+                            cwd=ROOT, env=env, preexec_fn=preexec_fn)
 
 
 def stop(process: subprocess.Popen, sig=signal.SIGINT, timeout_s: float = 10.0) -> int:
