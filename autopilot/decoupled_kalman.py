@@ -30,8 +30,9 @@ import math
 import numpy as np
 
 from autopilot.estimator import (_DT_REL_TOL, _RESET_SPEED_STD_MPS, _RESET_YAW_RATE_STD_RADPS,
-                                 _UNKNOWN_HEADING_STD_RAD, _UNKNOWN_POSITION_STD_M, _FilterClock,
-                                 _body_velocity, wrap_angle_rad)
+                                 _UNKNOWN_HEADING_STD_RAD, _UNKNOWN_POSITION_STD_M, _checked_pose,
+                                 _constant_velocity_state, _FilterClock, _quotient_variance,
+                                 wrap_angle_rad)
 from autopilot.messages import NavState
 
 _X, _Y, _PSI = 0, 1, 2
@@ -74,10 +75,7 @@ class DecoupledKalmanEstimator(_FilterClock):
 
     def reset(self, t_s: float, eta) -> None:
         """Start at a known pose [x_n_m, y_e_m, psi_rad] with zero velocity."""
-        x_n_m, y_e_m, psi_rad = (float(v) for v in eta)
-        if not all(math.isfinite(v) for v in (t_s, x_n_m, y_e_m, psi_rad)):
-            raise ValueError(f"reset needs a finite time and pose, got t={t_s}, eta={eta}")
-        self.p = [x_n_m, y_e_m, psi_rad]
+        self.p = list(_checked_pose(t_s, eta))
         self.v = [0.0, 0.0, 0.0]
         self.paa = [self._pos_var_m2, self._pos_var_m2, self._psi_var_rad2]
         self.pab = [0.0, 0.0, 0.0]
@@ -123,7 +121,7 @@ class DecoupledKalmanEstimator(_FilterClock):
         dt_fix_s = t_s - last[0] if last is not None else 0.0
         if dt_fix_s > 0.0:
             if not abs(dt_fix_s - self._dt_R_s) <= _DT_REL_TOL * dt_fix_s:
-                self._vel_var = max(self.velocity_meas_std_mps ** 2, 2.0 * self.position_std_m ** 2 / dt_fix_s ** 2)
+                self._vel_var = _quotient_variance(self.velocity_meas_std_mps, self.position_std_m, dt_fix_s)
                 self._dt_R_s = dt_fix_s
             self._update_position_velocity(_X, x_n_m, (x_n_m - last[1]) / dt_fix_s)
             self._update_position_velocity(_Y, y_e_m, (y_e_m - last[2]) / dt_fix_s)
@@ -171,16 +169,7 @@ class DecoupledKalmanEstimator(_FilterClock):
     # -- output ------------------------------------------------------------------------------------
     def state(self, t_s: float) -> NavState:
         """The estimate at t_s, extrapolated at constant velocity (never backwards); no mutation."""
-        (x_n_m, y_e_m, psi_rad), (x_dot, y_dot, psi_dot) = self.p, self.v
-        t_state_s = self._t_s if self._t_s is not None else t_s
-        if math.isfinite(t_s) and t_s > t_state_s:
-            dt_s = t_s - t_state_s
-            x_n_m += x_dot * dt_s
-            y_e_m += y_dot * dt_s
-            psi_rad += psi_dot * dt_s
-            t_state_s = t_s
-        return NavState(t_s=t_state_s, eta=np.array([x_n_m, y_e_m, wrap_angle_rad(psi_rad)]),
-                        nu=_body_velocity(psi_rad, x_dot, y_dot, psi_dot))
+        return _constant_velocity_state(self._t_s, t_s, *self.p, *self.v)
 
     @property
     def state_vector(self) -> np.ndarray:

@@ -48,6 +48,35 @@ def _body_velocity(psi_rad: float, x_dot_mps: float, y_dot_mps: float, r_radps: 
     return np.array([c * x_dot_mps + s * y_dot_mps, -s * x_dot_mps + c * y_dot_mps, r_radps])
 
 
+def _quotient_variance(velocity_meas_std_mps: float, position_std_m: float, dt_fix_s: float) -> float:
+    """Variance of the Remark 2 quotient over a fix interval: at least twice the fixes' variance
+    over dt^2 (see `_PoseFixKalman.update_position`)."""
+    return max(velocity_meas_std_mps ** 2, 2.0 * position_std_m ** 2 / dt_fix_s ** 2)
+
+
+def _checked_pose(t_s: float, eta) -> tuple[float, float, float]:
+    """A reset's pose [x_n_m, y_e_m, psi_rad] as floats; ValueError unless time and pose are finite."""
+    x_n_m, y_e_m, psi_rad = (float(v) for v in eta)
+    if not all(math.isfinite(v) for v in (t_s, x_n_m, y_e_m, psi_rad)):
+        raise ValueError(f"reset needs a finite time and pose, got t={t_s}, eta={eta}")
+    return x_n_m, y_e_m, psi_rad
+
+
+def _constant_velocity_state(t_state_s: float | None, t_s: float, x_n_m: float, y_e_m: float, psi_rad: float,
+                             x_dot: float, y_dot: float, psi_dot: float) -> NavState:
+    """The NavState at t_s of a state held at t_state_s, extrapolated at constant velocity
+    (never backwards)."""
+    t_state_s = t_state_s if t_state_s is not None else t_s
+    if math.isfinite(t_s) and t_s > t_state_s:
+        dt_s = t_s - t_state_s
+        x_n_m += x_dot * dt_s
+        y_e_m += y_dot * dt_s
+        psi_rad += psi_dot * dt_s
+        t_state_s = t_s
+    return NavState(t_s=t_state_s, eta=np.array([x_n_m, y_e_m, wrap_angle_rad(psi_rad)]),
+                    nu=_body_velocity(psi_rad, x_dot, y_dot, psi_dot))
+
+
 class _FilterClock:
     """The time bookkeeping every Kalman estimator shares (filterpy-backed or not): `_t_s` is
     the time the state is at, `_dt_model_s` the step the cached model matrices were built for."""
@@ -132,8 +161,7 @@ class _PoseFixKalman(_FilterClock):
         dt_fix_s = t_s - last[0] if last is not None else 0.0
         if dt_fix_s > 0.0:
             if not abs(dt_fix_s - self._dt_R_s) <= _DT_REL_TOL * dt_fix_s:
-                vel_var = max(self.velocity_meas_std_mps ** 2,
-                              2.0 * self.position_std_m ** 2 / dt_fix_s ** 2)
+                vel_var = _quotient_variance(self.velocity_meas_std_mps, self.position_std_m, dt_fix_s)
                 self._R_pos_vel[2, 2] = self._R_pos_vel[3, 3] = vel_var
                 self._dt_R_s = dt_fix_s
             z = self._z_pos_vel
@@ -203,9 +231,7 @@ class KalmanEstimator(_PoseFixKalman):
 
     def reset(self, t_s: float, eta) -> None:
         """Start at a known pose [x_n_m, y_e_m, psi_rad] with zero velocity."""
-        x_n_m, y_e_m, psi_rad = (float(v) for v in eta)
-        if not all(math.isfinite(v) for v in (t_s, x_n_m, y_e_m, psi_rad)):
-            raise ValueError(f"reset needs a finite time and pose, got t={t_s}, eta={eta}")
+        x_n_m, y_e_m, psi_rad = _checked_pose(t_s, eta)
         self._kf.x = np.array([[x_n_m], [y_e_m], [psi_rad], [0.0], [0.0], [0.0]])
         self._kf.P = np.diag([self.position_std_m ** 2] * 2 + [self.heading_std_rad ** 2]
                              + [_RESET_SPEED_STD_MPS ** 2] * 2 + [_RESET_YAW_RATE_STD_RADPS ** 2])
@@ -229,16 +255,7 @@ class KalmanEstimator(_PoseFixKalman):
 
     def state(self, t_s: float) -> NavState:
         """The estimate at t_s, extrapolated at constant velocity (never backwards); no mutation."""
-        x_n_m, y_e_m, psi_rad, x_dot, y_dot, psi_dot = self._kf.x[:, 0].tolist()
-        t_state_s = self._t_s if self._t_s is not None else t_s
-        if math.isfinite(t_s) and t_s > t_state_s:
-            dt_s = t_s - t_state_s
-            x_n_m += x_dot * dt_s
-            y_e_m += y_dot * dt_s
-            psi_rad += psi_dot * dt_s
-            t_state_s = t_s
-        return NavState(t_s=t_state_s, eta=np.array([x_n_m, y_e_m, wrap_angle_rad(psi_rad)]),
-                        nu=_body_velocity(psi_rad, x_dot, y_dot, psi_dot))
+        return _constant_velocity_state(self._t_s, t_s, *self._kf.x[:, 0].tolist())
 
 
 class InputKalmanEstimator(_PoseFixKalman):

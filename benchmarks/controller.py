@@ -29,6 +29,17 @@ SECONDS = {"full": 120.0, "quick": 30.0, "smoke": 5.0}   # simulated seconds of 
 WARMUP_S = 2.0                                           # the first ticks are not timed
 
 
+def _estimator_tick(estimator, t_s: float, fix, heading):
+    """One tick's estimator work, as ControlPipeline does it: fuse the new samples, predict to
+    the tick, read the state."""
+    if fix is not None:
+        estimator.update_position(fix.t_s, fix.x_n_m, fix.y_e_m)
+    if heading is not None:
+        estimator.update_heading(heading.t_s, heading.psi_rad)
+    estimator.predict(t_s)
+    return estimator.state(t_s)
+
+
 def _circle_run(cfg, seconds: float):
     """Run the circle in-process, timing the estimator's and the controller's part of each tick;
     returns (estimator us, controller us, the sensor samples fed in, per tick)."""
@@ -44,12 +55,7 @@ def _circle_run(cfg, seconds: float):
         t_s = k * dt_s
         fix, heading = sensors.sample(t_s, plant.state[:3])
         start = clock()
-        if fix is not None:
-            estimator.update_position(fix.t_s, fix.x_n_m, fix.y_e_m)
-        if heading is not None:
-            estimator.update_heading(heading.t_s, heading.psi_rad)
-        estimator.predict(t_s)
-        nav = estimator.state(t_s)
+        nav = _estimator_tick(estimator, t_s, fix, heading)
         middle = clock()
         ref = guidance.reference(t_s)
         out = controller.step(nav, ref, dt_s)
@@ -70,12 +76,7 @@ def _replay_us(estimator, samples) -> list[float]:
     out = []
     for t_s, fix, heading in samples:
         start = clock()
-        if fix is not None:
-            estimator.update_position(fix.t_s, fix.x_n_m, fix.y_e_m)
-        if heading is not None:
-            estimator.update_heading(heading.t_s, heading.psi_rad)
-        estimator.predict(t_s)
-        estimator.state(t_s)
+        _estimator_tick(estimator, t_s, fix, heading)
         if t_s >= WARMUP_S:
             out.append((clock() - start) * 1e6)
     return out
