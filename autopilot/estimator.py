@@ -15,7 +15,6 @@ from __future__ import annotations
 import math
 
 import numpy as np
-from filterpy.kalman import KalmanFilter
 
 from autopilot.messages import NavState
 
@@ -49,14 +48,42 @@ def _body_velocity(psi_rad: float, x_dot_mps: float, y_dot_mps: float, r_radps: 
     return np.array([c * x_dot_mps + s * y_dot_mps, -s * x_dot_mps + c * y_dot_mps, r_radps])
 
 
-class _PoseFixKalman:
-    """What the Kalman estimators share: the measurement side and the sample bookkeeping.
+def _quotient_variance(velocity_meas_std_mps: float, position_std_m: float, dt_fix_s: float) -> float:
+    """Variance of the Remark 2 quotient over a fix interval: at least twice the fixes' variance
+    over dt^2 (see `_PoseFixKalman.update_position`)."""
+    return max(velocity_meas_std_mps ** 2, 2.0 * position_std_m ** 2 / dt_fix_s ** 2)
 
-    The state vector starts with [x, y, psi, x_dot, y_dot, psi_dot] (local frame); what follows
-    and how it moves (`predict`, `reset`, `state`) is the subclass's model. Position fixes come
-    with their Remark 2 difference quotient, headings are fused on the branch nearest the state.
-    """
 
+def _checked_pose(t_s: float, eta) -> tuple[float, float, float]:
+    """A reset's pose [x_n_m, y_e_m, psi_rad] as floats; ValueError unless time and pose are finite."""
+    x_n_m, y_e_m, psi_rad = (float(v) for v in eta)
+    if not all(math.isfinite(v) for v in (t_s, x_n_m, y_e_m, psi_rad)):
+        raise ValueError(f"reset needs a finite time and pose, got t={t_s}, eta={eta}")
+    return x_n_m, y_e_m, psi_rad
+
+
+def _constant_velocity_state(t_state_s: float | None, t_s: float, x_n_m: float, y_e_m: float, psi_rad: float,
+                             x_dot: float, y_dot: float, psi_dot: float) -> NavState:
+    """The NavState at t_s of a state held at t_state_s, extrapolated at constant velocity
+    (never backwards)."""
+    t_state_s = t_state_s if t_state_s is not None else t_s
+    if math.isfinite(t_s) and t_s > t_state_s:
+        dt_s = t_s - t_state_s
+        x_n_m += x_dot * dt_s
+        y_e_m += y_dot * dt_s
+        psi_rad += psi_dot * dt_s
+        t_state_s = t_s
+    return NavState(t_s=t_state_s, eta=np.array([x_n_m, y_e_m, wrap_angle_rad(psi_rad)]),
+                    nu=_body_velocity(psi_rad, x_dot, y_dot, psi_dot))
+
+
+class _FilterClock:
+    """The time bookkeeping every Kalman estimator shares (filterpy-backed or not): `_t_s` is
+    the time the state is at, `_dt_model_s` the step the cached model matrices were built for."""
+
+    rejected_samples: int
+    _t_s: float | None
+    _dt_model_s: float
 
     def _step_s(self, t_s: float) -> float | None:
         """The step to propagate to t_s, or None: a non-finite time is rejected and counted,
@@ -74,12 +101,26 @@ class _PoseFixKalman:
     def _model_changed(self, dt_s: float) -> bool:
         """F/Q (and B) are rebuilt only when dt moves beyond the tolerance (nan at the start)."""
         return not abs(dt_s - self._dt_model_s) <= _DT_REL_TOL * dt_s
+
+
+class _PoseFixKalman(_FilterClock):
+    """What the filterpy Kalman estimators share: the measurement side.
+
+    The state vector starts with [x, y, psi, x_dot, y_dot, psi_dot] (local frame); what follows
+    and how it moves (`predict`, `reset`, `state`) is the subclass's model. Position fixes come
+    with their Remark 2 difference quotient, headings are fused on the branch nearest the state.
+    """
+
     def __init__(self, dim_x: int, position_std_m: float, heading_std_rad: float,
                  velocity_meas_std_mps: float) -> None:
         self.position_std_m = float(position_std_m)
         self.heading_std_rad = float(heading_std_rad)
         self.velocity_meas_std_mps = float(velocity_meas_std_mps)
         self.rejected_samples = 0
+        # Imported here, not at the top: filterpy brings scipy (about 1 s and 60 MiB), which a
+        # daemon running the per-axis filter (autopilot/decoupled_kalman.py) does not need.
+        from filterpy.kalman import KalmanFilter
+
         self._kf = KalmanFilter(dim_x=dim_x, dim_z=4)
         # Measurement models, preallocated; z buffers are safe to reuse (filterpy deep-copies z).
         self._H_pos = np.zeros((2, dim_x))
@@ -120,8 +161,7 @@ class _PoseFixKalman:
         dt_fix_s = t_s - last[0] if last is not None else 0.0
         if dt_fix_s > 0.0:
             if not abs(dt_fix_s - self._dt_R_s) <= _DT_REL_TOL * dt_fix_s:
-                vel_var = max(self.velocity_meas_std_mps ** 2,
-                              2.0 * self.position_std_m ** 2 / dt_fix_s ** 2)
+                vel_var = _quotient_variance(self.velocity_meas_std_mps, self.position_std_m, dt_fix_s)
                 self._R_pos_vel[2, 2] = self._R_pos_vel[3, 3] = vel_var
                 self._dt_R_s = dt_fix_s
             z = self._z_pos_vel
@@ -151,6 +191,11 @@ class _PoseFixKalman:
     def covariance(self) -> np.ndarray:
         """Copy of the state covariance (6x6 or 9x9, for logging and tests)."""
         return self._kf.P.copy()
+
+    @property
+    def state_vector(self) -> np.ndarray:
+        """Copy of the state vector (6 or 9 entries, for logging and tests)."""
+        return self._kf.x[:, 0].copy()
 
 
 class KalmanEstimator(_PoseFixKalman):
@@ -186,9 +231,7 @@ class KalmanEstimator(_PoseFixKalman):
 
     def reset(self, t_s: float, eta) -> None:
         """Start at a known pose [x_n_m, y_e_m, psi_rad] with zero velocity."""
-        x_n_m, y_e_m, psi_rad = (float(v) for v in eta)
-        if not all(math.isfinite(v) for v in (t_s, x_n_m, y_e_m, psi_rad)):
-            raise ValueError(f"reset needs a finite time and pose, got t={t_s}, eta={eta}")
+        x_n_m, y_e_m, psi_rad = _checked_pose(t_s, eta)
         self._kf.x = np.array([[x_n_m], [y_e_m], [psi_rad], [0.0], [0.0], [0.0]])
         self._kf.P = np.diag([self.position_std_m ** 2] * 2 + [self.heading_std_rad ** 2]
                              + [_RESET_SPEED_STD_MPS ** 2] * 2 + [_RESET_YAW_RATE_STD_RADPS ** 2])
@@ -212,16 +255,7 @@ class KalmanEstimator(_PoseFixKalman):
 
     def state(self, t_s: float) -> NavState:
         """The estimate at t_s, extrapolated at constant velocity (never backwards); no mutation."""
-        x_n_m, y_e_m, psi_rad, x_dot, y_dot, psi_dot = self._kf.x[:, 0].tolist()
-        t_state_s = self._t_s if self._t_s is not None else t_s
-        if math.isfinite(t_s) and t_s > t_state_s:
-            dt_s = t_s - t_state_s
-            x_n_m += x_dot * dt_s
-            y_e_m += y_dot * dt_s
-            psi_rad += psi_dot * dt_s
-            t_state_s = t_s
-        return NavState(t_s=t_state_s, eta=np.array([x_n_m, y_e_m, wrap_angle_rad(psi_rad)]),
-                        nu=_body_velocity(psi_rad, x_dot, y_dot, psi_dot))
+        return _constant_velocity_state(self._t_s, t_s, *self._kf.x[:, 0].tolist())
 
 
 class InputKalmanEstimator(_PoseFixKalman):
@@ -414,18 +448,24 @@ class DifferenceEstimator:
                                           self._r_radps))
 
 
-def make_estimator(cfg) -> KalmanEstimator | InputKalmanEstimator | DifferenceEstimator:
-    """Build the estimator named by cfg.type ("kalman", "kalman_input" or "difference").
+def make_estimator(cfg):
+    """Build the estimator named by cfg.type: "kalman", "kalman_filterpy", "kalman_input" or
+    "difference".
 
-    Attribute access only; "kalman_input" also reads the optional bias_std_mps2 and
+    "kalman" is the constant-velocity filter run per axis in scalars
+    (autopilot/decoupled_kalman.py); "kalman_filterpy" is the same filter on filterpy's
+    KalmanFilter, the reference it is tested against (agreement to 1e-12), several times
+    slower. Attribute access only; "kalman_input" also reads the optional bias_std_mps2 and
     yaw_bias_std_radps2 (random-walk rates of the bias, per sqrt(s)).
     """
     kind = str(cfg.type).strip().lower()
-    if kind == "kalman":
-        return KalmanEstimator(position_std_m=cfg.position_std_m, heading_std_rad=cfg.heading_std_rad,
-                               accel_std_mps2=cfg.accel_std_mps2,
-                               yaw_accel_std_radps2=cfg.yaw_accel_std_radps2,
-                               velocity_meas_std_mps=cfg.velocity_meas_std_mps)
+    if kind in ("kalman", "kalman_filterpy"):
+        from autopilot.decoupled_kalman import DecoupledKalmanEstimator  # imports this module
+
+        cls = DecoupledKalmanEstimator if kind == "kalman" else KalmanEstimator
+        return cls(position_std_m=cfg.position_std_m, heading_std_rad=cfg.heading_std_rad,
+                   accel_std_mps2=cfg.accel_std_mps2, yaw_accel_std_radps2=cfg.yaw_accel_std_radps2,
+                   velocity_meas_std_mps=cfg.velocity_meas_std_mps)
     if kind == "kalman_input":
         return InputKalmanEstimator(
             position_std_m=cfg.position_std_m, heading_std_rad=cfg.heading_std_rad,
@@ -436,4 +476,4 @@ def make_estimator(cfg) -> KalmanEstimator | InputKalmanEstimator | DifferenceEs
     if kind == "difference":
         return DifferenceEstimator()
     raise ValueError(f"unknown estimator type {cfg.type!r}; "
-                     "expected 'kalman', 'kalman_input' or 'difference'")
+                     "expected 'kalman', 'kalman_filterpy', 'kalman_input' or 'difference'")

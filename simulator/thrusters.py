@@ -38,7 +38,8 @@ class ThrusterBank:
         if len(n_rps) != self.count:
             raise ValueError(f"expected {self.count} shaft-speed commands, got {len(n_rps)}")
         limit = self._max_rps
-        self.target_rps = [min(max(float(n), -limit), limit) for n in n_rps]
+        values = n_rps.tolist() if isinstance(n_rps, np.ndarray) else n_rps  # floats, fast
+        self.target_rps = [min(max(float(n), -limit), limit) for n in values]
 
     def advance(self, dt_s: float) -> None:
         """Move actual shaft speeds towards their targets (exact first-order lag over dt)."""
@@ -63,6 +64,20 @@ class ThrusterBank:
             force = gain * k_t_ratio * abs(n) * n
             thrust.append(force if n > 0.0 else force * self._reverse_ratio)
         return thrust
+
+    @property
+    def inflow_dependent(self) -> bool:
+        """Whether thrust depends on the velocity through the water (K_T falls with J)."""
+        return bool(self._inv_j0)
+
+    def force_xyn(self, u_r: float, v_r: float, r: float) -> tuple[float, float, float]:
+        """The thrusters' generalised force T f = [X N, Y N, N N m] at the current shaft speeds."""
+        tx = ty = tn = 0.0
+        for f, (cx, cy, cn) in zip(self.thrust_n(u_r, v_r, r), self.columns):
+            tx += cx * f
+            ty += cy * f
+            tn += cn * f
+        return tx, ty, tn
 
     def shaft_speeds(self) -> np.ndarray:
         return np.array(self.n_rps)

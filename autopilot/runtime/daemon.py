@@ -40,6 +40,7 @@ from autopilot.modes import GcsFailsafe, Mode, VehicleHealth, mode_refusal, prea
 from autopilot.pipeline import ControlPipeline
 from autopilot.runtime.navigator import Navigator, mission_settings
 from autopilot.runtime.clock import MonotonicClock
+from autopilot.runtime.latency import SensorToCommandLatency
 from autopilot.runtime.loop import FixedRateLoop, Task, divisor_rate
 from autopilot.runtime.mailbox import Mailbox
 from autopilot.runtime.sdnotify import SystemdNotifier
@@ -110,6 +111,8 @@ class Daemon:
         self._can_errors_before = 0  # the driver's send_errors when the bus last worked
         self._last = {"nav": None, "ref": None, "n_rps": np.zeros(len(cfg.thrusters.names))}
         self.commands_sent = 0
+        self.latency = SensorToCommandLatency()
+        self._fresh_t_s: list[float] = []  # stamps of the samples this tick's command answers
         self.loop: FixedRateLoop | None = None
         # Vehicle state: armed, mode, home, mission; and the link to ground stations.
         self.frame = LocalFrame(cfg.mavlink.origin_lat_deg, cfg.mavlink.origin_lon_deg)
@@ -190,12 +193,15 @@ class Daemon:
         self._publish_events()
 
     def _feed(self, fix, heading) -> None:
+        self._fresh_t_s = []
         if fix is not self._used["position"]:
             self.pipeline.on_position(fix)
             self._used["position"] = fix
+            self._fresh_t_s.append(fix.t_s)
         if heading is not self._used["heading"]:
             self.pipeline.on_heading(heading)
             self._used["heading"] = heading
+            self._fresh_t_s.append(heading.t_s)
 
     def _steer(self, now_s: float, nav) -> None:
         """Armed: the mode's reference through the controller (or the sticks); else zero."""
@@ -213,6 +219,7 @@ class Daemon:
             return
         out = self.pipeline.control(nav, ref, self.dt_s)
         self._send(out.n_rps)
+        self.latency.answered(self._fresh_t_s, self.clock.now_s())
 
     def _send(self, n_rps) -> None:
         self._last["n_rps"] = n_rps
@@ -504,7 +511,7 @@ class Daemon:
             "guidance_t0_s": self.guidance_t0_s, "commands_sent": self.commands_sent,
             "tasks": stats.get("tasks", {}), "armed": self.armed, "mode": self.navigator.mode.name,
             "modes": list(self.mode_log), "reached": list(self.reached), "mission_items": len(self.navigator.mission),
-            "mavlink": None if self.ground is None else self.ground.counters(),
+            "mavlink": None if self.ground is None else self.ground.counters(), **self.latency.summary(),
         }
 
     def close(self) -> None:
