@@ -103,11 +103,8 @@ def test_smoke_run_writes_every_required_key(tmp_path):
     assert payload["mode"] == "smoke" and not payload["errors"]
     for key in REQUIRED_KEYS:
         assert key in payload, key
-        if key != "mission_upload_500_s":
-            assert isinstance(payload[key], (int, float)) and math.isfinite(payload[key]), (key, payload[key])
-    assert payload["mission_upload_500_s"] is None
-    assert payload["notes"]["mission_upload_500_s"] == "MAVLink link not built yet"
+        assert isinstance(payload[key], (int, float)) and math.isfinite(payload[key]), (key, payload[key])
     assert payload["machine"]["nproc"] >= 1 and payload["machine"]["python"]
     assert {"cost_vs_neurons", "cost_vs_duration", "can_traffic"} <= set(payload["tables"])
     assert [row["neurons"] for row in payload["tables"]["cost_vs_neurons"]] == [50, 100, 300, 1000, 2000]
-    assert "mission_upload_500_s" in result.stdout and "MAVLink link not built yet" in result.stdout
+    assert "mission_upload_500_s" in result.stdout and payload["mission_download_500_s"] > 0
