@@ -83,7 +83,8 @@ def _replay_us(estimator, samples) -> list[float]:
 
 
 def run(ctx: Context) -> list[Figure]:
-    cfg = load_config()
+    # The figure is the adaptive NN's step (N = 300): pinned, whatever the default is.
+    cfg = load_config(overrides=["controller.type=adaptive"])
     seconds = SECONDS[ctx.mode]
     est_us, ctl_us, samples, estimator_class = _circle_run(cfg, seconds)
     e = cfg.estimator
@@ -91,7 +92,7 @@ def run(ctx: Context) -> list[Figure]:
                                 e.velocity_meas_std_mps)
     filterpy_us = _replay_us(reference, samples)
     n = len(ctl_us)
-    where = f"{n} ticks of the in-process circle (defaults, N = {cfg.controller.neurons})"
+    where = f"{n} ticks of the in-process circle (adaptive NN, N = {cfg.controller.neurons})"
     return [
         Figure("controller_step_us_median", median(ctl_us), "us",
                f"guidance + adaptive NN step incl. allocation and saturation; median of {where}"),

@@ -28,11 +28,13 @@ NEURON_RUN_S = {"full": 100.0, "quick": 40.0, "smoke": 5.0}
 DURATIONS_S = {"full": (100.0, 200.0, 400.0, 800.0), "quick": (50.0, 100.0, 200.0), "smoke": (5.0, 10.0)}
 
 
-def _run(name: str, duration_s: float | None, overrides=()):
+def _run(name: str, duration_s: float | None, overrides=(), controller: str = "adaptive"):
     """One experiment run; its summary gains cpu_time_s (this process's CPU time over the run:
-    unlike the wall time, it does not count the time other processes had the CPU)."""
+    unlike the wall time, it does not count the time other processes had the CPU). The keyed
+    figures are the paper-faithful adaptive NN's (the controller whose cost the issue sizes, and
+    whose neuron count the growth table varies); the robust default is measured beside them."""
     experiment = EXPERIMENTS[name]
-    cfg = load_config(overrides=list(overrides), presets=experiment.presets)
+    cfg = load_config(overrides=[f"controller.type={controller}", *overrides], presets=experiment.presets)
     setup = experiment.build(duration_s, None)
     cpu_start = time.process_time()
     result = run_closed_loop(cfg, setup.guidance, setup.eta0, setup.duration_s)
@@ -64,6 +66,10 @@ def run(ctx: Context) -> list[Figure]:
     circles = [_run("circle", circle_s) for _ in range(repeats)]
     best = min(circles, key=lambda r: r.summary["wall_time_s"])
     ctx.log(f"  circle: {[round(r.summary['wall_time_s'], 2) for r in circles]} s wall")
+
+    robust_circle = _run("circle", circle_s, controller="robust")
+    robust_river = _run("river", RIVER_S[mode], controller="robust")
+    ctx.log(f"  robust: circle {robust_circle.summary['wall_time_s']:.2f} s, river {robust_river.summary['wall_time_s']:.1f} s wall")
 
     river = _run("river", RIVER_S[mode])
     river_sim_s = river.summary["duration_s"]
@@ -107,6 +113,14 @@ def run(ctx: Context) -> list[Figure]:
                "CPU time of the same run (what the wall time would be on an idle core)", river_note),
         Figure("river_rse_steady_mean_m", river.summary["rse_steady_mean_m"] if RIVER_S[mode] is None else None,
                "m", "its steady mean position error (README: 0.075 m)",
+               "" if RIVER_S[mode] is None else "not a full voyage in this mode"),
+        Figure("circle_realtime_factor_robust", robust_circle.summary["realtime_factor"], "x",
+               f"the same circle with the robust controller (the daemon's default), one run"),
+        Figure("river_wall_s_robust", robust_river.summary["wall_time_s"] * full_river_s / river_sim_s, "s",
+               "the river voyage with the robust controller (the daemon's default)", river_note),
+        Figure("river_rse_steady_mean_m_robust",
+               robust_river.summary["rse_steady_mean_m"] if RIVER_S[mode] is None else None, "m",
+               "its steady mean position error (README: 0.026 m)",
                "" if RIVER_S[mode] is None else "not a full voyage in this mode"),
         Figure("cost_n2000_over_n300", _ratio(neuron_rows, 2000, 300), "x",
                "CPU time per tick with N = 2000 neurons / with N = 300 (station keeping; table cost_vs_neurons)"),

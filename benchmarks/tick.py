@@ -11,6 +11,7 @@ python-can's virtual bus. The plant follows the daemon's command, so the loop is
 from __future__ import annotations
 
 import logging
+import tempfile
 import time
 
 from autopilot.config import load_config
@@ -27,9 +28,12 @@ WARMUP_S = 2.0
 
 
 def tick_overrides() -> list[str]:
+    # No ground-station endpoint (the link's thread is not what is timed) and a state folder of
+    # its own, so no stored mission or parameters of the user's come in.
     return [f"link.sensor_endpoint=tcp/127.0.0.1:{free_port()}",
             f"link.telemetry_endpoint=tcp/127.0.0.1:{free_port()}",
-            "can.interface=virtual", "can.channel=bench-tick", "link.vessel_id=bench-tick"]
+            "can.interface=virtual", "can.channel=bench-tick", "link.vessel_id=bench-tick",
+            "mavlink.endpoints=[]", f"storage.state_dir={tempfile.mkdtemp(prefix='bench-tick-')}"]
 
 
 def run_ticks(seconds: float) -> tuple[list[float], Daemon]:

@@ -111,7 +111,7 @@ class GroundLink:
             self.ignored[f"unhandled {name}"] += 1
 
     def _for_us(self, msg) -> bool:
-        target = getattr(msg, "target_system", 0)
+        target = getattr(msg, "target_system", getattr(msg, "target", 0))  # MANUAL_CONTROL says `target`
         component = getattr(msg, "target_component", 0)
         return target in (0, self.cfg.mavlink.system_id) and component in (0, self.cfg.mavlink.component_id)
 
