@@ -52,7 +52,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 REPO = Path(__file__).resolve().parents[2]
-FORMAT = 1  # bump when the cache layout or the image recipe changes
+FORMAT = 2  # bump when the cache layout or the image recipe changes
 KERNEL_META = "linux-image-amd64"
 BUSYBOX_PACKAGE = "busybox-static"
 QEMU_PACKAGE = "qemu-system-x86"
@@ -95,7 +95,8 @@ mount -t devtmpfs devtmpfs /root/dev || die "devtmpfs"
 mkdir -p /root/dev/shm /root/dev/pts /root/run
 mount -t tmpfs -o mode=1777 tmpfs /root/dev/shm
 mount -t devpts devpts /root/dev/pts
-mount -t tmpfs -o mode=1777 tmpfs /root/tmp || die "tmp"
+# No tmpfs over /tmp: the overlay already makes it writable, and a checkout there (CI clones into
+# temporary folders) must stay visible.
 mount -t tmpfs -o mode=0755 tmpfs /root/run
 run=""
 for arg in $(cat /proc/cmdline); do
