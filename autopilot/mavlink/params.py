@@ -20,7 +20,7 @@ from typing import Callable
 
 from autopilot.config import Config, ConfigError, get_value, with_values
 from autopilot.mavlink.mission_protocol import Address, Out
-from autopilot.mission.store import write_json_atomic
+from autopilot.runtime.process import write_text_atomic
 
 log = logging.getLogger("autopilot.mavlink")
 
@@ -105,7 +105,7 @@ class ParamStore:
             return {}
 
     def save(self, values: dict) -> None:
-        write_json_atomic(self.path, values)
+        write_text_atomic(self.path, json.dumps(values, indent=1))
 
 
 def apply_stored(cfg: Config, stored: dict) -> Config:

@@ -1,39 +1,18 @@
-"""Missions on disk: one JSON file per mission type, replaced atomically.
-
-A write goes to a temporary file in the same folder, is flushed to the disk, and then renamed over
-the old file, so a crash or power cut leaves either the old mission or the new one, never half.
+"""Missions on disk: mission.json in the state folder, replaced atomically (write_text_atomic:
+a temporary file flushed to the disk and renamed over the old one), so a crash or power cut leaves
+either the old mission or the new one, never half.
 """
 from __future__ import annotations
 
 import json
 import logging
-import os
-import tempfile
 from pathlib import Path
 
 from autopilot.mission.items import MissionItem
+from autopilot.runtime.process import write_text_atomic
 
 log = logging.getLogger("autopilot.mission")
 FORMAT = 1
-
-
-def write_json_atomic(path: Path, payload: dict) -> None:
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
-    try:
-        with os.fdopen(fd, "w") as f:
-            json.dump(payload, f, indent=1)
-            f.flush()
-            os.fsync(f.fileno())
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
-    dir_fd = os.open(path.parent, os.O_RDONLY)
-    try:
-        os.fsync(dir_fd)  # the rename itself survives a power cut
-    finally:
-        os.close(dir_fd)
 
 
 class MissionStore:
@@ -41,7 +20,9 @@ class MissionStore:
         self.path = Path(state_dir) / "mission.json"
 
     def save(self, items: list[MissionItem]) -> None:
-        write_json_atomic(self.path, {"format": FORMAT, "items": [item.to_dict() for item in items]})
+        # Plain json (not write_json's strict form): a NaN parameter means "the default" and must stay NaN.
+        write_text_atomic(self.path, json.dumps({"format": FORMAT, "items": [item.to_dict() for item in items]},
+                                                indent=1))
 
     def load(self) -> list[MissionItem]:
         """The stored mission; empty (and a logged error, the file kept) if it cannot be read."""

@@ -5,8 +5,10 @@ import gc
 import json
 import logging
 import math
+import os
 import signal
 import sys
+import tempfile
 import threading
 from pathlib import Path
 
@@ -41,11 +43,28 @@ def _json_safe(value):
 
 def write_json(path: Path, payload: dict) -> None:
     """Strict JSON (non-finite numbers become null), written atomically."""
-    path = Path(path)
+    write_text_atomic(Path(path), json.dumps(_json_safe(payload), indent=2) + "\n")
+
+
+def write_text_atomic(path: Path, text: str) -> None:
+    """Write to a temporary file in the same folder, flush it to the disk, rename it over path and
+    flush the folder: a crash or power cut leaves the old file or the new one, never half."""
     path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_suffix(path.suffix + ".tmp")
-    tmp.write_text(json.dumps(_json_safe(payload), indent=2) + "\n")
-    tmp.replace(path)
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
+    try:
+        with os.fdopen(fd, "w") as f:
+            f.write(text)
+            f.flush()
+            os.fsync(f.fileno())
+        os.replace(tmp, path)
+    except BaseException:
+        Path(tmp).unlink(missing_ok=True)
+        raise
+    dir_fd = os.open(path.parent, os.O_RDONLY)
+    try:
+        os.fsync(dir_fd)  # the rename itself survives a power cut
+    finally:
+        os.close(dir_fd)
 
 
 def run_service(args, build) -> int:
