@@ -45,6 +45,18 @@ class GroundLink:
         self.ignored = Counter()  # why messages went unanswered, by reason
         self._routes: dict[tuple[int, int], tuple] = {}  # (sys, comp) -> (endpoint, address)
         self._last_home = None
+        self._builders = {  # message id -> (name, fields from a snapshot, or None)
+            mv.MAVLINK_MSG_ID_HEARTBEAT: ("heartbeat", telemetry.heartbeat),
+            mv.MAVLINK_MSG_ID_SYS_STATUS: ("sys_status", lambda s: telemetry.sys_status(s, self.link.counters.bad_frames)),
+            mv.MAVLINK_MSG_ID_MISSION_CURRENT: ("mission_current", telemetry.mission_current),
+            mv.MAVLINK_MSG_ID_HOME_POSITION: ("home_position", lambda s: telemetry.home_position(s, self.frame)),
+            mv.MAVLINK_MSG_ID_ESC_TELEMETRY_1_TO_4: ("esc_telemetry_1_to_4", telemetry.esc_telemetry),
+            mv.MAVLINK_MSG_ID_GLOBAL_POSITION_INT: ("global_position_int",
+                                                    lambda s: telemetry.global_position_int(s, self.frame)),
+            mv.MAVLINK_MSG_ID_LOCAL_POSITION_NED: ("local_position_ned", telemetry.local_position_ned),
+            mv.MAVLINK_MSG_ID_ATTITUDE: ("attitude", telemetry.attitude),
+            mv.MAVLINK_MSG_ID_VFR_HUD: ("vfr_hud", telemetry.vfr_hud),
+        }
         self._stop = threading.Event()
         self._thread = threading.Thread(target=self._run, name="mavlink", daemon=True)
         params.statustext = self.statustext
@@ -216,37 +228,23 @@ class GroundLink:
             self._send_message_id(msg_id, snapshot)
 
     def _send_message_id(self, msg_id: int, s, rec: Received | None = None) -> None:
-        fields = self._build(msg_id, s)
-        for name, f in fields.items():
-            if rec is None:
-                self.link.send(name, f)
-            else:
-                self._reply(rec, name, f)
+        built = self._build(msg_id, s)
+        if built is None:
+            return
+        if rec is None:
+            self.link.send(*built)
+        else:
+            self._reply(rec, *built)
 
-    def _build(self, msg_id: int, s) -> dict[str, dict]:
+    def _build(self, msg_id: int, s) -> tuple[str, dict] | None:
+        """(message name, fields) of one message id from the snapshot; None when there is none to send."""
         if msg_id == mv.MAVLINK_MSG_ID_AUTOPILOT_VERSION:
-            return {"autopilot_version": telemetry.autopilot_version(self.cfg.mavlink.system_id)}
-        if s is None:
-            return {}
-        if msg_id == mv.MAVLINK_MSG_ID_HEARTBEAT:
-            return {"heartbeat": telemetry.heartbeat(s)}
-        if msg_id == mv.MAVLINK_MSG_ID_SYS_STATUS:
-            return {"sys_status": telemetry.sys_status(s, self.link.counters.bad_frames)}
-        if msg_id == mv.MAVLINK_MSG_ID_MISSION_CURRENT:
-            return {"mission_current": telemetry.mission_current(s)}
-        if msg_id == mv.MAVLINK_MSG_ID_HOME_POSITION:
-            home = telemetry.home_position(s, self.frame)
-            return {"home_position": home} if home else {}
-        if msg_id == mv.MAVLINK_MSG_ID_ESC_TELEMETRY_1_TO_4:
-            esc = telemetry.esc_telemetry(s)
-            return {"esc_telemetry_1_to_4": esc} if esc else {}
-        names = {mv.MAVLINK_MSG_ID_GLOBAL_POSITION_INT: "global_position_int",
-                 mv.MAVLINK_MSG_ID_LOCAL_POSITION_NED: "local_position_ned",
-                 mv.MAVLINK_MSG_ID_ATTITUDE: "attitude", mv.MAVLINK_MSG_ID_VFR_HUD: "vfr_hud"}
-        if msg_id in names:
-            msg = telemetry.position_messages(s, self.frame).get(names[msg_id])
-            return {names[msg_id]: msg} if msg else {}
-        return {}
+            return "autopilot_version", telemetry.autopilot_version(self.cfg.mavlink.system_id)
+        if s is None or msg_id not in self._builders:
+            return None
+        name, build = self._builders[msg_id]
+        fields = build(s)
+        return None if fields is None else (name, fields)
 
     def counters(self) -> dict:
         c = self.link.counters

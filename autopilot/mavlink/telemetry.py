@@ -59,29 +59,48 @@ def sys_status(s: VehicleSnapshot, errors_comm: int) -> dict:
             "errors_count4": 0}
 
 
-def position_messages(s: VehicleSnapshot, frame: LocalFrame) -> dict[str, dict]:
-    """GLOBAL_POSITION_INT, LOCAL_POSITION_NED, ATTITUDE and VFR_HUD; empty without an estimate."""
+def global_position_int(s: VehicleSnapshot, frame: LocalFrame) -> dict | None:
+    """The estimate as latitude and longitude around the local origin; None without an estimate."""
     if s.eta is None:
-        return {}
+        return None
     x, y, psi = s.eta
-    vx, vy, r = s.eta_dot or (0.0, 0.0, 0.0)
+    vx, vy, _ = s.eta_dot or (0.0, 0.0, 0.0)
     lat, lon = frame.to_global(x, y)
-    t_ms = _time_boot_ms(s)
-    heading_deg = math.degrees(psi) % 360.0
-    speed = math.hypot(vx, vy)
+    return {"time_boot_ms": _time_boot_ms(s), "lat": round(lat * 1e7), "lon": round(lon * 1e7), "alt": 0,
+            "relative_alt": 0, "vx": _cm(vx), "vy": _cm(vy), "vz": 0,
+            "hdg": int(round(_heading_deg(psi) * 100)) % 36000}
+
+
+def local_position_ned(s: VehicleSnapshot) -> dict | None:
+    if s.eta is None:
+        return None
+    x, y, _ = s.eta
+    vx, vy, _ = s.eta_dot or (0.0, 0.0, 0.0)
+    return {"time_boot_ms": _time_boot_ms(s), "x": x, "y": y, "z": 0.0, "vx": vx, "vy": vy, "vz": 0.0}
+
+
+def attitude(s: VehicleSnapshot) -> dict | None:
+    if s.eta is None:
+        return None
+    r = (s.eta_dot or (0.0, 0.0, 0.0))[2]
+    return {"time_boot_ms": _time_boot_ms(s), "roll": 0.0, "pitch": 0.0, "yaw": s.eta[2], "rollspeed": 0.0,
+            "pitchspeed": 0.0, "yawspeed": r}
+
+
+def vfr_hud(s: VehicleSnapshot) -> dict | None:
+    """Speed over ground, heading, and throttle as the largest shaft-speed command's share of the limit."""
+    if s.eta is None:
+        return None
+    vx, vy, _ = s.eta_dot or (0.0, 0.0, 0.0)
     throttle = 0
     if s.n_cmd_rps and s.n_limit_rps > 0 and math.isfinite(s.n_limit_rps):
         throttle = int(min(100.0, 100.0 * max(abs(n) for n in s.n_cmd_rps) / s.n_limit_rps))
-    return {
-        "global_position_int": {"time_boot_ms": t_ms, "lat": round(lat * 1e7), "lon": round(lon * 1e7), "alt": 0,
-                                "relative_alt": 0, "vx": _cm(vx), "vy": _cm(vy), "vz": 0,
-                                "hdg": int(round(heading_deg * 100)) % 36000},
-        "local_position_ned": {"time_boot_ms": t_ms, "x": x, "y": y, "z": 0.0, "vx": vx, "vy": vy, "vz": 0.0},
-        "attitude": {"time_boot_ms": t_ms, "roll": 0.0, "pitch": 0.0, "yaw": psi, "rollspeed": 0.0,
-                     "pitchspeed": 0.0, "yawspeed": r},
-        "vfr_hud": {"airspeed": 0.0, "groundspeed": speed, "heading": int(heading_deg) % 360,
-                    "throttle": throttle, "alt": 0.0, "climb": 0.0},
-    }
+    return {"airspeed": 0.0, "groundspeed": math.hypot(vx, vy), "heading": int(_heading_deg(s.eta[2])) % 360,
+            "throttle": throttle, "alt": 0.0, "climb": 0.0}
+
+
+def _heading_deg(psi_rad: float) -> float:
+    return math.degrees(psi_rad) % 360.0
 
 
 def _cm(v_mps: float) -> int:
