@@ -207,3 +207,17 @@ def test_the_demo_sails_its_mission_over_mavlink(tmp_path):
     assert any(m["mode"] == "AUTO" and m["armed"] for m in report["modes"])
     # The circle over MAVLink in separate processes tracks like the in-process run (measured 1.00x at 30 s).
     assert report["rse_ratio_to_inprocess"] < 2.0 and report["truth_samples"] > 500
+
+
+@pytest.mark.parametrize("setting, message", [
+    ('mavlink.endpoints=["udp:nowhere"]', "expected udpout:HOST:PORT or udpin:HOST:PORT"),
+    ("mavlink.signing_key_file=/nonexistent/key", "No such file or directory"),
+])
+def test_a_bad_ground_station_setting_is_a_clear_error_not_a_hang(tmp_path, setting, message):
+    done = subprocess.run([sys.executable, "-m", "autopilot.cli", "run", "--duration", "1", "--set", setting,
+                           "--set", f"storage.state_dir={tmp_path}",
+                           "--set", f"link.sensor_endpoint=tcp/127.0.0.1:{free_port()}",
+                           "--set", f"link.telemetry_endpoint=tcp/127.0.0.1:{free_port()}",
+                           "--set", f"can.zenoh_endpoint=tcp/127.0.0.1:{free_port()}"],
+                          cwd=ROOT, capture_output=True, text=True, timeout=120)
+    assert done.returncode == 2 and message in done.stderr, done.stderr[-2000:]

@@ -97,11 +97,6 @@ class Daemon:
         self.faults: list[dict] = []  # episodes: {"t_s", "reason"}
         self.warnings: set[str] = set()
         self.mailboxes = {name: Mailbox() for name in (*SENSORS, "yaw_rate")}
-        self.session = open_session(connect=[cfg.link.sensor_endpoint], listen=[cfg.link.telemetry_endpoint])
-        self.subscriber = SensorSubscriber(self.session, cfg.link.vessel_id, self.mailboxes, self.clock)
-        self.telemetry = Publisher(self.session, cfg.link.vessel_id)
-        self.driver = ThrusterDriver(open_bus(cfg.can, role="autopilot"), cfg.can.node_id, cfg.esc.indices,
-                                     cfg.esc.full_scale_rps, self.clock)
         self.notifier = SystemdNotifier()
         self.pipeline: ControlPipeline | None = None
         self.guidance_t0_s: float | None = None  # when the start mode (or the last mode) began
@@ -129,7 +124,14 @@ class Daemon:
         self._manual = _ManualMap(cfg)
         self.snapshots: Mailbox = Mailbox()
         self.requests, self.events = v.Inbox(), v.Inbox()
+        # The ground link first: a bad endpoint or signing key fails here with a clear error,
+        # before Zenoh and CAN threads exist that would keep a failed start from exiting.
         self.ground = self._open_ground_link() if cfg.mavlink.endpoints else None
+        self.session = open_session(connect=[cfg.link.sensor_endpoint], listen=[cfg.link.telemetry_endpoint])
+        self.subscriber = SensorSubscriber(self.session, cfg.link.vessel_id, self.mailboxes, self.clock)
+        self.telemetry = Publisher(self.session, cfg.link.vessel_id)
+        self.driver = ThrusterDriver(open_bus(cfg.can, role="autopilot"), cfg.can.node_id, cfg.esc.indices,
+                                     cfg.esc.full_scale_rps, self.clock)
         if self.navigator.mission:
             log.info("stored mission: %d items (%s)", len(self.navigator.mission), self.mission_store.path)
 
@@ -179,9 +181,7 @@ class Daemon:
             nav = self.pipeline.estimate(now_s)
             self._last["nav"] = nav
         self._health = VehicleHealth(sensors_fresh=nav is not None, escs_alive=not health.warnings,
-                                     faults=tuple(health.faults), warnings=tuple(health.warnings),
-                                     home_set=self.navigator.home_xy is not None,
-                                     mission_items=len(self.navigator.mission))
+                                     faults=tuple(health.faults), warnings=tuple(health.warnings))
         self._apply_requests(now_s, nav)
         self._auto_start(now_s, nav)
         self._check_gcs(now_s, nav)
@@ -275,13 +275,13 @@ class Daemon:
             self._sticks = r
 
     def _live_health(self) -> VehicleHealth:
-        """This tick's health with the mission and home as they are now (a request earlier in the
-        same tick may just have changed them)."""
+        """This tick's sensor and ESC health with the mission and home as they are now (a request
+        earlier in the same tick may just have changed them)."""
         return replace(self._health, mission_items=len(self.navigator.mission),
                        home_set=self.navigator.home_xy is not None)
 
     def _auto_start(self, now_s: float, nav) -> None:
-        if self._start_mode is None or self.armed or prearm_failures(self._health, self._start_mode):
+        if self._start_mode is None or self.armed or prearm_failures(self._live_health(), self._start_mode):
             return
         why = f"autopilot.guidance = {self.guidance_name}"
         self._set_mode(self._start_mode, now_s, nav, why)
@@ -382,7 +382,7 @@ class Daemon:
                  else v.MISSION_STATE_PAUSED if nav_.mission_seq > 1 else v.MISSION_STATE_NOT_STARTED)
         self.snapshots.put(v.VehicleSnapshot(
             t_s=now_s, boot_t_s=self.boot_t_s, armed=self.armed, mode=nav_.mode, state=self.state,
-            health=self._health, eta=eta, eta_dot=eta_dot, eta_d=None if ref is None else tuple(map(float, ref.eta_d)),
+            health=self._live_health(), eta=eta, eta_dot=eta_dot, eta_d=None if ref is None else tuple(map(float, ref.eta_d)),
             home_xy=nav_.home_xy, mission_seq=nav_.mission_seq if total else 0, mission_total=total,
             mission_state=state, n_cmd_rps=tuple(float(x) for x in self._last["n_rps"]),
             n_limit_rps=min(self.cfg.plant.max_shaft_speed_rps, self.cfg.esc.full_scale_rps),

@@ -14,6 +14,7 @@ Pure: the daemon passes the estimated state and the time.
 from __future__ import annotations
 
 import math
+from dataclasses import replace
 
 from autopilot.messages import NavState, Reference
 from autopilot.mission import items as mi
@@ -91,7 +92,7 @@ class Navigator:
             self.guidance.set_current(seq, nav, t_s)
 
     def change_speed(self, speed_mps: float) -> None:
-        self.settings = MissionSettings(**{**self.settings.__dict__, "cruise_speed_mps": speed_mps})
+        self.settings = replace(self.settings, cruise_speed_mps=speed_mps)
         if isinstance(self.guidance, MissionExecutor):
             self.guidance.cruise_speed_mps = speed_mps
 
