@@ -53,6 +53,7 @@ def _format_summary(name: str, controller: str, summary: dict) -> str:
 
 
 def _run_experiment(args) -> int:
+    from autopilot.controllers import estimator_for
     from autopilot.experiments.runner import run_closed_loop
     from autopilot.experiments.scenarios import EXPERIMENTS, K_SWEEP_VALUES
 
@@ -66,7 +67,8 @@ def _run_experiment(args) -> int:
     cfg = load_config(args.config, overrides=overrides, presets=presets)
     setup = experiment.build(args.duration, args.track)
     controller = cfg.controller.type
-    header = {"experiment": args.name, "controller": controller, "duration_s": setup.duration_s,
+    header = {"experiment": args.name, "controller": controller, "estimator": estimator_for(cfg),
+              "duration_s": setup.duration_s,
               "control_period_s": 1.0 / cfg.loop.rate_hz}
 
     def run(run_cfg, label):

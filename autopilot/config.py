@@ -178,10 +178,11 @@ class PidConfig:
 class EstimatorConfig:
     """State estimator turning position and heading samples into pose and velocity."""
 
-    type: str = param("kalman", "", "Kalman filter, the same filter on filterpy's general "
-                      "KalmanFilter (the slower reference), Kalman filter with the commanded "
-                      "acceleration as input and a bias state, or plain difference quotients",
-                      choices=("kalman", "kalman_filterpy", "kalman_input", "difference"))
+    type: str = param("auto", "", "the controller's own (kalman_input for robust, whose integral "
+                      "action is the bias; kalman otherwise), Kalman filter, the same filter on "
+                      "filterpy's general KalmanFilter (the slower reference), Kalman filter with the "
+                      "commanded acceleration as input and a bias state, or plain difference quotients",
+                      choices=("auto", "kalman", "kalman_filterpy", "kalman_input", "difference"))
     position_std_m: float = param(0.01, "m", "assumed position measurement noise", gt=0)
     heading_std_rad: float = param(0.005, "rad", "assumed heading measurement noise", gt=0)
     accel_std_mps2: float = param(0.2, "m/s^2", "process noise: linear acceleration", gt=0)

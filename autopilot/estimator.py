@@ -448,9 +448,10 @@ class DifferenceEstimator:
                                           self._r_radps))
 
 
-def make_estimator(cfg):
+def make_estimator(cfg, auto: str = "kalman"):
     """Build the estimator named by cfg.type: "kalman", "kalman_filterpy", "kalman_input" or
-    "difference".
+    "difference"; "auto" builds the one named by `auto` (the controller's choice:
+    autopilot.controllers.estimator_for).
 
     "kalman" is the constant-velocity filter run per axis in scalars
     (autopilot/decoupled_kalman.py); "kalman_filterpy" is the same filter on filterpy's
@@ -459,6 +460,8 @@ def make_estimator(cfg):
     yaw_bias_std_radps2 (random-walk rates of the bias, per sqrt(s)).
     """
     kind = str(cfg.type).strip().lower()
+    if kind == "auto":
+        kind = auto
     if kind in ("kalman", "kalman_filterpy"):
         from autopilot.decoupled_kalman import DecoupledKalmanEstimator  # imports this module
 
@@ -476,4 +479,4 @@ def make_estimator(cfg):
     if kind == "difference":
         return DifferenceEstimator()
     raise ValueError(f"unknown estimator type {cfg.type!r}; "
-                     "expected 'kalman', 'kalman_filterpy', 'kalman_input' or 'difference'")
+                     "expected 'auto', 'kalman', 'kalman_filterpy', 'kalman_input' or 'difference'")

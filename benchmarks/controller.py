@@ -18,7 +18,7 @@ import time
 import numpy as np
 
 from autopilot.config import load_config
-from autopilot.controllers import make_controller
+from autopilot.controllers import ESTIMATORS, make_controller
 from autopilot.estimator import KalmanEstimator, make_estimator
 from autopilot.experiments.scenarios import EXPERIMENTS
 from benchmarks.common import Context, Figure, median, percentile
@@ -46,7 +46,7 @@ def _circle_run(cfg, seconds: float):
     dt_s = 1.0 / cfg.loop.rate_hz
     setup = EXPERIMENTS["circle"].build(seconds, None)
     plant, sensors = Plant(cfg, eta0=setup.eta0), SensorSuite(cfg.sensors)
-    estimator = make_estimator(cfg.estimator)
+    estimator = make_estimator(cfg.estimator, auto=ESTIMATORS[cfg.controller.type])
     estimator.reset(0.0, np.array(setup.eta0))
     controller, guidance = make_controller(cfg, dt_s), setup.guidance
     clock = time.perf_counter

@@ -260,3 +260,22 @@ def test_make_estimator_picks_input_kalman():
     assert est.bias_std_mps2_per_sqrt_s == 0.002 and est.yaw_bias_std == 0.003
     cfg.type = "kalman_filterpy"
     assert type(make_estimator(cfg)) is KalmanEstimator
+
+
+def test_auto_estimator_is_the_controllers_own():
+    """`estimator.type = "auto"` (the default): the robust controller gets the bias filter its
+    integral action needs; the paper's controller and the PID keep the constant-velocity one."""
+    from autopilot.config import load_config
+    from autopilot.controllers import CONTROLLERS, ESTIMATORS, estimator_for
+    from autopilot.decoupled_kalman import DecoupledKalmanEstimator
+
+    assert load_config().estimator.type == "auto" and set(ESTIMATORS) == set(CONTROLLERS)
+    for controller, expected in (("robust", InputKalmanEstimator), ("adaptive", DecoupledKalmanEstimator),
+                                 ("pid", DecoupledKalmanEstimator)):
+        cfg = load_config(overrides=[f"controller.type={controller}"])
+        assert type(make_estimator(cfg.estimator, auto=ESTIMATORS[controller])) is expected
+    assert estimator_for(load_config(overrides=["controller.type=robust"])) == "kalman_input"
+    # An explicit choice wins over the controller's.
+    cfg = load_config(overrides=["controller.type=robust", "estimator.type=kalman"])
+    assert estimator_for(cfg) == "kalman"
+    assert isinstance(make_estimator(cfg.estimator, auto=ESTIMATORS["robust"]), DecoupledKalmanEstimator)

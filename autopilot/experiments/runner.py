@@ -9,7 +9,7 @@ from typing import Callable
 
 import numpy as np
 
-from autopilot.controllers import make_controller
+from autopilot.controllers import ESTIMATORS, make_controller
 from autopilot.estimator import make_estimator
 from autopilot.experiments.metrics import TrackingMetrics
 from autopilot.pipeline import ControlPipeline
@@ -55,7 +55,7 @@ def run_closed_loop(cfg, guidance, eta0, duration_s: float, record_period_s: flo
     dt_s = 1.0 / cfg.loop.rate_hz
     plant = Plant(cfg, eta0=eta0)
     sensors = SensorSuite(cfg.sensors)
-    estimator = make_estimator(cfg.estimator)
+    estimator = make_estimator(cfg.estimator, auto=ESTIMATORS[cfg.controller.type])
     estimator.reset(0.0, np.array(eta0, dtype=float))
     pipeline = ControlPipeline(estimator, guidance, make_controller(cfg, dt_s))
     metrics = TrackingMetrics(duration_s)

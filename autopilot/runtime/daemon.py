@@ -30,7 +30,7 @@ import numpy as np
 
 from autopilot import vehicle as v
 from autopilot.allocation import PseudoInverseAllocator, saturate, thrust_to_shaft_speed
-from autopilot.controllers import make_controller
+from autopilot.controllers import ESTIMATORS, estimator_for, make_controller
 from autopilot.estimator import make_estimator
 from autopilot.mavlink.params import ParamStore, apply_stored
 from autopilot.mission.geo import LocalFrame
@@ -229,7 +229,7 @@ class Daemon:
     def _start(self, now_s: float, fix, heading) -> None:
         """(Re)start estimation from the fresh samples; the controller keeps what it learned."""
         eta = np.array([fix.x_n_m, fix.y_e_m, heading.psi_rad])
-        estimator = make_estimator(self.cfg.estimator)
+        estimator = make_estimator(self.cfg.estimator, auto=ESTIMATORS[self.cfg.controller.type])
         estimator.reset(max(fix.t_s, heading.t_s), eta)
         if self.pipeline is None:
             self.pipeline = ControlPipeline(estimator, None, make_controller(self.cfg, self.dt_s))
@@ -483,9 +483,9 @@ class Daemon:
         if self.ground is not None:
             self.ground.start()
         self.loop = FixedRateLoop(self.clock, self.cfg.loop.rate_hz, self.schedule(), stop_event=stop_event)
-        log.info("autopilot running at %g Hz (%s, %s); CAN %s/%s; sensors from %s", self.cfg.loop.rate_hz,
-                 self.cfg.controller.type, self.guidance_name, self.cfg.can.interface, self.cfg.can.channel,
-                 self.cfg.link.sensor_endpoint)
+        log.info("autopilot running at %g Hz (%s controller, %s estimator, %s); CAN %s/%s; sensors from %s",
+                 self.cfg.loop.rate_hz, self.cfg.controller.type, estimator_for(self.cfg), self.guidance_name,
+                 self.cfg.can.interface, self.cfg.can.channel, self.cfg.link.sensor_endpoint)
         try:
             self.loop.run(until_s=None if duration_s is None else self.clock.now_s() + duration_s)
         finally:
