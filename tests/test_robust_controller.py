@@ -33,6 +33,10 @@ def nav(eta=(0.0, 0.0, 0.0), nu=(0.0, 0.0, 0.0), bias=None):
                     None if bias is None else np.array(bias, dtype=float))
 
 
+# What kalman_input hands over at rest in still water; a NavState without it has no bias estimate.
+ZERO_BIAS = (0.0, 0.0, 0.0)
+
+
 def ref(eta_d, heading_free=False):
     return Reference(0.0, np.array(eta_d, dtype=float), np.zeros(3), heading_free=heading_free)
 
@@ -110,7 +114,7 @@ def test_learned_gains_stay_in_their_box():
     cfg, c = controller(["robust.gamma=50"])
     rng = np.random.default_rng(3)
     for _ in range(2000):
-        c.step(nav(nu=rng.normal(0, 1.0, 3)), ref(rng.normal(0, 20.0, 3)), 0.05)
+        c.step(nav(nu=rng.normal(0, 1.0, 3), bias=ZERO_BIAS), ref(rng.normal(0, 20.0, 3)), 0.05)
     for gains in (c.gain_forward, c.gain_reverse):
         assert np.all(gains >= cfg.robust.gain_min) and np.all(gains <= cfg.robust.gain_max)
     assert np.any(c.gain_forward == cfg.robust.gain_max) or np.any(c.gain_forward == cfg.robust.gain_min)
@@ -121,7 +125,7 @@ def test_commands_never_exceed_the_shaft_speed_limit_and_a_clipped_thruster_does
     _, c = controller([f"robust.constrained_allocation={str(constrained).lower()}", "plant.max_shaft_speed_rps=30",
                        "robust.gamma=1"])
     before = c.gain_forward.copy(), c.gain_reverse.copy()
-    out = c.step(nav(), ref((0.0, 50.0, 0.0)), 0.05)  # 50 m to starboard: far beyond capacity
+    out = c.step(nav(bias=ZERO_BIAS), ref((0.0, 50.0, 0.0)), 0.05)  # 50 m to starboard: far beyond capacity
     assert np.all(np.abs(out.n_rps) <= 30.0)
     assert out.saturated.any()
     for gains, previous in zip((c.gain_forward, c.gain_reverse), before):
@@ -151,10 +155,23 @@ def test_no_gain_learns_from_a_demand_beyond_capacity():
     _, c = controller(["plant.max_shaft_speed_rps=30", "robust.gamma=1"])
     before = c.gain_forward.copy(), c.gain_reverse.copy()
     for _ in range(20):
-        c.step(nav(), ref((0.0, 50.0, 0.0)), 0.05)
+        c.step(nav(bias=ZERO_BIAS), ref((0.0, 50.0, 0.0)), 0.05)
     assert c.demand_beyond_capacity
     np.testing.assert_array_equal(c.gain_forward, before[0])
     np.testing.assert_array_equal(c.gain_reverse, before[1])
+
+
+def test_the_gains_learn_only_with_a_bias_estimate():
+    # A small error within capacity: with the bias (integral action) the gains move; without it a
+    # standing force would be learned as thrust error, so they stay.
+    _, with_bias = controller(["robust.gamma=1"])
+    _, without = controller(["robust.gamma=1"])
+    for _ in range(20):
+        with_bias.step(nav(bias=ZERO_BIAS), ref((0.3, 0.2, 0.05)), 0.05)
+        without.step(nav(), ref((0.3, 0.2, 0.05)), 0.05)
+    assert np.any(with_bias.gain_forward != 1.0) or np.any(with_bias.gain_reverse != 1.0)
+    np.testing.assert_array_equal(without.gain_forward, np.ones(4))
+    np.testing.assert_array_equal(without.gain_reverse, np.ones(4))
 
 
 # --- integral action through the estimator's bias -------------------------------------------
@@ -302,11 +319,17 @@ def test_only_headings_near_the_current_are_within_capacity(psi, feasible):
 
 # --- the README's figures, re-measured ---------------------------------------------------------
 
+# The paper's ideal river voyage is cut at 2000 s (of 6400): past the stretch at its top speed,
+# 0.48 m/s, from about 1200 s, where a version that learned without integral action diverged.
+IDEAL_RIVER_S = 2000.0
+
 RUNS = {
-    # The river (6400 s, about two minutes) first, so that it runs beside all the others.
+    # The rivers (6400 s, about a minute; 2000 s, half a minute) first, beside all the others.
     "river": ("river", REALISTIC, ["controller.type=robust"]),
+    "ideal river/robust": ("river", None, ["controller.type=robust"], IDEAL_RIVER_S),
+    "ideal river/adaptive": ("river", None, ["controller.type=adaptive"], IDEAL_RIVER_S),
     "ideal/robust": ("circle", None, ["controller.type=robust"]),
-    "ideal/adaptive": ("circle", None, []),
+    "ideal/adaptive": ("circle", None, ["controller.type=adaptive"]),
     "realistic": ("circle", REALISTIC, ["controller.type=robust"]),
     "thrust x0.7": ("circle", REALISTIC, ["controller.type=robust", "plant.thrust_scale=0.7"]),
     "thrust x1.5": ("circle", REALISTIC, ["controller.type=robust", "plant.thrust_scale=1.5"]),
@@ -317,10 +340,10 @@ RUNS = {
 
 
 def _run(job):
-    name, config, overrides = job
+    name, config, overrides, *duration_s = job
     experiment = EXPERIMENTS[name]
     cfg = load_config(config, overrides=overrides, presets=experiment.presets)
-    setup = experiment.build(None, None)
+    setup = experiment.build(duration_s[0] if duration_s else None, None)
     return run_closed_loop(cfg, setup.guidance, setup.eta0, setup.duration_s).summary
 
 
@@ -343,8 +366,11 @@ def test_it_learns_a_wrong_thruster_map_online(claims, name):
     assert claims[name]["rse_steady_mean_m"] <= 0.10
 
 
-def test_in_the_papers_ideal_setting_it_is_no_worse_than_the_paper_faithful_controller(claims):
-    assert claims["ideal/robust"]["rse_steady_mean_m"] <= claims["ideal/adaptive"]["rse_steady_mean_m"]
+@pytest.mark.parametrize("name", ["ideal", "ideal river"])
+def test_in_the_papers_ideal_setting_it_is_no_worse_than_the_paper_faithful_controller(claims, name):
+    robust, adaptive = claims[f"{name}/robust"], claims[f"{name}/adaptive"]
+    assert not robust["diverged"] and not adaptive["diverged"]
+    assert robust["rse_steady_mean_m"] <= adaptive["rse_steady_mean_m"]
 
 
 def test_realistic_station_keeping_with_the_heading_free_holds_within_5_cm(claims):
@@ -368,10 +394,15 @@ def test_realistic_river_voyage_completes_within_10_cm(claims):
 
 
 def test_only_the_input_kalman_filter_hands_the_controller_a_bias():
+    from autopilot.controllers import ESTIMATORS
     from autopilot.estimator import make_estimator
 
-    for config, has_bias in ((None, False), (REALISTIC, True)):
-        est = make_estimator(load_config(config).estimator)
+    # The defaults (robust, estimator "auto") and the realistic preset get the bias; the paper's
+    # controller keeps its constant-velocity filter.
+    for config, controller_type, has_bias in ((None, "robust", True), (REALISTIC, "robust", True),
+                                              (None, "adaptive", False)):
+        cfg = load_config(config, overrides=[f"controller.type={controller_type}"])
+        est = make_estimator(cfg.estimator, auto=ESTIMATORS[controller_type])
         est.reset(0.0, (0.0, 0.0, 0.0))
         est.predict(0.05)
         assert (est.state(0.05).accel_bias_ned is not None) == has_bias

@@ -15,8 +15,9 @@ thrusters (docs/robust_controller.md has the reasoning and the evidence).
              paper's (wrong) K_T0 and J = (1 - w) V_a / (|n| D), inverted; a+ (ahead) and
              a- (astern) per thruster scale it: the learned part of eq. (48)
     a_dot  = gamma (dn/da) (T^+ M e_s) / n_ref                  eq. (33)'s corrected update, frozen
-                                                               while a thruster is at a limit and
-                                                               beyond capacity, boxed
+                                                               while a thruster is at a limit,
+                                                               beyond capacity and without a bias
+                                                               estimate, boxed
 Heading-free station keeping (weathervaning) turns the line of the main propellers, bow or
 stern, towards the force the vessel has to make, so the main propellers hold it against the
 current instead of the weak tunnel thrusters.
@@ -167,8 +168,10 @@ class RobustAdaptiveController:
 
         drive = self.pinv @ (self.mass @ e_s)
         # Beyond capacity the error says nothing about the map: every thruster gives what the
-        # allocation asked and the vessel still falls short.
-        learning = ~saturated & (not self.demand_beyond_capacity)
+        # allocation asked and the vessel still falls short. Without the bias (integral action)
+        # a standing force leaves a standing error that the gains would integrate as if it were
+        # thrust error: on the ideal river they wound up until the loop went unstable at speed.
+        learning = ~saturated & (not self.demand_beyond_capacity) & (bias_force is not None)
         rate = p.gamma * dt_s / p.n_ref_rps
         ahead = slope > 0.0
         self.gain_forward = np.where(learning & ahead, self.gain_forward + rate * slope * drive, self.gain_forward)
