@@ -158,7 +158,8 @@ class RobustConfig:
     weathervane_rate_radps: float = param(0.02, "rad/s", "how fast the weathervane heading may "
                                           "turn", gt=0)
     weathervane_filter_s: float = param(20.0, "s", "time constant of the low-pass on the force "
-                                        "direction the bow turns to", ge=0)
+                                        "direction the bow turns to; the heading approaches it "
+                                        "at 0.5 / this per second of the gap, within the rate limit", ge=0)
 
 
 @dataclass(frozen=True)

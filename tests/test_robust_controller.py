@@ -223,6 +223,20 @@ def test_weathervaning_turns_the_nearer_end_towards_the_demanded_force_at_the_ra
     assert psi == pytest.approx(expected, abs=0.02)
 
 
+def test_weathervaning_approaches_a_near_heading_proportionally_not_bang_bang():
+    # 0.1 rad from the force direction the heading moves by 0.5 dt / T_f of the gap per step
+    # (an integrator behind the force filter, damped), not at the rate limit.
+    cfg, c = controller(["robust.weathervane_filter_s=20"])
+    psi = math.pi / 2 - 0.1  # the demanded force points east (pi/2)
+    for _ in range(2):  # the first step only starts the force filter, from the vessel's heading
+        c.step(nav(eta=(0.0, 0.0, psi)), ref((0.0, 5.0, 0.0), heading_free=True), 0.05)
+    turned = c.weathervane_psi - psi
+    gap = math.atan2(c.weathervane_force[1], c.weathervane_force[0]) - psi  # to the filtered force
+    assert 0.05 < gap < 0.2
+    assert turned == pytest.approx(gap * 0.5 * 0.05 / 20.0, rel=1e-9)
+    assert turned < 0.5 * cfg.robust.weathervane_rate_radps * 0.05
+
+
 def test_bow_only_weathervaning_turns_the_bow_the_long_way():
     _, c = controller(["robust.weathervane_filter_s=0", "robust.weathervane_either_end=false"])
     psi = -math.pi / 2 + 0.3
@@ -336,6 +350,8 @@ RUNS = {
     "reverse 0.3": ("circle", REALISTIC, ["controller.type=robust", "plant.reverse_ratio=0.3"]),
     "dp": ("dp", REALISTIC, ["controller.type=robust"]),
     "dp-weathervane": ("dp-weathervane", REALISTIC, ["controller.type=robust"]),
+    # No shaft-speed limit: a bang-bang weathervane once limit-cycled here and drove the learning.
+    "ideal dp-weathervane": ("dp-weathervane", None, ["controller.type=robust"]),
 }
 
 
@@ -377,6 +393,12 @@ def test_realistic_station_keeping_with_the_heading_free_holds_within_5_cm(claim
     run = claims["dp-weathervane"]
     assert not run["diverged"]
     assert run["rse_steady_mean_m"] <= 0.05
+
+
+def test_ideal_station_keeping_with_the_heading_free_settles(claims):
+    run = claims["ideal dp-weathervane"]
+    assert not run["diverged"]
+    assert run["rse_steady_mean_m"] <= 0.01 and run["shaft_accel_mean_rps2"] <= 1.0
 
 
 def test_realistic_station_keeping_at_1_57_rad_holds_what_the_capacity_allows(claims):

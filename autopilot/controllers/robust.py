@@ -126,6 +126,12 @@ class RobustAdaptiveController:
                 step = wrap_angle(math.atan2(fe, fn) - self.weathervane_psi)
                 if self.p.weathervane_either_end and abs(step) > 0.5 * math.pi:
                     step = wrap_angle(step + math.pi)  # the stern is nearer: push astern
+                # Proportional, then rate-limited: the force direction reaches this heading only
+                # through the filter, and an integrator behind a lag T_f is damped (zeta = 0.71)
+                # with gain 0.5 / T_f; at the rate limit alone (bang-bang) it limit-cycled.
+                filter_s = self.p.weathervane_filter_s
+                if filter_s > 0.0:
+                    step *= min(1.0, 0.5 * dt_s / filter_s)
                 limit = self.p.weathervane_rate_radps * dt_s
                 self.weathervane_psi = wrap_angle(self.weathervane_psi + max(-limit, min(limit, step)))
         return self.weathervane_psi
