@@ -31,6 +31,7 @@ class EscBank:
         self.commands_rx = 0
         self.timeouts = 0
         self.timed_out = True  # no command yet: motors stopped
+        self.cut_after_s: float | None = None  # command age when the last timeout cut the motors
         self._start_s = clock.now_s()
         self._transfer_ids = [0] * len(self.names)
         self._node_transfer_ids = [0] * len(self.names)
@@ -55,6 +56,8 @@ class EscBank:
             if not self.timed_out and (self.last_command_s is None or now_s - self.last_command_s > self.command_timeout_s):
                 self.timed_out = True
                 self.timeouts += 1
+                # How old the last command was when the motors were cut (None: never commanded).
+                self.cut_after_s = None if self.last_command_s is None else now_s - self.last_command_s
             if self.timed_out:
                 self.targets_rps = [0.0] * len(self.names)
             return list(self.targets_rps)

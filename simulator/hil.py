@@ -79,11 +79,10 @@ class Simulator:
 
     def truth(self, now_s: float) -> None:
         """Ground truth for test rigs and the demo; never read by the daemon."""
-        last = self.escs.last_command_s
         self.publisher.put("truth", {
             "t_s": now_s, "sim_t_s": self.plant.t_s, "eta": self.plant.state[:3], "nu": self.plant.state[3:],
             "n_rps": list(self.plant.thrusters.n_rps), "thrust_n": self.plant.thrust_n().tolist(),
-            "esc_timed_out": self.escs.timed_out, "esc_command_age_s": None if last is None else now_s - last})
+            "esc_timed_out": self.escs.timed_out, "esc_cut_after_s": self.escs.cut_after_s})
 
     def run(self, stop_event: threading.Event, duration_s: float | None = None) -> dict:
         rate = self.cfg.simulator.rate_hz

@@ -127,7 +127,7 @@ def test_killing_the_daemon_stops_the_simulated_thrusters_within_the_esc_timeout
     assert stopped is not None, bench.logs()
     assert all(n == 0.0 for n in stopped["n_rps"])
     # Measured on the simulator's own clock: the ESCs cut out at the timeout, not later.
-    assert ESC_TIMEOUT_S <= stopped["esc_command_age_s"] <= ESC_TIMEOUT_S + 0.1
+    assert ESC_TIMEOUT_S < stopped["esc_cut_after_s"] <= ESC_TIMEOUT_S + 0.1
     assert stopped["t_s"] - killed_s < ESC_TIMEOUT_S + 1.0
 
 
