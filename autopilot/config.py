@@ -97,9 +97,9 @@ class ThrustersConfig:
 class ControllerConfig:
     """Which controller runs, and the paper's adaptive neural-network controller (Algorithms 1 and 2)."""
 
-    type: str = param("adaptive", "", "which controller runs: the paper's adaptive NN, its robust "
-                      "variant (docs/robust_controller.md; not the default: it diverges on the river "
-                      "voyage in the ideal plant), or its PID baseline",
+    type: str = param("robust", "", "which controller runs: the paper's adaptive NN (Algorithm 1, "
+                      "paper-faithful), its robust variant (docs/robust_controller.md: Corollary 1 made "
+                      "to survive real thrusters), or the paper's PID baseline",
                       choices=("adaptive", "robust", "pid"))
     k: float = param(500.0, "", "gain K of the control law (eq. 64)", gt=0)
     mu: float = param(0.1, "", "weight leakage mu (eq. 33)", ge=0)

@@ -364,8 +364,7 @@ def test_registry_covers_the_config_choices():
 
     choices = next(f for f in fields(ControllerConfig) if f.name == "type").metadata["choices"]
     assert set(CONTROLLERS) == set(choices)
-    # The paper-faithful controller is the default (the robust one is not yet: README, issue 6).
-    assert load_config().controller.type == "adaptive"
-    assert isinstance(make_controller(load_config(), DT), AdaptiveNNController)
-    assert isinstance(make_controller(load_config(overrides=["controller.type=robust"]), DT),
-                      RobustAdaptiveController)
+    assert load_config().controller.type == "robust"
+    assert isinstance(make_controller(load_config(), DT), RobustAdaptiveController)
+    assert isinstance(make_controller(load_config(overrides=["controller.type=adaptive"]), DT),
+                      AdaptiveNNController)

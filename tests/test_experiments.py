@@ -133,13 +133,13 @@ def test_cli_experiment_writes_json_and_png(tmp_path, capsys):
     assert code == 0
     payload = json.loads(json_path.read_text())
     assert SUMMARY_KEYS <= payload.keys()
-    assert payload["experiment"] == "circle" and payload["controller"] == "adaptive"  # the default
+    assert payload["experiment"] == "circle" and payload["controller"] == "robust"  # the default
     assert payload["duration_s"] == 20.0 and payload["control_period_s"] == pytest.approx(
         1.0 / load_config().loop.rate_hz)
     assert payload["diverged"] is False
     assert png_path.read_bytes()[:8] == PNG_SIGNATURE
     out = capsys.readouterr().out
-    assert "circle (adaptive)" in out and f"plot: {png_path}" in out
+    assert "circle (robust)" in out and f"plot: {png_path}" in out
 
 
 def test_cli_json_has_no_nan(tmp_path):
