@@ -182,8 +182,10 @@ class EstimatorConfig:
     type: str = param("auto", "", "the controller's own (kalman_input for robust, whose integral "
                       "action is the bias; kalman otherwise), Kalman filter, the same filter on "
                       "filterpy's general KalmanFilter (the slower reference), Kalman filter with the "
-                      "commanded acceleration as input and a bias state, or plain difference quotients",
-                      choices=("auto", "kalman", "kalman_filterpy", "kalman_input", "difference"))
+                      "commanded acceleration as input and a bias state, the filterpy reference of "
+                      "kalman_input, or plain difference quotients",
+                      choices=("auto", "kalman", "kalman_filterpy", "kalman_input", "kalman_input_filterpy",
+                               "difference"))
     position_std_m: float = param(0.01, "m", "assumed position measurement noise", gt=0)
     heading_std_rad: float = param(0.005, "rad", "assumed heading measurement noise", gt=0)
     accel_std_mps2: float = param(0.2, "m/s^2", "process noise: linear acceleration", gt=0)

@@ -4,7 +4,9 @@ The controller needs eta and nu; the paper's Remark 2 derives speed by the diffe
 of position. `KalmanEstimator` fuses that quotient into a constant-velocity Kalman filter
 (filterpy); `InputKalmanEstimator` does the same with the controller's commanded acceleration
 as a known input and a slowly varying bias acceleration in the state; `DifferenceEstimator` is
-the raw quotient, kept as a baseline and fallback.
+the raw quotient, kept as a baseline and fallback. Both filters also run per axis in plain
+floats (autopilot/decoupled_kalman.py, autopilot/decoupled_input_kalman.py): those are what
+"kalman" and "kalman_input" build; the filterpy classes here are their tested references.
 
 Pure algorithm: no clocks, time arrives as arguments (seconds, monotonic). Non-finite inputs
 are dropped and counted in `rejected_samples`; deciding what a dropout means is the
@@ -449,15 +451,17 @@ class DifferenceEstimator:
 
 
 def make_estimator(cfg, auto: str = "kalman"):
-    """Build the estimator named by cfg.type: "kalman", "kalman_filterpy", "kalman_input" or
-    "difference"; "auto" builds the one named by `auto` (the controller's choice:
-    autopilot.controllers.estimator_for).
+    """Build the estimator named by cfg.type: "kalman", "kalman_filterpy", "kalman_input",
+    "kalman_input_filterpy" or "difference"; "auto" builds the one named by `auto` (the
+    controller's choice: autopilot.controllers.estimator_for).
 
     "kalman" is the constant-velocity filter run per axis in scalars
     (autopilot/decoupled_kalman.py); "kalman_filterpy" is the same filter on filterpy's
     KalmanFilter, the reference it is tested against (agreement to 1e-12), several times
-    slower. Attribute access only; "kalman_input" also reads the optional bias_std_mps2 and
-    yaw_bias_std_radps2 (random-walk rates of the bias, per sqrt(s)).
+    slower. Likewise "kalman_input" is the known-input filter with bias run per axis
+    (autopilot/decoupled_input_kalman.py) and "kalman_input_filterpy" its filterpy reference
+    (InputKalmanEstimator). Attribute access only; the kalman_input types also read the optional
+    bias_std_mps2 and yaw_bias_std_radps2 (random-walk rates of the bias, per sqrt(s)).
     """
     kind = str(cfg.type).strip().lower()
     if kind == "auto":
@@ -469,8 +473,11 @@ def make_estimator(cfg, auto: str = "kalman"):
         return cls(position_std_m=cfg.position_std_m, heading_std_rad=cfg.heading_std_rad,
                    accel_std_mps2=cfg.accel_std_mps2, yaw_accel_std_radps2=cfg.yaw_accel_std_radps2,
                    velocity_meas_std_mps=cfg.velocity_meas_std_mps)
-    if kind == "kalman_input":
-        return InputKalmanEstimator(
+    if kind in ("kalman_input", "kalman_input_filterpy"):
+        from autopilot.decoupled_input_kalman import DecoupledInputKalmanEstimator  # imports this module
+
+        cls = DecoupledInputKalmanEstimator if kind == "kalman_input" else InputKalmanEstimator
+        return cls(
             position_std_m=cfg.position_std_m, heading_std_rad=cfg.heading_std_rad,
             accel_std_mps2=cfg.accel_std_mps2, yaw_accel_std_radps2=cfg.yaw_accel_std_radps2,
             velocity_meas_std_mps=cfg.velocity_meas_std_mps,
@@ -478,5 +485,5 @@ def make_estimator(cfg, auto: str = "kalman"):
             yaw_bias_std=getattr(cfg, "yaw_bias_std_radps2", _DEFAULT_YAW_BIAS_STD_RADPS2))
     if kind == "difference":
         return DifferenceEstimator()
-    raise ValueError(f"unknown estimator type {cfg.type!r}; "
-                     "expected 'auto', 'kalman', 'kalman_filterpy', 'kalman_input' or 'difference'")
+    raise ValueError(f"unknown estimator type {cfg.type!r}; expected 'auto', 'kalman', 'kalman_filterpy', "
+                     "'kalman_input', 'kalman_input_filterpy' or 'difference'")

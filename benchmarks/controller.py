@@ -5,7 +5,8 @@
   the pipeline calls them once a tick;
 - estimator update: one tick's estimator work (fuse a position fix with its quotient and a
   heading, each predicting to its stamp, then predict to the tick and read the state), for the
-  per-axis filter the daemon uses and for filterpy's KalmanFilter (the reference).
+  per-axis filter the daemon uses and for filterpy's KalmanFilter (the reference), and the same
+  pair for the known-input filter with bias (the robust controller's).
 
 Both are timed inside the loop of Experiment I's circle at the defaults (plant, sensors,
 estimator, controller in-process), so weights, errors and covariances are those of real
@@ -19,7 +20,8 @@ import numpy as np
 
 from autopilot.config import load_config
 from autopilot.controllers import ESTIMATORS, make_controller
-from autopilot.estimator import KalmanEstimator, make_estimator
+from autopilot.decoupled_input_kalman import DecoupledInputKalmanEstimator
+from autopilot.estimator import InputKalmanEstimator, KalmanEstimator, make_estimator
 from autopilot.experiments.scenarios import EXPERIMENTS
 from benchmarks.common import Context, Figure, median, percentile
 from simulator.plant import Plant
@@ -88,9 +90,12 @@ def run(ctx: Context) -> list[Figure]:
     seconds = SECONDS[ctx.mode]
     est_us, ctl_us, samples, estimator_class = _circle_run(cfg, seconds)
     e = cfg.estimator
-    reference = KalmanEstimator(e.position_std_m, e.heading_std_rad, e.accel_std_mps2, e.yaw_accel_std_radps2,
-                                e.velocity_meas_std_mps)
-    filterpy_us = _replay_us(reference, samples)
+    tuning = (e.position_std_m, e.heading_std_rad, e.accel_std_mps2, e.yaw_accel_std_radps2, e.velocity_meas_std_mps)
+    filterpy_us = _replay_us(KalmanEstimator(*tuning), samples)
+    # The input filters replay the same samples with the input at zero (its value costs nothing).
+    input_tuning = (*tuning, e.bias_std_mps2, e.yaw_bias_std_radps2)
+    input_us = _replay_us(DecoupledInputKalmanEstimator(*input_tuning), samples)
+    input_filterpy_us = _replay_us(InputKalmanEstimator(*input_tuning), samples)
     n = len(ctl_us)
     where = f"{n} ticks of the in-process circle (adaptive NN, N = {cfg.controller.neurons})"
     return [
@@ -104,4 +109,9 @@ def run(ctx: Context) -> list[Figure]:
         Figure("estimator_filterpy_update_us_median", median(filterpy_us), "us",
                "the same work on filterpy's KalmanFilter (estimator.type = kalman_filterpy, the reference), "
                "on the same recorded samples"),
+        Figure("estimator_input_update_us_median", median(input_us), "us",
+               "the same work for the known-input filter with bias, per axis in scalars (estimator.type = "
+               "kalman_input, the robust controller's), on the same recorded samples"),
+        Figure("estimator_input_filterpy_update_us_median", median(input_filterpy_us), "us",
+               "the same on filterpy's KalmanFilter (estimator.type = kalman_input_filterpy, its reference)"),
     ]

@@ -245,20 +245,22 @@ def test_heading_wrap_has_no_jump(yaw_rate_radps, yaw_accel_radps2):
 
 
 def test_make_estimator_picks_input_kalman():
-    cfg = SimpleNamespace(type="kalman_input", position_std_m=POS_STD_M,
-                          heading_std_rad=HDG_STD_RAD, accel_std_mps2=IN_ACCEL_STD_MPS2,
-                          yaw_accel_std_radps2=YAW_ACCEL_STD_RADPS2,
-                          velocity_meas_std_mps=VEL_MEAS_STD_MPS)
-    est = make_estimator(cfg)  # bias keys absent: defaults
-    assert isinstance(est, InputKalmanEstimator) and not isinstance(est, KalmanEstimator)
-    assert est.position_std_m == POS_STD_M
-    assert est.bias_std_mps2_per_sqrt_s == 0.01 and est.yaw_bias_std == 0.01
-    cfg.bias_std_mps2, cfg.yaw_bias_std_radps2 = 0.002, 0.003
-    cfg.type = " Kalman_Input "
-    est = make_estimator(cfg)
-    assert isinstance(est, InputKalmanEstimator)
-    assert est.bias_std_mps2_per_sqrt_s == 0.002 and est.yaw_bias_std == 0.003
-    cfg.type = "kalman_filterpy"
+    """Type "kalman_input" is the per-axis scalar filter, "kalman_input_filterpy" its filterpy reference."""
+    from autopilot.decoupled_input_kalman import DecoupledInputKalmanEstimator
+
+    sensors = dict(position_std_m=POS_STD_M, heading_std_rad=HDG_STD_RAD, accel_std_mps2=IN_ACCEL_STD_MPS2,
+                   yaw_accel_std_radps2=YAW_ACCEL_STD_RADPS2, velocity_meas_std_mps=VEL_MEAS_STD_MPS)
+    for kind, expected in (("kalman_input", DecoupledInputKalmanEstimator),
+                           ("kalman_input_filterpy", InputKalmanEstimator)):
+        est = make_estimator(SimpleNamespace(type=kind, **sensors))  # bias keys absent: defaults
+        assert type(est) is expected
+        assert est.position_std_m == POS_STD_M
+        assert est.bias_std_mps2_per_sqrt_s == 0.01 and est.yaw_bias_std == 0.01
+        est = make_estimator(SimpleNamespace(type=f" {kind.title()} ", bias_std_mps2=0.002,
+                                             yaw_bias_std_radps2=0.003, **sensors))
+        assert type(est) is expected
+        assert est.bias_std_mps2_per_sqrt_s == 0.002 and est.yaw_bias_std == 0.003
+    cfg = SimpleNamespace(type="kalman_filterpy", **sensors)
     assert type(make_estimator(cfg)) is KalmanEstimator
 
 
@@ -267,11 +269,12 @@ def test_auto_estimator_is_the_controllers_own():
     integral action needs; the paper's controller and the PID keep the constant-velocity one."""
     from autopilot.config import load_config
     from autopilot.controllers import CONTROLLERS, ESTIMATORS, estimator_for
+    from autopilot.decoupled_input_kalman import DecoupledInputKalmanEstimator
     from autopilot.decoupled_kalman import DecoupledKalmanEstimator
 
     assert load_config().estimator.type == "auto" and set(ESTIMATORS) == set(CONTROLLERS)
-    for controller, expected in (("robust", InputKalmanEstimator), ("adaptive", DecoupledKalmanEstimator),
-                                 ("pid", DecoupledKalmanEstimator)):
+    for controller, expected in (("robust", DecoupledInputKalmanEstimator),
+                                 ("adaptive", DecoupledKalmanEstimator), ("pid", DecoupledKalmanEstimator)):
         cfg = load_config(overrides=[f"controller.type={controller}"])
         assert type(make_estimator(cfg.estimator, auto=ESTIMATORS[controller])) is expected
     assert estimator_for(load_config(overrides=["controller.type=robust"])) == "kalman_input"
