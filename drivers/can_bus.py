@@ -26,4 +26,8 @@ def open_bus(can_cfg, role: str) -> can.BusABC:
         return can.Bus(interface="zenoh", channel=can_cfg.channel, **endpoints)
     if can_cfg.interface == "virtual":
         return can.Bus(interface="virtual", channel=can_cfg.channel, receive_own_messages=False)
-    return can.Bus(interface="socketcan", channel=can_cfg.channel)
+    try:
+        return can.Bus(interface="socketcan", channel=can_cfg.channel)
+    except OSError as exc:  # no such interface, or no SocketCAN in this kernel: say which bus
+        raise OSError(exc.errno, f"can: cannot open SocketCAN channel {can_cfg.channel!r} "
+                                 f"(can.interface = socketcan): {exc.strerror or exc}") from exc

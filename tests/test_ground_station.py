@@ -209,12 +209,15 @@ def test_the_demo_sails_its_mission_over_mavlink(tmp_path):
     assert report["rse_ratio_to_inprocess"] < 2.0 and report["truth_samples"] > 500
 
 
-@pytest.mark.parametrize("setting, message", [
-    ('mavlink.endpoints=["udp:nowhere"]', "expected udpout:HOST:PORT or udpin:HOST:PORT"),
-    ("mavlink.signing_key_file=/nonexistent/key", "No such file or directory"),
+@pytest.mark.parametrize("settings, message", [
+    (['mavlink.endpoints=["udp:nowhere"]'], "expected udpout:HOST:PORT or udpin:HOST:PORT"),
+    (["mavlink.signing_key_file=/nonexistent/key"], "No such file or directory"),
+    # Fails after the ground link and the Zenoh session are open: they must close, not hang.
+    (["can.interface=socketcan", "can.channel=nosuch0"], "can: cannot open SocketCAN channel 'nosuch0'"),
 ])
-def test_a_bad_ground_station_setting_is_a_clear_error_not_a_hang(tmp_path, setting, message):
-    done = subprocess.run([sys.executable, "-m", "autopilot.cli", "run", "--duration", "1", "--set", setting,
+def test_a_bad_setting_at_start_is_a_clear_error_not_a_hang(tmp_path, settings, message):
+    done = subprocess.run([sys.executable, "-m", "autopilot.cli", "run", "--duration", "1",
+                           *(arg for setting in settings for arg in ("--set", setting)),
                            "--set", f"storage.state_dir={tmp_path}",
                            "--set", f"link.sensor_endpoint=tcp/127.0.0.1:{free_port()}",
                            "--set", f"link.telemetry_endpoint=tcp/127.0.0.1:{free_port()}",

@@ -127,11 +127,17 @@ class Daemon:
         # The ground link first: a bad endpoint or signing key fails here with a clear error,
         # before Zenoh and CAN threads exist that would keep a failed start from exiting.
         self.ground = self._open_ground_link() if cfg.mavlink.endpoints else None
-        self.session = open_session(connect=[cfg.link.sensor_endpoint], listen=[cfg.link.telemetry_endpoint])
-        self.subscriber = SensorSubscriber(self.session, cfg.link.vessel_id, self.mailboxes, self.clock)
-        self.telemetry = Publisher(self.session, cfg.link.vessel_id)
-        self.driver = ThrusterDriver(open_bus(cfg.can, role="autopilot"), cfg.can.node_id, cfg.esc.indices,
-                                     cfg.esc.full_scale_rps, self.clock)
+        self.session = self.subscriber = self.telemetry = self.driver = None
+        try:
+            self.session = open_session(connect=[cfg.link.sensor_endpoint], listen=[cfg.link.telemetry_endpoint])
+            self.subscriber = SensorSubscriber(self.session, cfg.link.vessel_id, self.mailboxes, self.clock)
+            self.telemetry = Publisher(self.session, cfg.link.vessel_id)
+            self.driver = ThrusterDriver(open_bus(cfg.can, role="autopilot"), cfg.can.node_id, cfg.esc.indices,
+                                         cfg.esc.full_scale_rps, self.clock)
+        except BaseException:
+            # Whatever opened must close, or its threads keep a failed start from exiting.
+            self.close()
+            raise
         if self.navigator.mission:
             log.info("stored mission: %d items (%s)", len(self.navigator.mission), self.mission_store.path)
 
@@ -515,9 +521,9 @@ class Daemon:
         }
 
     def close(self) -> None:
-        self.subscriber.close()
-        self.telemetry.close()
-        self.driver.close()
-        self.session.close()
+        """Close whatever is open (also a half-opened start)."""
+        for part in (self.subscriber, self.telemetry, self.driver, self.session):
+            if part is not None:
+                part.close()
         if self.ground is not None:
             self.ground.link.close()
