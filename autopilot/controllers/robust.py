@@ -52,6 +52,9 @@ class KnownThrusterMap:
         diameter = np.asarray(diameter_m, dtype=float)
         self.speed_to_rps = ((1.0 - wake_fraction) / (diameter * zero_advance_ratio)
                              if math.isfinite(zero_advance_ratio) else np.zeros_like(diameter))
+        # Per-thruster loops over a few floats beat numpy's per-call overhead (same IEEE
+        # operations in the same order, so the same results bit for bit).
+        self._gain = self.gain.tolist()
 
     def unloading_rps(self, axial_mps: np.ndarray) -> np.ndarray:
         """u0 per thruster for ahead thrust; astern it is -u0 (the inflow loads the blade)."""
@@ -59,23 +62,45 @@ class KnownThrusterMap:
 
     def limits(self, unloading_rps, gain_forward, gain_reverse, max_rps: float) -> tuple[np.ndarray, np.ndarray]:
         """The thrust (lower, upper) each thruster has at +-max_rps, by this map."""
+        lower, upper = self.limit_lists(_floats(unloading_rps), _floats(gain_forward), _floats(gain_reverse), max_rps)
+        return np.array(lower), np.array(upper)
+
+    def limit_lists(self, unloading_rps: list, gain_forward: list, gain_reverse: list,
+                    max_rps: float) -> tuple[list, list]:
         n2 = max_rps * max_rps
-        upper = self.gain / gain_forward**2 * n2 * np.clip(1.0 - unloading_rps / max_rps, 0.0, 1.0)
-        lower = -self.gain / gain_reverse**2 * n2 * np.clip(1.0 + unloading_rps / max_rps, 0.0, 1.0)
+        lower, upper = [], []
+        for g, u0, a_f, a_r in zip(self._gain, unloading_rps, gain_forward, gain_reverse):
+            upper.append(g / (a_f * a_f) * n2 * min(max(1.0 - u0 / max_rps, 0.0), 1.0))
+            lower.append(-g / (a_r * a_r) * n2 * min(max(1.0 + u0 / max_rps, 0.0), 1.0))
         return lower, upper
 
     def shaft_speed(self, thrust_n, unloading_rps, gain_forward, gain_reverse) -> tuple[np.ndarray, np.ndarray]:
         """Shaft speeds for the thrusts, and dn/da: how much more shaft speed a larger learned
         gain gives (>= 0 ahead; <= 0 astern, where a larger gain means more reverse speed)."""
-        ahead = thrust_n > 0.0
-        a = np.where(ahead, gain_forward, gain_reverse)
-        u0 = np.maximum(np.where(ahead, unloading_rps, -unloading_rps), 0.0)
-        q = np.abs(thrust_n) * a * a / self.gain  # |n|^2 - u0 |n|
-        root = np.sqrt(u0 * u0 + 4.0 * q)
-        speed = np.where(thrust_n != 0.0, 0.5 * (u0 + root), 0.0)
-        slope = np.where(root > 0.0, 2.0 * q / (a * np.where(root > 0.0, root, 1.0)), 0.0)
-        sign = np.sign(thrust_n)
-        return sign * speed, sign * slope
+        speed, slope = self.shaft_speed_lists(_floats(thrust_n), _floats(unloading_rps), _floats(gain_forward),
+                                              _floats(gain_reverse))
+        return np.array(speed), np.array(slope)
+
+    def shaft_speed_lists(self, thrust_n: list, unloading_rps: list, gain_forward: list,
+                          gain_reverse: list) -> tuple[list, list]:
+        speeds, slopes = [], []
+        for f, g, u0, a_f, a_r in zip(thrust_n, self._gain, unloading_rps, gain_forward, gain_reverse):
+            if f > 0.0:
+                a, u = a_f, max(u0, 0.0)
+            else:
+                a, u = a_r, max(-u0, 0.0)
+            q = abs(f) * a * a / g  # |n|^2 - u0 |n|
+            root = math.sqrt(u * u + 4.0 * q)
+            speed = 0.5 * (u + root) if f != 0.0 else 0.0
+            slope = 2.0 * q / (a * root) if root > 0.0 else 0.0
+            sign = (f > 0.0) - (f < 0.0)
+            speeds.append(sign * speed)
+            slopes.append(sign * slope)
+        return speeds, slopes
+
+
+def _floats(values) -> list:
+    return np.asarray(values, dtype=float).tolist()
 
 
 class RobustAdaptiveController:
@@ -164,33 +189,39 @@ class RobustAdaptiveController:
         # The bias is already a slow estimate: it is compensated after the filter, not through it.
         tau = self.tau_filtered if bias_force is None else self.tau_filtered - bias_force
 
-        unloading = self.thruster_map.unloading_rps(self.configuration.T @ nu)
-        thrust, achieved, at_limit = self._allocate(tau, unloading)
-        n_cmd, slope = self.thruster_map.shaft_speed(thrust, unloading, self.gain_forward, self.gain_reverse)
+        unloading = self.thruster_map.unloading_rps(self.configuration.T @ nu).tolist()
+        gain_forward, gain_reverse = self.gain_forward.tolist(), self.gain_reverse.tolist()
+        thrust, achieved, at_limit = self._allocate(tau, unloading, gain_forward, gain_reverse)
+        n_cmd, slope = self.thruster_map.shaft_speed_lists(thrust.tolist(), unloading, gain_forward, gain_reverse)
+        limit = self.limit_rps
         # A thruster the allocator has put at its limit is as saturated as a clipped one: its
         # gain must not learn from an error it cannot act on (anti-windup).
-        saturated = (np.abs(n_cmd) > self.limit_rps) | at_limit
-        n_rps = np.clip(n_cmd, -self.limit_rps, self.limit_rps)
+        saturated = [abs(n) > limit or held for n, held in zip(n_cmd, at_limit)]
+        n_rps = [min(max(n, -limit), limit) for n in n_cmd]
 
-        drive = self.pinv @ (self.mass @ e_s)
+        drive = (self.pinv @ (self.mass @ e_s)).tolist()
         # Beyond capacity the error says nothing about the map: every thruster gives what the
         # allocation asked and the vessel still falls short. Without the bias (integral action)
         # a standing force leaves a standing error that the gains would integrate as if it were
         # thrust error: on the ideal river they wound up until the loop went unstable at speed.
-        learning = ~saturated & (not self.demand_beyond_capacity) & (bias_force is not None)
-        rate = p.gamma * dt_s / p.n_ref_rps
-        ahead = slope > 0.0
-        self.gain_forward = np.where(learning & ahead, self.gain_forward + rate * slope * drive, self.gain_forward)
-        self.gain_reverse = np.where(learning & ~ahead, self.gain_reverse + rate * slope * drive, self.gain_reverse)
-        np.clip(self.gain_forward, p.gain_min, p.gain_max, out=self.gain_forward)
-        np.clip(self.gain_reverse, p.gain_min, p.gain_max, out=self.gain_reverse)
+        if not self.demand_beyond_capacity and bias_force is not None:
+            rate = p.gamma * dt_s / p.n_ref_rps
+            for i, (clipped, d_n, d) in enumerate(zip(saturated, slope, drive)):
+                if clipped:
+                    continue
+                if d_n > 0.0:
+                    gain_forward[i] = min(max(gain_forward[i] + rate * d_n * d, p.gain_min), p.gain_max)
+                else:
+                    gain_reverse[i] = min(max(gain_reverse[i] + rate * d_n * d, p.gain_min), p.gain_max)
+        self.gain_forward, self.gain_reverse = np.array(gain_forward), np.array(gain_reverse)
 
         # What the vessel is being asked to accelerate by, for an estimator that uses it.
         a_body = self.mass_inv @ (achieved - hydro)
         u, v, r = (float(x) for x in nu)
         a_x, a_y = a_body[0] - r * v, a_body[1] + r * u
         accel_ned = np.array([c * a_x - s * a_y, s * a_x + c * a_y, a_body[2]])
-        return ControlOutput(n_rps=n_rps, tau_n=tau, thrust_n=thrust, saturated=saturated, accel_cmd_ned=accel_ned)
+        return ControlOutput(n_rps=np.array(n_rps), tau_n=tau, thrust_n=thrust, saturated=np.array(saturated),
+                             accel_cmd_ned=accel_ned)
 
     def _weather_force(self, bias_force: np.ndarray | None) -> np.ndarray | None:
         """The force (body frame) the weathervane turns to: the steady part of the demand."""
@@ -198,15 +229,18 @@ class RobustAdaptiveController:
             return None
         return self.tau_filtered if bias_force is None else self.tau_filtered - bias_force
 
-    def _allocate(self, tau: np.ndarray, unloading_rps: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    def _allocate(self, tau: np.ndarray, unloading_rps: list, gain_forward: list,
+                  gain_reverse: list) -> tuple[np.ndarray, np.ndarray, list]:
         """Thrust per thruster, the force it gives, and which thrusters sit at a limit."""
+        m = self.configuration.shape[1]
         if self.allocator is None:
             self.demand_beyond_capacity = False
-            return self.pinv @ tau, tau, np.zeros(self.configuration.shape[1], dtype=bool)
+            return self.pinv @ tau, tau, [False] * m
         # The thrust each thruster has at its shaft-speed limit, by the map learned so far.
-        lower, upper = self.thruster_map.limits(unloading_rps, self.gain_forward, self.gain_reverse, self.limit_rps)
+        lower, upper = self.thruster_map.limit_lists(unloading_rps, gain_forward, gain_reverse, self.limit_rps)
         allocation = self.allocator.allocate(tau, lower, upper)
         self.demand_beyond_capacity = not allocation.feasible
         thrust = allocation.thrust_n
-        at_limit = (thrust >= upper * (1.0 - 1e-9)) | (thrust <= lower * (1.0 - 1e-9))
+        at_limit = [f >= hi * (1.0 - 1e-9) or f <= lo * (1.0 - 1e-9)
+                    for f, lo, hi in zip(thrust.tolist(), lower, upper)]
         return thrust, allocation.achieved_tau, at_limit
