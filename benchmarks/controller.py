@@ -103,7 +103,8 @@ def run(ctx: Context) -> list[Figure]:
                f"guidance + adaptive NN step incl. allocation and saturation; median of {where}"),
         Figure("controller_step_us_p99", percentile(ctl_us, 0.99), "us", f"99th percentile of the same {n} steps"),
         Figure("estimator_update_us_median", median(est_us), "us",
-               f"{estimator_class} (estimator.type = {cfg.estimator.type}, what the daemon runs): fix + heading "
+               f"{estimator_class} (estimator.type = {cfg.estimator.type}: the adaptive NN's; the robust "
+               f"controller's is the estimator_input figure): fix + heading "
                f"+ predict + state per tick; median of {where}"),
         Figure("estimator_update_us_p99", percentile(est_us, 0.99), "us", "99th percentile of the same"),
         Figure("estimator_filterpy_update_us_median", median(filterpy_us), "us",
