@@ -36,9 +36,10 @@ def tick_overrides() -> list[str]:
             "mavlink.endpoints=[]", f"storage.state_dir={tempfile.mkdtemp(prefix='bench-tick-')}"]
 
 
-def run_ticks(seconds: float) -> tuple[list[float], Daemon]:
-    """Closed-loop ticks through a real Daemon's control(); returns (tick durations in us, the daemon)."""
-    cfg = load_config(overrides=tick_overrides())
+def run_ticks(seconds: float, extra=(), on_tick=None) -> tuple[list[float], Daemon]:
+    """Closed-loop ticks through a real Daemon's control(); returns (tick durations in us, the daemon).
+    `extra`: more --set overrides; `on_tick(daemon)` runs after each tick (a test's probe)."""
+    cfg = load_config(overrides=[*tick_overrides(), *extra])
     clock = SimulatedClock(100.0)
     logging.getLogger("autopilot").setLevel(logging.WARNING)
     daemon = Daemon(cfg, clock=clock, guidance="circle")
@@ -62,6 +63,8 @@ def run_ticks(seconds: float) -> tuple[list[float], Daemon]:
             elapsed_us = (perf() - start) * 1e6
             if k * dt_s >= WARMUP_S:
                 durations_us.append(elapsed_us)
+            if on_tick is not None:
+                on_tick(daemon)
             plant.command(daemon._last["n_rps"])
             plant.step(dt_s)
             clock.advance(dt_s)

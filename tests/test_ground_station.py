@@ -100,6 +100,8 @@ def test_mavsdk_uploads_downloads_clears_and_sails_a_mission(mavsdk_vessel):
     action.disarm()
     report = rig.stop_daemon()
     assert report["reached"][-3:] == [2, 3, 4] and [m["mode"] for m in report["modes"]].count("AUTO") >= 1
+    # No shaft-speed limit in the defaults: the demand never went beyond the thrusters.
+    assert report["beyond_capacity_ticks"] == 0 and report["beyond_capacity_episodes"] == 0
 
 
 def plan(n: int) -> list[MissionItem]:

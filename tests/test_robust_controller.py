@@ -174,6 +174,30 @@ def test_the_gains_learn_only_with_a_bias_estimate():
     np.testing.assert_array_equal(without.gain_reverse, np.ones(4))
 
 
+# --- reporting a demand beyond capacity --------------------------------------------------------
+
+def test_the_daemon_says_when_the_demand_is_beyond_the_thrusters(caplog):
+    from benchmarks.tick import run_ticks  # a real Daemon's control() in closed loop, virtual CAN
+
+    episode_on = []
+    # 2 rps: the circle's start is far beyond what the thrusters have.
+    _, daemon = run_ticks(4.0, ["plant.max_shaft_speed_rps=2"],
+                          on_tick=lambda d: episode_on.append(d._capacity_episode_since_s is not None))
+    assert daemon.beyond_capacity_ticks > 0 and daemon.capacity_episodes >= 1
+    assert any(episode_on)
+    assert "Thrust: demand beyond thruster capacity" in caplog.text
+    # Said once per episode, not once per tick.
+    assert caplog.text.count("demand beyond thruster capacity") == daemon.capacity_episodes
+    # Without a shaft-speed limit the demand always fits.
+    _, calm = run_ticks(2.0)
+    assert calm.beyond_capacity_ticks == 0 and calm.capacity_episodes == 0
+
+
+def test_experiments_report_the_share_of_ticks_beyond_capacity(claims):
+    assert claims["ideal/robust"]["beyond_capacity_fraction"] == 0.0  # no shaft-speed limit
+    assert 0.0 < claims["thrust x0.7"]["beyond_capacity_fraction"] < 1.0
+
+
 # --- integral action through the estimator's bias -------------------------------------------
 
 @pytest.mark.parametrize("psi", [0.0, 1.57, -2.5])

@@ -17,7 +17,8 @@ class ControlOutput:
     [X N, Y N, N N m] in the body frame; thrust_n: per-thruster thrust it allocated (N);
     saturated: which thrusters hit their shaft-speed limit; accel_cmd_ned: the acceleration the
     command asks of the vessel in the local frame [m/s^2, m/s^2, rad/s^2], for an estimator that
-    takes it as its input (None: this controller does not say).
+    takes it as its input (None: this controller does not say); beyond_capacity: the force
+    asked for is more than the thrusters have, and the allocation gave the nearest it could.
     """
 
     n_rps: np.ndarray
@@ -25,6 +26,7 @@ class ControlOutput:
     thrust_n: np.ndarray
     saturated: np.ndarray
     accel_cmd_ned: np.ndarray | None = None
+    beyond_capacity: bool = False
 
 
 class Controller(Protocol):

@@ -221,7 +221,7 @@ class RobustAdaptiveController:
         a_x, a_y = a_body[0] - r * v, a_body[1] + r * u
         accel_ned = np.array([c * a_x - s * a_y, s * a_x + c * a_y, a_body[2]])
         return ControlOutput(n_rps=np.array(n_rps), tau_n=tau, thrust_n=thrust, saturated=np.array(saturated),
-                             accel_cmd_ned=accel_ned)
+                             accel_cmd_ned=accel_ned, beyond_capacity=self.demand_beyond_capacity)
 
     def _weather_force(self, bias_force: np.ndarray | None) -> np.ndarray | None:
         """The force (body frame) the weathervane turns to: the steady part of the demand."""

@@ -64,10 +64,11 @@ def run_closed_loop(cfg, guidance, eta0, duration_s: float, record_period_s: flo
     ticks = int(round(duration_s / dt_s))
     progress_every = max(1, ticks // 100)
     tick_index = 0
+    beyond_capacity_ticks = 0  # the force asked for was more than the thrusters have
     diverged_at = None
 
     def control(t_s: float) -> None:
-        nonlocal tick_index, diverged_at
+        nonlocal tick_index, diverged_at, beyond_capacity_ticks
         i = tick_index
         tick_index += 1
         true_eta = plant.state[:3]
@@ -86,6 +87,7 @@ def run_closed_loop(cfg, guidance, eta0, duration_s: float, record_period_s: flo
             loop.stop()
             return
         metrics.add(t_s, error_m, n_actual, dt_s)
+        beyond_capacity_ticks += out.beyond_capacity
         if i % record_every == 0:
             recording.t_s.append(t_s)
             recording.eta.append(list(true_eta))
@@ -119,5 +121,6 @@ def run_closed_loop(cfg, guidance, eta0, duration_s: float, record_period_s: flo
         wall_time_s=wall_s,
         realtime_factor=simulated_s / wall_s if wall_s > 0 else math.inf,
         estimator_rejected_samples=estimator.rejected_samples,
+        beyond_capacity_fraction=beyond_capacity_ticks / max(1, tick_index),
     )
     return RunResult(summary=summary, recording=recording, diverged=diverged_at is not None, diverged_at_s=diverged_at)

@@ -60,6 +60,7 @@ CAN_FAULT = "can: send failed"
 
 START_MODES = {"hold": None, "station_keeping": Mode.LOITER, "circle": Mode.CIRCLE}
 MANUAL_TIMEOUT_S = 1.0  # sticks older than this count as released
+CAPACITY_CLEAR_S = 1.0  # a beyond-capacity episode ends after this long within capacity
 
 
 class _ManualMap:
@@ -106,6 +107,10 @@ class Daemon:
         self._can_errors_before = 0  # the driver's send_errors when the bus last worked
         self._last = {"nav": None, "ref": None, "n_rps": np.zeros(len(cfg.thrusters.names))}
         self.commands_sent = 0
+        self.beyond_capacity_ticks = 0  # ticks whose force demand was more than the thrusters have
+        self.capacity_episodes = 0
+        self._capacity_episode_since_s: float | None = None
+        self._capacity_last_s = 0.0
         self.latency = SensorToCommandLatency()
         self._fresh_t_s: list[float] = []  # stamps of the samples this tick's command answers
         self.loop: FixedRateLoop | None = None
@@ -226,6 +231,23 @@ class Daemon:
         out = self.pipeline.control(nav, ref, self.dt_s)
         self._send(out.n_rps)
         self.latency.answered(self._fresh_t_s, self.clock.now_s())
+        self._note_capacity(now_s, out.beyond_capacity)
+
+    def _note_capacity(self, now_s: float, beyond: bool) -> None:
+        """An episode of demand beyond the thrusters' capacity: said once when it starts and once
+        when it has been over for CAPACITY_CLEAR_S (a demand hovering at the edge would flap)."""
+        if beyond:
+            self.beyond_capacity_ticks += 1
+            if self._capacity_episode_since_s is None:
+                self._capacity_episode_since_s = now_s
+                self.capacity_episodes += 1
+                self._say(4, "Thrust: demand beyond thruster capacity, allocating the nearest")
+            self._capacity_last_s = now_s
+        elif (self._capacity_episode_since_s is not None
+              and now_s - self._capacity_last_s >= CAPACITY_CLEAR_S):
+            log.info("thrust: demand within capacity again after %.1f s",
+                     self._capacity_last_s - self._capacity_episode_since_s)
+            self._capacity_episode_since_s = None
 
     def _send(self, n_rps) -> None:
         self._last["n_rps"] = n_rps
@@ -370,6 +392,8 @@ class Daemon:
                 log.info("mission item %d reached", seq)
             elif kind == "finished":
                 self._say(6, f"Mission complete (item {seq})")
+        if self.ground is None:
+            self.events.drain()  # no ground link reads them: they must not pile up
 
     def publish_snapshot(self, now_s: float) -> None:
         """The vehicle as the ground-station link sees it (a task of its own: 20 Hz is plenty)."""
@@ -452,7 +476,8 @@ class Daemon:
             "eta": None if nav is None else nav.eta.tolist(), "eta_d": None if ref is None else ref.eta_d.tolist(),
             "n_cmd_rps": np.asarray(self._last["n_rps"]).tolist(),
             "faults": list(self._active_faults) + ([CAN_FAULT] if self._can_fault else []),
-            "warnings": sorted(self.warnings), "sensor_samples_rx": self.subscriber.samples_received,
+            "warnings": sorted(self.warnings), "beyond_capacity": self._capacity_episode_since_s is not None,
+            "sensor_samples_rx": self.subscriber.samples_received,
             "sensor_samples_malformed": self.subscriber.malformed, "can_frames_rx": self.driver.frames_rx,
             "can_bad_frames": self.driver.bad_frames, "can_send_errors": self.driver.send_errors,
             "armed": self.armed, "mode": self.navigator.mode.name, "mission_seq": self.navigator.mission_seq,
@@ -518,6 +543,7 @@ class Daemon:
             "tasks": stats.get("tasks", {}), "armed": self.armed, "mode": self.navigator.mode.name,
             "modes": list(self.mode_log), "reached": list(self.reached), "mission_items": len(self.navigator.mission),
             "mavlink": None if self.ground is None else self.ground.counters(), **self.latency.summary(),
+            "beyond_capacity_ticks": self.beyond_capacity_ticks, "beyond_capacity_episodes": self.capacity_episodes,
         }
 
     def close(self) -> None:
