@@ -214,7 +214,9 @@ class PlantConfig:
     thrust_scale: float = param(1.0, "", "true thrust / nominal", gt=0, le=10)
     reverse_ratio: float = param(1.0, "", "reverse thrust / forward thrust", ge=0, le=2)
     motor_time_constant_s: float = param(0.0, "s", "first-order shaft-speed lag; 0 = none", ge=0)
-    max_shaft_speed_rps: float = param(math.inf, "rps", "shaft-speed limit", gt=0, inf_ok=True)
+    max_shaft_speed_rps: float = param(math.inf, "rps", "shaft-speed limit; the one plant key the "
+                                       "controllers also read: a rated speed is a datasheet fact "
+                                       "(on the vessel, set it to the thrusters' rating)", gt=0, inf_ok=True)
     kt_zero_advance_ratio: float = param(math.inf, "", "advance ratio J at which K_T has fallen "
                                          "to zero; inf = K_T constant", gt=0, inf_ok=True)
     wake_fraction: float = param(0.1, "", "wake fraction w", ge=0, lt=1)
