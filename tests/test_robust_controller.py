@@ -179,12 +179,21 @@ def test_the_gains_learn_only_with_a_bias_estimate():
 def test_the_daemon_says_when_the_demand_is_beyond_the_thrusters(caplog):
     from benchmarks.tick import run_ticks  # a real Daemon's control() in closed loop, virtual CAN
 
+    from autopilot.vehicle import Arm
+
     episode_on = []
+
+    def probe(d):
+        episode_on.append(d._capacity_episode_since_s is not None)
+        if len(episode_on) == 400:  # 4 s in: disarm; thrusters off, so no demand at all
+            d.requests.put(Arm(False))
+
     # 2 rps: the circle's start is far beyond what the thrusters have.
-    _, daemon = run_ticks(4.0, ["plant.max_shaft_speed_rps=2"],
-                          on_tick=lambda d: episode_on.append(d._capacity_episode_since_s is not None))
+    _, daemon = run_ticks(7.0, ["plant.max_shaft_speed_rps=2"], on_tick=probe)
     assert daemon.beyond_capacity_ticks > 0 and daemon.capacity_episodes >= 1
-    assert any(episode_on)
+    assert any(episode_on[:400])
+    # The episode ends once the demand has been gone for CAPACITY_CLEAR_S (1 s), disarmed or not.
+    assert not any(episode_on[-100:]) and not daemon.armed
     assert "Thrust: demand beyond thruster capacity" in caplog.text
     # Said once per episode, not once per tick.
     assert caplog.text.count("demand beyond thruster capacity") == daemon.capacity_episodes

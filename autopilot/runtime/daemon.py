@@ -111,6 +111,7 @@ class Daemon:
         self.capacity_episodes = 0
         self._capacity_episode_since_s: float | None = None
         self._capacity_last_s = 0.0
+        self._beyond_capacity_now = False
         self.latency = SensorToCommandLatency()
         self._fresh_t_s: list[float] = []  # stamps of the samples this tick's command answers
         self.loop: FixedRateLoop | None = None
@@ -196,11 +197,13 @@ class Daemon:
         self._apply_requests(now_s, nav)
         self._auto_start(now_s, nav)
         self._check_gcs(now_s, nav)
+        self._beyond_capacity_now = False  # set by _steer when the controller ran this tick
         if not health.ok:
             self._command_zero(FAULT if self.state != WAITING else WAITING)
         else:
             self.state = ACTIVE
             self._steer(now_s, nav)
+        self._note_capacity(now_s, self._beyond_capacity_now)
         self._publish_events()
 
     def _feed(self, fix, heading) -> None:
@@ -231,7 +234,7 @@ class Daemon:
         out = self.pipeline.control(nav, ref, self.dt_s)
         self._send(out.n_rps)
         self.latency.answered(self._fresh_t_s, self.clock.now_s())
-        self._note_capacity(now_s, out.beyond_capacity)
+        self._beyond_capacity_now = out.beyond_capacity
 
     def _note_capacity(self, now_s: float, beyond: bool) -> None:
         """An episode of demand beyond the thrusters' capacity: said once when it starts and once
