@@ -31,18 +31,17 @@ import math
 
 import numpy as np
 
-from autopilot.estimator import (_DEFAULT_BIAS_STD_MPS2, _DEFAULT_YAW_BIAS_STD_RADPS2, _DT_REL_TOL,
-                                 _RESET_BIAS_STD_MPS2, _RESET_SPEED_STD_MPS, _RESET_YAW_BIAS_STD_RADPS2,
-                                 _RESET_YAW_RATE_STD_RADPS, _UNKNOWN_HEADING_STD_RAD, _UNKNOWN_POSITION_STD_M,
-                                 _body_velocity, _checked_pose, _FilterClock, _quotient_variance,
-                                 wrap_angle_rad)
+from autopilot.estimator import (_DEFAULT_BIAS_STD_MPS2, _DEFAULT_YAW_BIAS_STD_RADPS2, _RESET_BIAS_STD_MPS2,
+                                 _RESET_SPEED_STD_MPS, _RESET_YAW_BIAS_STD_RADPS2, _RESET_YAW_RATE_STD_RADPS,
+                                 _UNKNOWN_HEADING_STD_RAD, _UNKNOWN_POSITION_STD_M, _checked_pose, _input_state)
+from autopilot.decoupled_kalman import PerAxisFixes
 from autopilot.messages import NavState
 
 _X, _Y, _PSI = 0, 1, 2
 _AXES = (_X, _Y, _PSI)
 
 
-class DecoupledInputKalmanEstimator(_FilterClock):
+class DecoupledInputKalmanEstimator(PerAxisFixes):
     """Same constructor, methods and results as `InputKalmanEstimator`; per-axis scalar arithmetic.
 
     Per axis i (x, y, psi): position p[i], rate v[i], bias acceleration b[i]; covariance
@@ -164,38 +163,7 @@ class DecoupledInputKalmanEstimator(_FilterClock):
         self._f_half_dt2_s2 = 0.5 * t2
         self._dt_model_s = dt_s
 
-    # -- measurements ----------------------------------------------------------------------------
-    def update_position(self, t_s: float, x_n_m: float, y_e_m: float) -> None:
-        """Fuse a position fix and, from the second fix on, its difference quotient (Remark 2);
-        see `_PoseFixKalman.update_position` for the quotient's variance."""
-        if not (math.isfinite(t_s) and math.isfinite(x_n_m) and math.isfinite(y_e_m)):
-            self.rejected_samples += 1
-            return
-        self.predict(t_s)
-        last = self._last_fix
-        dt_fix_s = t_s - last[0] if last is not None else 0.0
-        if dt_fix_s > 0.0:
-            if not abs(dt_fix_s - self._dt_R_s) <= _DT_REL_TOL * dt_fix_s:
-                self._vel_var = _quotient_variance(self.velocity_meas_std_mps, self.position_std_m, dt_fix_s)
-                self._dt_R_s = dt_fix_s
-            self._update_position_rate(_X, x_n_m, (x_n_m - last[1]) / dt_fix_s)
-            self._update_position_rate(_Y, y_e_m, (y_e_m - last[2]) / dt_fix_s)
-        else:  # first fix, or a repeated timestamp: no usable quotient
-            self._update_position_only(_X, x_n_m, self._pos_var_m2)
-            self._update_position_only(_Y, y_e_m, self._pos_var_m2)
-        self._last_fix = (t_s, x_n_m, y_e_m)
-
-    def update_heading(self, t_s: float, psi_rad: float) -> None:
-        """Fuse a compass heading (any wrapping); the state's psi stays continuous."""
-        if not (math.isfinite(t_s) and math.isfinite(psi_rad)):
-            self.rejected_samples += 1
-            return
-        self.predict(t_s)
-        psi_state_rad = self.p[_PSI]
-        # The measurement on the 2*pi branch nearest the state, exactly as InputKalmanEstimator.
-        z = psi_state_rad + wrap_angle_rad(psi_rad - psi_state_rad)
-        self._update_position_only(_PSI, z, self._psi_var_rad2)
-
+    # -- measurements (update_position, update_heading: PerAxisFixes) ----------------------------
     def _update_position_rate(self, i: int, z_p: float, z_v: float) -> None:
         r_p, r_v = self._pos_var_m2, self._vel_var
         aa, ab, ac, bb, bc, cc = self.paa[i], self.pab[i], self.pac[i], self.pbb[i], self.pbc[i], self.pcc[i]
@@ -235,25 +203,7 @@ class DecoupledInputKalmanEstimator(_FilterClock):
     # -- output ------------------------------------------------------------------------------------
     def state(self, t_s: float) -> NavState:
         """The estimate at t_s, extrapolated under input plus bias (never backwards); no mutation."""
-        x_n_m, y_e_m, psi_rad = self.p
-        x_dot, y_dot, psi_dot = self.v
-        b_x, b_y, b_psi = self.b
-        t_state_s = self._t_s if self._t_s is not None else t_s
-        if math.isfinite(t_s) and t_s > t_state_s:
-            dt_s = t_s - t_state_s
-            a_x, a_y, a_psi = self._u
-            a_x, a_y, a_psi = a_x + b_x, a_y + b_y, a_psi + b_psi
-            half_dt2 = 0.5 * dt_s * dt_s
-            x_n_m += x_dot * dt_s + a_x * half_dt2
-            y_e_m += y_dot * dt_s + a_y * half_dt2
-            psi_rad += psi_dot * dt_s + a_psi * half_dt2
-            x_dot += a_x * dt_s
-            y_dot += a_y * dt_s
-            psi_dot += a_psi * dt_s
-            t_state_s = t_s
-        return NavState(t_s=t_state_s, eta=np.array([x_n_m, y_e_m, wrap_angle_rad(psi_rad)]),
-                        nu=_body_velocity(psi_rad, x_dot, y_dot, psi_dot),
-                        accel_bias_ned=np.array([b_x, b_y, b_psi]))
+        return _input_state(self._t_s, t_s, self.p, self.v, self.b, self._u)
 
     @property
     def state_vector(self) -> np.ndarray:

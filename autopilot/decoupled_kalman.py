@@ -38,7 +38,45 @@ from autopilot.messages import NavState
 _X, _Y, _PSI = 0, 1, 2
 
 
-class DecoupledKalmanEstimator(_FilterClock):
+class PerAxisFixes(_FilterClock):
+    """What both per-axis filters do with a sample: reject it if not finite, predict to its
+    stamp, and fuse it axis by axis through the subclass's `_update_position_rate(i, z_p, z_v)`
+    (a fix and its difference quotient) and `_update_position_only(i, z, r)` (a first fix, a
+    heading). Needs p, _last_fix, _dt_R_s, _vel_var, _pos_var_m2, _psi_var_rad2."""
+
+    def update_position(self, t_s: float, x_n_m: float, y_e_m: float) -> None:
+        """Fuse a position fix and, from the second fix on, its difference quotient (Remark 2);
+        see `_PoseFixKalman.update_position` for the quotient's variance."""
+        if not (math.isfinite(t_s) and math.isfinite(x_n_m) and math.isfinite(y_e_m)):
+            self.rejected_samples += 1
+            return
+        self.predict(t_s)
+        last = self._last_fix
+        dt_fix_s = t_s - last[0] if last is not None else 0.0
+        if dt_fix_s > 0.0:
+            if not abs(dt_fix_s - self._dt_R_s) <= _DT_REL_TOL * dt_fix_s:
+                self._vel_var = _quotient_variance(self.velocity_meas_std_mps, self.position_std_m, dt_fix_s)
+                self._dt_R_s = dt_fix_s
+            self._update_position_rate(_X, x_n_m, (x_n_m - last[1]) / dt_fix_s)
+            self._update_position_rate(_Y, y_e_m, (y_e_m - last[2]) / dt_fix_s)
+        else:  # first fix, or a repeated timestamp: no usable quotient
+            self._update_position_only(_X, x_n_m, self._pos_var_m2)
+            self._update_position_only(_Y, y_e_m, self._pos_var_m2)
+        self._last_fix = (t_s, x_n_m, y_e_m)
+
+    def update_heading(self, t_s: float, psi_rad: float) -> None:
+        """Fuse a compass heading (any wrapping); the state's psi stays continuous."""
+        if not (math.isfinite(t_s) and math.isfinite(psi_rad)):
+            self.rejected_samples += 1
+            return
+        self.predict(t_s)
+        psi_state_rad = self.p[_PSI]
+        # The measurement on the 2*pi branch nearest the state, exactly as the filterpy references.
+        z = psi_state_rad + wrap_angle_rad(psi_rad - psi_state_rad)
+        self._update_position_only(_PSI, z, self._psi_var_rad2)
+
+
+class DecoupledKalmanEstimator(PerAxisFixes):
     """Same constructor, methods and results as `KalmanEstimator`; per-axis scalar arithmetic.
 
     Per axis i (x, y, psi): position p[i], rate v[i], covariance [[paa[i], pab[i]],
@@ -109,39 +147,8 @@ class DecoupledKalmanEstimator(_FilterClock):
             p[i] += T * v[i]
         self._t_s = t_s
 
-    # -- measurements ----------------------------------------------------------------------------
-    def update_position(self, t_s: float, x_n_m: float, y_e_m: float) -> None:
-        """Fuse a position fix and, from the second fix on, its difference quotient (Remark 2);
-        see `_PoseFixKalman.update_position` for the quotient's variance."""
-        if not (math.isfinite(t_s) and math.isfinite(x_n_m) and math.isfinite(y_e_m)):
-            self.rejected_samples += 1
-            return
-        self.predict(t_s)
-        last = self._last_fix
-        dt_fix_s = t_s - last[0] if last is not None else 0.0
-        if dt_fix_s > 0.0:
-            if not abs(dt_fix_s - self._dt_R_s) <= _DT_REL_TOL * dt_fix_s:
-                self._vel_var = _quotient_variance(self.velocity_meas_std_mps, self.position_std_m, dt_fix_s)
-                self._dt_R_s = dt_fix_s
-            self._update_position_velocity(_X, x_n_m, (x_n_m - last[1]) / dt_fix_s)
-            self._update_position_velocity(_Y, y_e_m, (y_e_m - last[2]) / dt_fix_s)
-        else:  # first fix, or a repeated timestamp: no usable quotient
-            self._update_position_only(_X, x_n_m, self._pos_var_m2)
-            self._update_position_only(_Y, y_e_m, self._pos_var_m2)
-        self._last_fix = (t_s, x_n_m, y_e_m)
-
-    def update_heading(self, t_s: float, psi_rad: float) -> None:
-        """Fuse a compass heading (any wrapping); the state's psi stays continuous."""
-        if not (math.isfinite(t_s) and math.isfinite(psi_rad)):
-            self.rejected_samples += 1
-            return
-        self.predict(t_s)
-        psi_state_rad = self.p[_PSI]
-        # The measurement on the 2*pi branch nearest the state, exactly as KalmanEstimator.
-        z = psi_state_rad + wrap_angle_rad(psi_rad - psi_state_rad)
-        self._update_position_only(_PSI, z, self._psi_var_rad2)
-
-    def _update_position_velocity(self, i: int, z_p: float, z_v: float) -> None:
+    # -- measurements (update_position, update_heading: PerAxisFixes) ----------------------------
+    def _update_position_rate(self, i: int, z_p: float, z_v: float) -> None:
         r_p, r_v = self._pos_var_m2, self._vel_var
         a, b, c = self.paa[i], self.pab[i], self.pbb[i]
         y_p, y_v = z_p - self.p[i], z_v - self.v[i]

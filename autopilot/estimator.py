@@ -79,6 +79,29 @@ def _constant_velocity_state(t_state_s: float | None, t_s: float, x_n_m: float, 
                     nu=_body_velocity(psi_rad, x_dot, y_dot, psi_dot))
 
 
+def _input_state(t_state_s: float | None, t_s: float, pose, rate, bias, accel) -> NavState:
+    """The NavState at t_s of a known-input filter's state [pose, rate, bias] held at t_state_s,
+    extrapolated under the held input plus the bias (never backwards)."""
+    x_n_m, y_e_m, psi_rad = pose
+    x_dot, y_dot, psi_dot = rate
+    b_x, b_y, b_psi = bias
+    t_state_s = t_state_s if t_state_s is not None else t_s
+    if math.isfinite(t_s) and t_s > t_state_s:
+        dt_s = t_s - t_state_s
+        a_x, a_y, a_psi = accel
+        a_x, a_y, a_psi = a_x + b_x, a_y + b_y, a_psi + b_psi
+        half_dt2 = 0.5 * dt_s * dt_s
+        x_n_m += x_dot * dt_s + a_x * half_dt2
+        y_e_m += y_dot * dt_s + a_y * half_dt2
+        psi_rad += psi_dot * dt_s + a_psi * half_dt2
+        x_dot += a_x * dt_s
+        y_dot += a_y * dt_s
+        psi_dot += a_psi * dt_s
+        t_state_s = t_s
+    return NavState(t_s=t_state_s, eta=np.array([x_n_m, y_e_m, wrap_angle_rad(psi_rad)]),
+                    nu=_body_velocity(psi_rad, x_dot, y_dot, psi_dot), accel_bias_ned=np.array([b_x, b_y, b_psi]))
+
+
 class _FilterClock:
     """The time bookkeeping every Kalman estimator shares (filterpy-backed or not): `_t_s` is
     the time the state is at, `_dt_model_s` the step the cached model matrices were built for."""
@@ -379,23 +402,8 @@ class InputKalmanEstimator(_PoseFixKalman):
 
     def state(self, t_s: float) -> NavState:
         """The estimate at t_s, extrapolated under input plus bias (never backwards); no mutation."""
-        x_n_m, y_e_m, psi_rad, x_dot, y_dot, psi_dot, b_x, b_y, b_psi = self._kf.x[:, 0].tolist()
-        t_state_s = self._t_s if self._t_s is not None else t_s
-        if math.isfinite(t_s) and t_s > t_state_s:
-            dt_s = t_s - t_state_s
-            a_x, a_y, a_psi = self._u[:, 0].tolist()
-            a_x, a_y, a_psi = a_x + b_x, a_y + b_y, a_psi + b_psi
-            half_dt2 = 0.5 * dt_s * dt_s
-            x_n_m += x_dot * dt_s + a_x * half_dt2
-            y_e_m += y_dot * dt_s + a_y * half_dt2
-            psi_rad += psi_dot * dt_s + a_psi * half_dt2
-            x_dot += a_x * dt_s
-            y_dot += a_y * dt_s
-            psi_dot += a_psi * dt_s
-            t_state_s = t_s
-        return NavState(t_s=t_state_s, eta=np.array([x_n_m, y_e_m, wrap_angle_rad(psi_rad)]),
-                        nu=_body_velocity(psi_rad, x_dot, y_dot, psi_dot),
-                        accel_bias_ned=np.array([b_x, b_y, b_psi]))
+        x = self._kf.x[:, 0].tolist()
+        return _input_state(self._t_s, t_s, x[0:3], x[3:6], x[6:9], self._u[:, 0].tolist())
 
 
 class DifferenceEstimator:
