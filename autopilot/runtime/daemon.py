@@ -111,7 +111,6 @@ class Daemon:
         self.capacity_episodes = 0
         self._capacity_episode_since_s: float | None = None
         self._capacity_last_s = 0.0
-        self._beyond_capacity_now = False
         self.latency = SensorToCommandLatency()
         self._fresh_t_s: list[float] = []  # stamps of the samples this tick's command answers
         self.loop: FixedRateLoop | None = None
@@ -197,13 +196,13 @@ class Daemon:
         self._apply_requests(now_s, nav)
         self._auto_start(now_s, nav)
         self._check_gcs(now_s, nav)
-        self._beyond_capacity_now = False  # set by _steer when the controller ran this tick
+        beyond_capacity = False
         if not health.ok:
             self._command_zero(FAULT if self.state != WAITING else WAITING)
         else:
             self.state = ACTIVE
-            self._steer(now_s, nav)
-        self._note_capacity(now_s, self._beyond_capacity_now)
+            beyond_capacity = self._steer(now_s, nav)
+        self._note_capacity(now_s, beyond_capacity)
         self._publish_events()
 
     def _feed(self, fix, heading) -> None:
@@ -217,8 +216,9 @@ class Daemon:
             self._used["heading"] = heading
             self._fresh_t_s.append(heading.t_s)
 
-    def _steer(self, now_s: float, nav) -> None:
-        """Armed: the mode's reference through the controller (or the sticks); else zero."""
+    def _steer(self, now_s: float, nav) -> bool:
+        """Armed: the mode's reference through the controller (or the sticks); else zero.
+        True when the controller ran and asked for more force than the thrusters have."""
         ref = self.navigator.reference(nav, now_s) if self.armed else None
         self._last["ref"] = ref
         if self.armed and self.navigator.mode == Mode.MANUAL:
@@ -226,15 +226,15 @@ class Daemon:
             n_rps = self._manual.shaft_speeds(sticks)
             self._send(n_rps)
             self.pipeline.coast()
-            return
+            return False
         if ref is None:
             self.pipeline.coast()
             self._command_zero(ACTIVE)
-            return
+            return False
         out = self.pipeline.control(nav, ref, self.dt_s)
         self._send(out.n_rps)
         self.latency.answered(self._fresh_t_s, self.clock.now_s())
-        self._beyond_capacity_now = out.beyond_capacity
+        return out.beyond_capacity
 
     def _note_capacity(self, now_s: float, beyond: bool) -> None:
         """An episode of demand beyond the thrusters' capacity: said once when it starts and once
