@@ -75,6 +75,14 @@ class PerAxisFixes(_FilterClock):
         z = psi_state_rad + wrap_angle_rad(psi_rad - psi_state_rad)
         self._update_position_only(_PSI, z, self._psi_var_rad2)
 
+    def pose(self) -> tuple[float, float, float]:
+        """[x_n_m, y_e_m, psi_rad] at the filter's own time (psi unwrapped)."""
+        return self.p[_X], self.p[_Y], self.p[_PSI]
+
+    def pose_variances(self) -> tuple[float, float, float]:
+        """Variances of `pose()` [m^2, m^2, rad^2]: what an innovation gate compares against."""
+        return self.paa[_X], self.paa[_Y], self.paa[_PSI]
+
 
 class DecoupledKalmanEstimator(PerAxisFixes):
     """Same constructor, methods and results as `KalmanEstimator`; per-axis scalar arithmetic.

@@ -212,6 +212,16 @@ class _PoseFixKalman(_FilterClock):
         self._z_psi[0, 0] = psi_state_rad + wrap_angle_rad(psi_rad - psi_state_rad)
         self._kf.update(self._z_psi, R=self._R_psi, H=self._H_psi)
 
+    def pose(self) -> tuple[float, float, float]:
+        """[x_n_m, y_e_m, psi_rad] at the filter's own time (psi unwrapped)."""
+        x = self._kf.x
+        return float(x[0, 0]), float(x[1, 0]), float(x[2, 0])
+
+    def pose_variances(self) -> tuple[float, float, float]:
+        """Variances of `pose()` [m^2, m^2, rad^2]: what an innovation gate compares against."""
+        P = self._kf.P
+        return float(P[0, 0]), float(P[1, 1]), float(P[2, 2])
+
     @property
     def covariance(self) -> np.ndarray:
         """Copy of the state covariance (6x6 or 9x9, for logging and tests)."""
@@ -451,6 +461,14 @@ class DifferenceEstimator:
             self._r_radps = wrap_angle_rad(psi_rad - self._psi_rad) / (t_s - self._t_psi_s)
         self._psi_rad, self._t_psi_s = wrap_angle_rad(psi_rad), t_s
         self.predict(t_s)
+
+    def pose(self) -> tuple[float, float, float]:
+        return self._x_n_m, self._y_e_m, self._psi_rad
+
+    def pose_variances(self) -> tuple[float, float, float]:
+        """No covariance: the latest measurements are taken as exact (a gate then uses the
+        measurement noise alone)."""
+        return 0.0, 0.0, 0.0
 
     def state(self, t_s: float) -> NavState:
         return NavState(t_s=t_s, eta=np.array([self._x_n_m, self._y_e_m, self._psi_rad]),

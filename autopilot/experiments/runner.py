@@ -10,7 +10,7 @@ from typing import Callable
 import numpy as np
 
 from autopilot.controllers import ESTIMATORS, make_controller
-from autopilot.estimator import make_estimator
+from autopilot.integrity import make_checked_estimator
 from autopilot.experiments.metrics import TrackingMetrics
 from autopilot.pipeline import ControlPipeline
 from autopilot.runtime.clock import SimulatedClock
@@ -55,7 +55,7 @@ def run_closed_loop(cfg, guidance, eta0, duration_s: float, record_period_s: flo
     dt_s = 1.0 / cfg.loop.rate_hz
     plant = Plant(cfg, eta0=eta0)
     sensors = SensorSuite(cfg.sensors)
-    estimator = make_estimator(cfg.estimator, auto=ESTIMATORS[cfg.controller.type])
+    estimator = make_checked_estimator(cfg.estimator, auto=ESTIMATORS[cfg.controller.type])
     estimator.reset(0.0, np.array(eta0, dtype=float))
     pipeline = ControlPipeline(estimator, guidance, make_controller(cfg, dt_s))
     metrics = TrackingMetrics(duration_s)
@@ -121,6 +121,9 @@ def run_closed_loop(cfg, guidance, eta0, duration_s: float, record_period_s: flo
         wall_time_s=wall_s,
         realtime_factor=simulated_s / wall_s if wall_s > 0 else math.inf,
         estimator_rejected_samples=estimator.rejected_samples,
+        estimator_gate_rejections={"position": estimator.position.rejected, "heading": estimator.heading.rejected,
+                                   "resets": estimator.position.resets + estimator.heading.resets
+                                   + estimator.inconsistent_resets},
         beyond_capacity_fraction=beyond_capacity_ticks / max(1, tick_index),
     )
     return RunResult(summary=summary, recording=recording, diverged=diverged_at is not None, diverged_at_s=diverged_at)
