@@ -1,8 +1,11 @@
 """Failsafe decisions, pure: given what the mailboxes hold and how old it is, what is wrong.
 
-A fault stops the thrusters (the daemon commands zero) until fresh, finite data returns. A
-silent ESC is a warning: it is reported, the other thrusters keep working (a boat that loses a
-bow thruster can still be steered home).
+A sensor fault stops the thrusters (the daemon commands zero) until fresh, finite data returns.
+The mailboxes hold only samples that passed the link's checks (drivers/sensor_link.py), so a
+stream of rejected samples shows here as a stale sensor, named after why its newest sample was
+rejected ("position: not finite", "heading: stamped in the future"). A silent ESC is a warning:
+it is reported, the other thrusters keep working (a boat that loses a bow thruster can still be
+steered home).
 """
 from __future__ import annotations
 
@@ -21,18 +24,21 @@ class Health:
 
 
 def assess(now_s: float, sensors: dict, esc_status_times, *, sensor_timeout_s: float,
-           esc_timeout_s: float, thruster_names) -> Health:
+           esc_timeout_s: float, thruster_names, rejections: dict | None = None) -> Health:
     """What is wrong right now.
 
     sensors: name -> (latest sample or None, receive time or None); esc_status_times: per
-    thruster, the receive time of its last esc.Status, None if it never reported.
+    thruster, the receive time of its last esc.Status, None if it never reported; rejections:
+    name -> why the newest sample on that topic was rejected (None if it was accepted).
     """
     faults = []
+    rejections = rejections or {}
     for name, (sample, received_s) in sensors.items():
+        why = rejections.get(name)
         if sample is None:
-            faults.append(f"{name}: no data")
+            faults.append(f"{name}: {why or 'no data'}")
         elif now_s - received_s > sensor_timeout_s:
-            faults.append(f"{name}: stale")
+            faults.append(f"{name}: {why or 'stale'}")
         elif not _finite(sample):
             faults.append(f"{name}: not finite")
     warnings = [f"esc {i} ({name}): silent" for i, (name, t) in enumerate(zip(thruster_names, esc_status_times))
