@@ -15,7 +15,18 @@ class PseudoInverseAllocator:
         self.pinv = self.configuration.T @ np.linalg.inv(self.configuration @ self.configuration.T)
 
     def allocate(self, tau: np.ndarray) -> np.ndarray:
+        require_finite_demand(tau)
         return self.pinv @ tau
+
+
+class NonFiniteDemand(ValueError):
+    """A force demand with NaN or inf in it: a fault for the caller (zero thrust), never thrust."""
+
+
+def require_finite_demand(tau) -> None:
+    x, y, n = (float(v) for v in tau)
+    if not (math.isfinite(x) and math.isfinite(y) and math.isfinite(n)):
+        raise NonFiniteDemand(f"tau must be finite, got [{x}, {y}, {n}]")
 
 
 def thrust_to_shaft_speed(thrust_n: np.ndarray, gain_n_per_rps2: np.ndarray) -> np.ndarray:
@@ -196,9 +207,8 @@ class ConstrainedAllocator:
             raise ValueError(f"tau must have shape (3,), got {tau.shape}")
         if lower.shape != (m,) or upper.shape != (m,):
             raise ValueError(f"thrust limits must have shape ({m},), got {lower.shape} and {upper.shape}")
+        require_finite_demand(tau)
         t = tau.tolist()
-        if not (math.isfinite(t[0]) and math.isfinite(t[1]) and math.isfinite(t[2])):
-            raise ValueError(f"tau must be finite, got {tau}")
         lo, hi = lower.tolist(), upper.tolist()
         for l_i, u_i in zip(lo, hi):
             if not (l_i <= u_i and l_i < _INF and u_i > -_INF):  # (NaN fails every comparison)

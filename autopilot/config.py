@@ -196,6 +196,16 @@ class EstimatorConfig:
                                  "acceleration", gt=0)
     yaw_bias_std_radps2: float = param(0.01, "rad/s^2/sqrt(s)", "kalman_input: random walk of the "
                                        "yaw bias", gt=0)
+    gate_sigma: float = param(5.0, "", "innovation gate in standard deviations: a position or heading "
+                              "sample further from the estimate than this is rejected (EKF2's default)",
+                              ge=1, le=100)
+    glitch_reset_s: float = param(5.0, "s", "samples that have disagreed with the estimate for this "
+                                  "long, with none accepted, are believed: the estimate is reset to them",
+                                  gt=0, le=600)
+    max_speed_mps: float = param(5.0, "m/s", "an estimate faster than this is inconsistent: it is "
+                                 "reset to the last accepted samples", gt=0)
+    max_yaw_rate_radps: float = param(3.0, "rad/s", "an estimated yaw rate beyond this is "
+                                      "inconsistent: it is reset to the last accepted samples", gt=0)
 
 
 @dataclass(frozen=True)
@@ -291,14 +301,27 @@ class LinkConfig:
                                  "listens here, the daemon connects")
     telemetry_endpoint: str = param("tcp/127.0.0.1:7449", "", "the daemon listens here for tools "
                                     "that watch its telemetry (Zenoh peers do not relay)")
+    max_payload_bytes: int = param(4096, "B", "a sensor sample larger than this is dropped before it is "
+                                   "decoded (a sample is about 60 bytes)", ge=64, le=1048576)
 
 
 @dataclass(frozen=True)
 class FailsafeConfig:
-    """What puts the daemon in its fault state (thrusters at zero)."""
+    """What puts the daemon in its fault state: stale or implausible sensors, an unhealthy estimate."""
 
     sensor_timeout_s: float = param(0.5, "s", "a position fix or heading older than this is "
                                     "stale", gt=0)
+    max_future_s: float = param(0.05, "s", "a sample stamped later than now by more than this is "
+                                "rejected (stamps are the host's CLOCK_MONOTONIC)", ge=0, le=10)
+    estimate_timeout_s: float = param(1.0, "s", "FS_EKF_TIMEOUT: no position or heading accepted by "
+                                      "the estimator's gates for this long makes the estimate unhealthy "
+                                      "(a fault)", gt=0, le=60)
+    estimate_action: str = param("dead_reckon", "", "FS_EKF_ACTION: what an unhealthy estimate does "
+                                 "while armed: stop (thrusters at zero) or dead_reckon (station keeping "
+                                 "where the estimate went bad, on the prediction, for "
+                                 "failsafe.dead_reckon_s, then stop)", choices=("stop", "dead_reckon"))
+    dead_reckon_s: float = param(5.0, "s", "FS_EKF_DR_TIME: longest station keeping on dead reckoning "
+                                 "before the thrusters stop", ge=0, le=60)
 
 
 @dataclass(frozen=True)

@@ -45,6 +45,9 @@ class VehicleHealth:
     warnings: tuple[str, ...] = ()
     home_set: bool = False
     mission_items: int = 0
+    position_ok: bool = False  # a fresh, finite position the estimator accepts
+    heading_ok: bool = False  # a fresh, finite heading the estimator accepts
+    estimate_ok: bool = False  # the estimate is healthy (the estimate failsafe is not active)
 
 
 def prearm_failures(health: VehicleHealth, mode: Mode) -> list[str]:
@@ -52,6 +55,11 @@ def prearm_failures(health: VehicleHealth, mode: Mode) -> list[str]:
     failures = []
     if not health.sensors_fresh:
         failures.append("position or heading not fresh")
+    else:  # fresh, but are they believed? (an unhealthy estimate is in faults already)
+        if not health.position_ok:
+            failures.append("position glitch")
+        if not health.heading_ok:
+            failures.append("heading glitch")
     if not health.escs_alive:
         failures.append("ESCs silent")
     failures.extend(health.faults)

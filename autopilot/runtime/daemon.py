@@ -9,7 +9,10 @@ guide -> control and writes esc.RawCommand; otherwise it commands zero. States:
 
     waiting  no fresh position and heading yet: thrusters at zero
     active   estimating (and controlling when armed)
-    fault    a sensor is stale or not finite: thrusters at zero until fresh data returns
+    fault    a sensor is stale or its samples are rejected: thrusters at zero until fresh data
+             returns; or the estimate is unhealthy (no sample accepted by the estimator's
+             gates for failsafe.estimate_timeout_s, or an inconsistent state): FS_EKF_ACTION,
+             station keeping on dead reckoning for failsafe.dead_reckon_s, or zero thrust
 
 Modes and arming are autopilot/modes.py's (ArduPilot Rover's numbers). A CAN send failure (the bus
 refused a frame, e.g. its interface is down) is a fault episode of its own, "can: send failed",
@@ -29,12 +32,13 @@ from pathlib import Path
 import numpy as np
 
 from autopilot import vehicle as v
-from autopilot.allocation import PseudoInverseAllocator, saturate, thrust_to_shaft_speed
+from autopilot.allocation import NonFiniteDemand, PseudoInverseAllocator, saturate, thrust_to_shaft_speed
 from autopilot.controllers import ESTIMATORS, estimator_for, make_controller
-from autopilot.estimator import make_estimator
+from autopilot.integrity import make_checked_estimator
 from autopilot.mavlink.params import ParamStore, apply_stored
 from autopilot.mission.geo import LocalFrame
 from autopilot.mission.items import Limits
+from autopilot.messages import Reference
 from autopilot.mission.store import MissionStore
 from autopilot.modes import GcsFailsafe, Mode, VehicleHealth, mode_refusal, prearm_failures
 from autopilot.pipeline import ControlPipeline
@@ -56,6 +60,7 @@ log = logging.getLogger("autopilot")
 WAITING, ACTIVE, FAULT = "waiting", "active", "fault"
 SENSORS = ("position", "heading")
 CAN_FAULT = "can: send failed"
+CONTROL_FAULT = "control: non-finite demand"
 
 
 START_MODES = {"hold": None, "station_keeping": Mode.LOITER, "circle": Mode.CIRCLE}
@@ -103,6 +108,11 @@ class Daemon:
         self.guidance_t0_s: float | None = None  # when the start mode (or the last mode) began
         self._used = {name: None for name in SENSORS}  # the sample objects already fed in
         self._active_faults: tuple[str, ...] = ()
+        self._sensor_fault = False  # last tick's sensors were stale or rejected: restart the estimator
+        self._dead_reckon_since_s: float | None = None  # when the estimate went unhealthy
+        self._dead_reckon_eta: np.ndarray | None = None  # where station keeping holds meanwhile
+        self._control_fault = False
+        self.estimator_events: deque[dict] = deque(maxlen=1000)  # glitches and resets, for the report
         self._can_fault = False
         self._can_errors_before = 0  # the driver's send_errors when the bus last worked
         self._last = {"nav": None, "ref": None, "n_rps": np.zeros(len(cfg.thrusters.names))}
@@ -135,7 +145,10 @@ class Daemon:
         self.session = self.subscriber = self.telemetry = self.driver = None
         try:
             self.session = open_session(connect=[cfg.link.sensor_endpoint], listen=[cfg.link.telemetry_endpoint])
-            self.subscriber = SensorSubscriber(self.session, cfg.link.vessel_id, self.mailboxes, self.clock)
+            self.subscriber = SensorSubscriber(self.session, cfg.link.vessel_id, self.mailboxes, self.clock,
+                                               max_age_s=cfg.failsafe.sensor_timeout_s,
+                                               max_future_s=cfg.failsafe.max_future_s,
+                                               max_payload_bytes=cfg.link.max_payload_bytes)
             self.telemetry = Publisher(self.session, cfg.link.vessel_id)
             self.driver = ThrusterDriver(open_bus(cfg.can, role="autopilot"), cfg.can.node_id, cfg.esc.indices,
                                          cfg.esc.full_scale_rps, self.clock)
@@ -181,29 +194,93 @@ class Daemon:
         self._note_can(now_s)
         samples = {name: self.mailboxes[name].get() for name in SENSORS}
         health = assess(now_s, samples, self.driver.status_times(), sensor_timeout_s=self.cfg.failsafe.sensor_timeout_s,
-                        esc_timeout_s=self.cfg.esc.status_timeout_s, thruster_names=self.cfg.thrusters.names)
-        self._note_health(now_s, health)
-        nav = None
+                        esc_timeout_s=self.cfg.esc.status_timeout_s, thruster_names=self.cfg.thrusters.names,
+                        rejections=self.subscriber.latest_rejection)
+        nav = estimate = None
         if health.ok:
             fix, heading = samples["position"][0], samples["heading"][0]
-            if self.pipeline is None or self.state == FAULT:
+            if self.pipeline is None or self._sensor_fault:
                 self._start(now_s, fix, heading)
             self._feed(fix, heading)
             nav = self.pipeline.estimate(now_s)
+            estimate = self._check_estimate(now_s)
+            if not estimate.ok:
+                health = replace(health, faults=(f"estimate: {estimate.reason}",))
             self._last["nav"] = nav
+        self._sensor_fault = estimate is None and self.pipeline is not None
+        self._note_health(now_s, health)
         self._health = VehicleHealth(sensors_fresh=nav is not None, escs_alive=not health.warnings,
-                                     faults=tuple(health.faults), warnings=tuple(health.warnings))
+                                     faults=tuple(health.faults), warnings=tuple(health.warnings),
+                                     position_ok=estimate is not None and not estimate.position_glitch,
+                                     heading_ok=estimate is not None and not estimate.heading_glitch,
+                                     estimate_ok=estimate is not None and estimate.ok)
         self._apply_requests(now_s, nav)
         self._auto_start(now_s, nav)
         self._check_gcs(now_s, nav)
         beyond_capacity = False
-        if not health.ok:
+        if estimate is None:
             self._command_zero(FAULT if self.state != WAITING else WAITING)
+        elif not estimate.ok:
+            self.state = FAULT
+            beyond_capacity = self._dead_reckon(now_s, nav)
         else:
             self.state = ACTIVE
+            self._dead_reckon_since_s = None
             beyond_capacity = self._steer(now_s, nav)
         self._note_capacity(now_s, beyond_capacity)
         self._publish_events()
+
+    def _check_estimate(self, now_s: float):
+        """The estimator's glitch and reset events as STATUSTEXT, and its health now."""
+        estimator = self.pipeline.estimator
+        for event in estimator.events():
+            self._say(event.severity, event.text)
+            if event.kind in ("glitch", "reset", "inconsistent"):
+                self.estimator_events.append({"t_s": now_s, "kind": event.kind, "channel": event.channel,
+                                              "text": event.text})
+        return estimator.health(now_s, self.cfg.failsafe.estimate_timeout_s)
+
+    def _dead_reckon(self, now_s: float, nav) -> bool:
+        """FS_EKF_ACTION while the estimate is unhealthy: hold the position where it went bad on
+        the prediction for at most failsafe.dead_reckon_s (only where the mode was controlling),
+        else zero thrust. True when the demand was beyond capacity."""
+        fs = self.cfg.failsafe
+        if self._dead_reckon_since_s is None:
+            self._dead_reckon_since_s, self._dead_reckon_eta = now_s, np.array(nav.eta, dtype=float)
+        controlling = (self.armed and self._last["ref"] is not None and self.navigator.mode != Mode.MANUAL)
+        if not (fs.estimate_action == "dead_reckon" and controlling
+                and now_s - self._dead_reckon_since_s <= fs.dead_reckon_s):
+            self._last["ref"] = None
+            self.pipeline.coast()
+            self._command_zero(FAULT)
+            return False
+        ref = Reference(t_s=now_s, eta_d=self._dead_reckon_eta, eta_d_dot=np.zeros(3))
+        self._last["ref"] = ref
+        return self._control(nav, ref)
+
+    def _control(self, nav, ref) -> bool:
+        """Controller -> thrusters. A non-finite demand or command is a fault with zero thrust
+        and a fresh controller (what it learned may be what went non-finite), never thrust and
+        never an exception. True when the demand was beyond capacity."""
+        try:
+            out = self.pipeline.control(nav, ref, self.dt_s)
+            finite = all(math.isfinite(x) for x in out.n_rps.tolist())
+        except NonFiniteDemand:
+            finite = False
+        if not finite:
+            if not self._control_fault:
+                self.faults.append({"t_s": self.clock.now_s(), "reason": CONTROL_FAULT})
+                log.error("FAULT: %s: thrusters stopped, controller reset", CONTROL_FAULT)
+                self.events.put(v.StatusText(2, f"Fault: {CONTROL_FAULT}: thrusters stopped"))
+            self._control_fault = True
+            self.pipeline.controller.reset()
+            self.pipeline.coast()
+            self._command_zero(self.state)
+            return False
+        self._control_fault = False
+        self._send(out.n_rps)
+        self.latency.answered(self._fresh_t_s, self.clock.now_s())
+        return out.beyond_capacity
 
     def _feed(self, fix, heading) -> None:
         self._fresh_t_s = []
@@ -231,10 +308,7 @@ class Daemon:
             self.pipeline.coast()
             self._command_zero(ACTIVE)
             return False
-        out = self.pipeline.control(nav, ref, self.dt_s)
-        self._send(out.n_rps)
-        self.latency.answered(self._fresh_t_s, self.clock.now_s())
-        return out.beyond_capacity
+        return self._control(nav, ref)
 
     def _note_capacity(self, now_s: float, beyond: bool) -> None:
         """An episode of demand beyond the thrusters' capacity: said once when it starts and once
@@ -260,7 +334,7 @@ class Daemon:
     def _start(self, now_s: float, fix, heading) -> None:
         """(Re)start estimation from the fresh samples; the controller keeps what it learned."""
         eta = np.array([fix.x_n_m, fix.y_e_m, heading.psi_rad])
-        estimator = make_estimator(self.cfg.estimator, auto=ESTIMATORS[self.cfg.controller.type])
+        estimator = make_checked_estimator(self.cfg.estimator, auto=ESTIMATORS[self.cfg.controller.type])
         estimator.reset(max(fix.t_s, heading.t_s), eta)
         if self.pipeline is None:
             self.pipeline = ControlPipeline(estimator, None, make_controller(self.cfg, self.dt_s))
@@ -444,10 +518,17 @@ class Daemon:
         if new_faults and self.pipeline is not None:
             for reason in new_faults:
                 self.faults.append({"t_s": now_s, "reason": reason})
-                log.error("FAULT: %s: thrusters stopped", reason)
-                self.events.put(v.StatusText(2, f"Fault: {reason}: thrusters stopped"))
+                consequence = ("dead reckoning, station keeping for at most "
+                               f"{self.cfg.failsafe.dead_reckon_s:g} s, then thrusters stopped"
+                               if reason.startswith("estimate") and self.cfg.failsafe.estimate_action == "dead_reckon"
+                               else "thrusters stopped")
+                log.error("FAULT: %s: %s", reason, consequence)
+                self.events.put(v.StatusText(2, f"Fault: {reason}: {consequence}"))
         if self._active_faults and not health.faults and self.pipeline is not None:
-            self.events.put(v.StatusText(5, "Sensors fresh again"))
+            cleared = ("Estimate healthy again" if all(f.startswith("estimate") for f in self._active_faults)
+                       else "Sensors fresh again")
+            log.warning("%s", cleared)
+            self.events.put(v.StatusText(5, cleared))
         self._active_faults = health.faults
         for warning in set(health.warnings) - self.warnings:
             log.warning("%s", warning)
@@ -478,15 +559,25 @@ class Daemon:
             "t_s": now_s, "state": self.state, "guidance": self.guidance_name, "guidance_t0_s": self.guidance_t0_s,
             "eta": None if nav is None else nav.eta.tolist(), "eta_d": None if ref is None else ref.eta_d.tolist(),
             "n_cmd_rps": np.asarray(self._last["n_rps"]).tolist(),
-            "faults": list(self._active_faults) + ([CAN_FAULT] if self._can_fault else []),
+            "faults": self._current_faults(),
             "warnings": sorted(self.warnings), "beyond_capacity": self._capacity_episode_since_s is not None,
             "sensor_samples_rx": self.subscriber.samples_received,
-            "sensor_samples_malformed": self.subscriber.malformed, "can_frames_rx": self.driver.frames_rx,
+            "sensor_samples_malformed": self.subscriber.malformed,
+            "sensor_samples_rejected": self.subscriber.rejected_by_kind(),
+            "estimator": self._estimator_summary(now_s), "can_frames_rx": self.driver.frames_rx,
             "can_bad_frames": self.driver.bad_frames, "can_send_errors": self.driver.send_errors,
             "armed": self.armed, "mode": self.navigator.mode.name, "mission_seq": self.navigator.mission_seq,
             "mission_items": len(self.navigator.mission), "mission_finished": self.navigator.mission_finished,
             "reached": list(self.reached)[-20:], "leg": type(leg).__name__ if leg is not None else None,
             "leg_t0_s": getattr(leg, "t0_s", None)})
+
+    def _current_faults(self) -> list[str]:
+        return (list(self._active_faults) + ([CAN_FAULT] if self._can_fault else [])
+                + ([CONTROL_FAULT] if self._control_fault else []))
+
+    def _estimator_summary(self, now_s: float) -> dict | None:
+        """Innovations, test ratios, ages of the last accepted samples, rejections and resets."""
+        return None if self.pipeline is None else self.pipeline.estimator.summary(now_s)
 
     def watchdog(self, now_s: float) -> None:
         self.notifier.watchdog()
@@ -540,7 +631,10 @@ class Daemon:
             "can_frames_rx": self.driver.frames_rx, "can_bad_frames": self.driver.bad_frames,
             "can_bad_frame_kinds": {k: v for k, v in self.driver.reassembler.counters.items() if v and k != "decoded"},
             "can_send_errors": self.driver.send_errors, "sensor_samples_rx": self.subscriber.samples_received,
-            "sensor_samples_malformed": self.subscriber.malformed, "faults": self.faults,
+            "sensor_samples_malformed": self.subscriber.malformed,
+            "sensor_samples_rejected": self.subscriber.rejected_by_kind(),
+            "estimator": self._estimator_summary(self.clock.now_s()),
+            "estimator_events": list(self.estimator_events), "faults": self.faults,
             "warnings": sorted(self.warnings), "state": self.state, "guidance": self.guidance_name,
             "guidance_t0_s": self.guidance_t0_s, "commands_sent": self.commands_sent,
             "tasks": stats.get("tasks", {}), "armed": self.armed, "mode": self.navigator.mode.name,
