@@ -23,7 +23,7 @@ ESC_TIMEOUT_S = 0.5
 class Bench:
     """One simulator, one daemon, and the tools a bench engineer would attach."""
 
-    def __init__(self, tmp_path, guidance="circle", with_simulator=True, extra=(), daemon_env=None):
+    def __init__(self, tmp_path, guidance="circle", with_simulator=True, extra=(), daemon_env=None, daemon_args=()):
         self.overrides = bench_overrides(extra, state_dir=tmp_path / "state")
         self.guidance, self.with_simulator = guidance, with_simulator
         self.vessel = value(self.overrides, "link.vessel_id")
@@ -38,7 +38,8 @@ class Bench:
             from drivers.zenoh_session import open_session
 
             self.session = open_session(listen=[sensor_ep], connect=[telemetry_ep])
-        self.daemon = spawn("autopilot.cli", ["run", "--guidance", guidance], self.overrides, tmp_path / "autopilot.log",
+        self.daemon = spawn("autopilot.cli", ["run", "--guidance", guidance, *daemon_args], self.overrides,
+                            tmp_path / "autopilot.log",
                             env_extra=daemon_env)
         self.truth = Watch(self.session, key(self.vessel, "truth"))
         self.telemetry = Watch(self.session, key(self.vessel, "telemetry"))
