@@ -6,26 +6,45 @@ measured from north towards east (radians), body velocities are surge u (forward
 """
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import numpy as np
 
 
+# GPS_FIX_TYPE (MAVLink): what a position fix is worth.
+FIX_NONE, FIX_2D, FIX_3D, FIX_DGPS, FIX_RTK_FLOAT, FIX_RTK_FIXED = 1, 2, 3, 4, 5, 6
+
+
 @dataclass(frozen=True, slots=True)
 class PositionFix:
-    """A position sample in the local frame; NaN when the receiver has no fix."""
+    """A position sample in the local frame; NaN when the receiver has no fix.
+
+    Its quality as the wire reports it: std_m, the horizontal accuracy (1 sigma, m; NaN when the
+    wire has none: the estimator then assumes estimator.position_std_m), the GPS_FIX_TYPE and the
+    satellites used (-1: unknown; a motion-capture system has none).
+    """
 
     t_s: float
     x_n_m: float
     y_e_m: float
+    std_m: float = math.nan
+    fix_type: int = FIX_3D
+    satellites: int = -1
+
+    VALUES = ("t_s", "x_n_m", "y_e_m")  # the fields that must be finite for the sample to count
 
 
 @dataclass(frozen=True, slots=True)
 class HeadingSample:
-    """A compass heading sample (radians, wrapped to (-pi, pi])."""
+    """A compass heading sample (radians, wrapped to (-pi, pi]); std_rad its reported accuracy
+    (NaN: the estimator assumes estimator.heading_std_rad)."""
 
     t_s: float
     psi_rad: float
+    std_rad: float = math.nan
+
+    VALUES = ("t_s", "psi_rad")
 
 
 @dataclass(frozen=True, slots=True)

@@ -11,12 +11,9 @@ Payloads are UTF-8 JSON objects; `t_s` is the sample time on CLOCK_MONOTONIC of 
 sensor bridge runs on the vessel's computer, beside the daemon). NaN is a legal value meaning
 "no measurement" (JSON's NaN token). Anything that does not parse is counted and dropped.
 
-Before a sample reaches its mailbox the subscriber checks its size (before decoding: a padded
-10 MB sample must not cost the loop its ticks), its values (NaN or inf: no measurement) and its
-time: stamped later than now (beyond a small tolerance), older than the sensor timeout, or not
-later than the last sample accepted on that topic. A rejected sample is counted by topic and
-reason and never fused; the mailbox keeps the last good one, which then goes stale, so a
-stream of bad samples is a sensor fault named after why they were rejected.
+The subscriber drops a payload larger than link.max_payload_bytes before decoding it (a padded
+10 MB sample must not cost the loop its ticks); every decoded sample then passes the sensor
+front end's checks (drivers/sensor_intake.py) on its way to the mailbox.
 """
 from __future__ import annotations
 
@@ -26,6 +23,7 @@ import threading
 from dataclasses import dataclass
 
 from autopilot.messages import HeadingSample, PositionFix
+from drivers.sensor_intake import OVERSIZE, SampleIntake
 
 SENSOR_TOPICS = {"position": ("x_n_m", "y_e_m"), "heading": ("psi_rad",), "yaw_rate": ("r_radps",)}
 
@@ -34,6 +32,8 @@ SENSOR_TOPICS = {"position": ("x_n_m", "y_e_m"), "heading": ("psi_rad",), "yaw_r
 class YawRateSample:
     t_s: float
     r_radps: float
+
+    VALUES = ("t_s", "r_radps")
 
 
 class SampleError(ValueError):
@@ -75,55 +75,27 @@ def decode_sample(sensor: str, payload: bytes):
     return {"position": PositionFix, "heading": HeadingSample, "yaw_rate": YawRateSample}[sensor](*values)
 
 
-NOT_FINITE, FUTURE, TOO_OLD, OUT_OF_ORDER, OVERSIZE = ("not finite", "stamped in the future", "too old",
-                                                       "out of order", "oversize")
-
-
-def stamp_rejection(sample, now_s: float, last_t_s: float | None, *, max_age_s: float,
-                    max_future_s: float) -> str | None:
-    """Why a decoded sample may not be fused (None: it may). Pure."""
-    if not all(math.isfinite(getattr(sample, name)) for name in sample.__slots__):
-        return NOT_FINITE
-    if sample.t_s > now_s + max_future_s:
-        return FUTURE
-    if now_s - sample.t_s > max_age_s:
-        return TOO_OLD
-    if last_t_s is not None and sample.t_s <= last_t_s:
-        return OUT_OF_ORDER
-    return None
-
-
 class SensorSubscriber:
-    """Declares one subscriber per sensor; each sample that passes its checks goes into its mailbox.
+    """The Zenoh JSON backend: one subscriber per sensor, each decoded sample offered to the
+    intake (drivers/sensor_intake.py), which checks it and fills the mailbox. `malformed` counts
+    payloads that are not samples at all."""
 
-    `rejected[sensor][reason]` counts the rest; `latest_rejection[sensor]` is why the newest
-    sample on that topic was rejected (None once one is accepted), for the fault's name.
-    """
-
-    def __init__(self, session, vessel_id: str, mailboxes: dict, clock, *, max_age_s: float = 0.5,
-                 max_future_s: float = 0.05, max_payload_bytes: int = 4096):
-        self.mailboxes = mailboxes
-        self.clock = clock
-        self.max_age_s, self.max_future_s = float(max_age_s), float(max_future_s)
+    def __init__(self, session, vessel_id: str, intake: SampleIntake, *, max_payload_bytes: int = 4096):
+        self.intake = intake
         self.max_payload_bytes = int(max_payload_bytes)
-        self.received = {sensor: 0 for sensor in mailboxes}
-        self.rejected = {sensor: dict.fromkeys((NOT_FINITE, FUTURE, TOO_OLD, OUT_OF_ORDER, OVERSIZE), 0)
-                         for sensor in mailboxes}
-        self.latest_rejection: dict[str, str | None] = dict.fromkeys(mailboxes)
-        self._last_t_s: dict[str, float | None] = dict.fromkeys(mailboxes)
         self.malformed = 0
         self.last_error = ""
         self._lock = threading.Lock()
         self._subscribers = [
             session.declare_subscriber(sensor_key(vessel_id, sensor), self._callback(sensor))
-            for sensor in mailboxes
+            for sensor in intake.mailboxes
         ]
 
     def _callback(self, sensor: str):
         def on_sample(sample) -> None:
             payload = sample.payload
             if len(payload) > self.max_payload_bytes:  # before any copy or parse
-                self._reject(sensor, OVERSIZE)
+                self.intake.reject(sensor, OVERSIZE)
                 return
             try:
                 message = decode_sample(sensor, payload.to_bytes())
@@ -132,39 +104,9 @@ class SensorSubscriber:
                     self.malformed += 1
                     self.last_error = str(exc)
                 return
-            now_s = self.clock.now_s()
-            with self._lock:
-                reason = stamp_rejection(message, now_s, self._last_t_s[sensor], max_age_s=self.max_age_s,
-                                         max_future_s=self.max_future_s)
-                if reason is None:  # under the lock: mailbox order is stamp order
-                    self._last_t_s[sensor] = message.t_s
-                    self.latest_rejection[sensor] = None
-                    self.received[sensor] += 1
-                    self.mailboxes[sensor].put(message, now_s)
-            if reason is not None:
-                self._reject(sensor, reason)
+            self.intake.offer(sensor, message)
 
         return on_sample
-
-    def _reject(self, sensor: str, reason: str) -> None:
-        with self._lock:
-            self.rejected[sensor][reason] += 1
-            self.latest_rejection[sensor] = reason
-
-    @property
-    def samples_rejected(self) -> int:
-        with self._lock:
-            return sum(sum(kinds.values()) for kinds in self.rejected.values())
-
-    def rejected_by_kind(self) -> dict:
-        """{sensor: {reason: count}} without the zero counts."""
-        with self._lock:
-            return {sensor: {k: n for k, n in kinds.items() if n} for sensor, kinds in self.rejected.items()
-                    if any(kinds.values())}
-
-    @property
-    def samples_received(self) -> int:
-        return sum(self.received.values())
 
     def close(self) -> None:
         for subscriber in self._subscribers:

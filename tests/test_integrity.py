@@ -13,7 +13,7 @@ from autopilot.config import load_config
 from autopilot.estimator import make_estimator
 from autopilot.integrity import CheckedEstimator, gate_settings, make_checked_estimator
 from autopilot.messages import HeadingSample, PositionFix
-from drivers.sensor_link import FUTURE, NOT_FINITE, OUT_OF_ORDER, TOO_OLD, stamp_rejection
+from drivers.sensor_intake import FUTURE, NO_FIX, NOT_FINITE, OUT_OF_ORDER, TOO_OLD, stamp_rejection
 
 TYPES = ("kalman", "kalman_filterpy", "kalman_input", "kalman_input_filterpy", "difference")
 DT_S = 0.01
@@ -204,6 +204,9 @@ NOW_S = 1000.0
     (PositionFix(NOW_S, 1.0, math.inf), None, NOT_FINITE),
     (HeadingSample(NOW_S, -math.inf), None, NOT_FINITE),
     (HeadingSample(math.nan, 1.0), None, NOT_FINITE),
+    (HeadingSample(NOW_S, 1.0, math.nan), None, None),  # no reported accuracy: the configured one
+    (PositionFix(NOW_S, 1.0, 2.0, std_m=math.nan, satellites=-1), None, None),
+    (PositionFix(NOW_S, 1.0, 2.0, fix_type=2), None, NO_FIX),  # a 2D fix is not enough to steer by
 ])
 def test_stamp_rejection(sample, last_t_s, expected):
     assert stamp_rejection(sample, NOW_S, last_t_s, max_age_s=0.5, max_future_s=0.05) == expected

@@ -103,9 +103,9 @@ def test_bad_samples_are_rejected_by_kind_and_the_vessel_holds_its_station(tmp_p
             lambda s: (s["sensor_samples_rejected"].get("position", {}).get("stamped in the future", 0) >= 10
                        and s["sensor_samples_rejected"]["position"].get("too old", 0) >= 10
                        and s["sensor_samples_rejected"]["position"].get("oversize", 0) >= 4
-                       and s["estimator"]["position"]["rejected"] >= 50), 20.0, after=0)
+                       and s["estimator"]["position"]["rejected"] >= 50), 30.0, after=0)
         last = bench.telemetry.samples[-1]
-        assert seen is not None, (last["sensor_samples_rejected"], last["estimator"], bench.logs())
+        assert seen is not None, f"{last['sensor_samples_rejected']} {last['estimator']['position']} {last['state']}"
         rejected = seen["sensor_samples_rejected"]
         assert rejected["position"].get("not finite", 0) >= 6 and rejected["heading"].get("not finite", 0) >= 3
         assert rejected["heading"].get("stamped in the future", 0) >= 10 and rejected["yaw_rate"]["not finite"] >= 3

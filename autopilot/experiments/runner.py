@@ -18,8 +18,12 @@ from autopilot.runtime.loop import FixedRateLoop, Task
 from simulator.plant import Plant
 from simulator.sensors import SensorSuite
 
-# A run has diverged once the vessel is this far off its reference or anything is non-finite.
+# A run has diverged once the vessel is this far off its reference, a shaft-speed command is this
+# far beyond any thruster (ten times the ESCs' full scale), or anything is non-finite. Before the
+# estimator's gates a diverging controller always ended in NaN; behind them the estimate stays
+# finite, so a runaway command has to be caught by its size.
 DIVERGED_ERROR_M = 50.0
+DIVERGED_SHAFT_SPEED_RPS = 1000.0
 
 
 @dataclass
@@ -82,7 +86,7 @@ def run_closed_loop(cfg, guidance, eta0, duration_s: float, record_period_s: flo
         error_m = math.hypot(true_eta[0] - x_d, true_eta[1] - y_d)
         n_actual = list(plant.thrusters.n_rps)
         n_cmd = out.n_rps.tolist()
-        if not (error_m < DIVERGED_ERROR_M and all(map(math.isfinite, n_cmd))):
+        if not (error_m < DIVERGED_ERROR_M and all(abs(n) < DIVERGED_SHAFT_SPEED_RPS for n in n_cmd)):
             diverged_at = t_s
             loop.stop()
             return

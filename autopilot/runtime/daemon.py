@@ -50,6 +50,7 @@ from autopilot.runtime.mailbox import Mailbox
 from autopilot.runtime.sdnotify import SystemdNotifier
 from autopilot.runtime.supervisor import assess
 from drivers.can_bus import open_bus
+from drivers.sensor_intake import SampleIntake
 from drivers.sensor_link import Publisher, SensorSubscriber
 from drivers.thruster_driver import FAULTED as DRIVER_FAULTED
 from drivers.thruster_driver import ThrusterDriver
@@ -103,6 +104,8 @@ class Daemon:
         self.faults: list[dict] = []  # episodes: {"t_s", "reason"}
         self.warnings: set[str] = set()
         self.mailboxes = {name: Mailbox() for name in (*SENSORS, "yaw_rate")}
+        self.intake = SampleIntake(self.mailboxes, self.clock, max_age_s=cfg.failsafe.sensor_timeout_s,
+                                   max_future_s=cfg.failsafe.max_future_s)
         self.notifier = SystemdNotifier()
         self.pipeline: ControlPipeline | None = None
         self.guidance_t0_s: float | None = None  # when the start mode (or the last mode) began
@@ -145,9 +148,7 @@ class Daemon:
         self.session = self.subscriber = self.telemetry = self.driver = None
         try:
             self.session = open_session(connect=[cfg.link.sensor_endpoint], listen=[cfg.link.telemetry_endpoint])
-            self.subscriber = SensorSubscriber(self.session, cfg.link.vessel_id, self.mailboxes, self.clock,
-                                               max_age_s=cfg.failsafe.sensor_timeout_s,
-                                               max_future_s=cfg.failsafe.max_future_s,
+            self.subscriber = SensorSubscriber(self.session, cfg.link.vessel_id, self.intake,
                                                max_payload_bytes=cfg.link.max_payload_bytes)
             self.telemetry = Publisher(self.session, cfg.link.vessel_id)
             self.driver = ThrusterDriver(open_bus(cfg.can, role="autopilot"), cfg.can.node_id, cfg.esc.indices,
@@ -195,7 +196,7 @@ class Daemon:
         samples = {name: self.mailboxes[name].get() for name in SENSORS}
         health = assess(now_s, samples, self.driver.status_times(), sensor_timeout_s=self.cfg.failsafe.sensor_timeout_s,
                         esc_timeout_s=self.cfg.esc.status_timeout_s, thruster_names=self.cfg.thrusters.names,
-                        rejections=self.subscriber.latest_rejection)
+                        rejections=self.intake.latest_rejection)
         nav = estimate = None
         if health.ok:
             fix, heading = samples["position"][0], samples["heading"][0]
@@ -561,9 +562,9 @@ class Daemon:
             "n_cmd_rps": np.asarray(self._last["n_rps"]).tolist(),
             "faults": self._current_faults(),
             "warnings": sorted(self.warnings), "beyond_capacity": self._capacity_episode_since_s is not None,
-            "sensor_samples_rx": self.subscriber.samples_received,
+            "sensor_samples_rx": self.intake.samples_received,
             "sensor_samples_malformed": self.subscriber.malformed,
-            "sensor_samples_rejected": self.subscriber.rejected_by_kind(),
+            "sensor_samples_rejected": self.intake.rejected_by_kind(),
             "estimator": self._estimator_summary(now_s), "can_frames_rx": self.driver.frames_rx,
             "can_bad_frames": self.driver.bad_frames, "can_send_errors": self.driver.send_errors,
             "armed": self.armed, "mode": self.navigator.mode.name, "mission_seq": self.navigator.mission_seq,
@@ -587,7 +588,7 @@ class Daemon:
         log.info("state %s | ticks %s overruns %s lateness p99 %.3f ms | CAN tx %d rx %d bad %d | sensor samples %d bad %d",
                  self.state, stats.get("ticks"), stats.get("overruns"), stats.get("lateness_ms_p99", math.nan),
                  self.driver.frames_tx, self.driver.frames_rx, self.driver.bad_frames,
-                 self.subscriber.samples_received, self.subscriber.malformed)
+                 self.intake.samples_received, self.subscriber.malformed)
 
     # -- lifecycle ---------------------------------------------------------------------------
     def schedule(self) -> list[Task]:
@@ -630,9 +631,9 @@ class Daemon:
             "tick_lateness_max_ms": stats["lateness_ms_max"], "can_frames_tx": self.driver.frames_tx,
             "can_frames_rx": self.driver.frames_rx, "can_bad_frames": self.driver.bad_frames,
             "can_bad_frame_kinds": {k: v for k, v in self.driver.reassembler.counters.items() if v and k != "decoded"},
-            "can_send_errors": self.driver.send_errors, "sensor_samples_rx": self.subscriber.samples_received,
+            "can_send_errors": self.driver.send_errors, "sensor_samples_rx": self.intake.samples_received,
             "sensor_samples_malformed": self.subscriber.malformed,
-            "sensor_samples_rejected": self.subscriber.rejected_by_kind(),
+            "sensor_samples_rejected": self.intake.rejected_by_kind(),
             "estimator": self._estimator_summary(self.clock.now_s()),
             "estimator_events": list(self.estimator_events), "faults": self.faults,
             "warnings": sorted(self.warnings), "state": self.state, "guidance": self.guidance_name,

@@ -47,4 +47,4 @@ def assess(now_s: float, sensors: dict, esc_status_times, *, sensor_timeout_s: f
 
 
 def _finite(sample) -> bool:
-    return all(math.isfinite(getattr(sample, name)) for name in sample.__slots__ if name != "t_s")
+    return all(math.isfinite(getattr(sample, name)) for name in sample.VALUES)
