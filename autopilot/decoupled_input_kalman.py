@@ -164,8 +164,7 @@ class DecoupledInputKalmanEstimator(PerAxisFixes):
         self._dt_model_s = dt_s
 
     # -- measurements (update_position, update_heading: PerAxisFixes) ----------------------------
-    def _update_position_rate(self, i: int, z_p: float, z_v: float) -> None:
-        r_p, r_v = self._pos_var_m2, self._vel_var
+    def _update_position_rate(self, i: int, z_p: float, z_v: float, r_p: float, r_v: float) -> None:
         aa, ab, ac, bb, bc, cc = self.paa[i], self.pab[i], self.pac[i], self.pbb[i], self.pbc[i], self.pcc[i]
         y_p, y_v = z_p - self.p[i], z_v - self.v[i]
         s_a, s_b = aa + r_p, bb + r_v

@@ -40,32 +40,40 @@ _X, _Y, _PSI = 0, 1, 2
 
 class PerAxisFixes(_FilterClock):
     """What both per-axis filters do with a sample: reject it if not finite, predict to its
-    stamp, and fuse it axis by axis through the subclass's `_update_position_rate(i, z_p, z_v)`
-    (a fix and its difference quotient) and `_update_position_only(i, z, r)` (a first fix, a
-    heading). Needs p, _last_fix, _dt_R_s, _vel_var, _pos_var_m2, _psi_var_rad2."""
+    stamp, and fuse it axis by axis through the subclass's `_update_position_rate(i, z_p, z_v,
+    r_p, r_v)` (a fix and its difference quotient) and `_update_position_only(i, z, r)` (a first
+    fix, a heading). Needs p, _last_fix, _dt_R_s, _vel_var, _pos_var_m2, _psi_var_rad2."""
 
-    def update_position(self, t_s: float, x_n_m: float, y_e_m: float) -> None:
+    def update_position(self, t_s: float, x_n_m: float, y_e_m: float, std_m: float = math.nan) -> None:
         """Fuse a position fix and, from the second fix on, its difference quotient (Remark 2);
-        see `_PoseFixKalman.update_position` for the quotient's variance."""
+        see `_PoseFixKalman.update_position` for the quotient's variance. std_m: the fix's
+        reported accuracy (NaN or not positive: the configured position_std_m)."""
         if not (math.isfinite(t_s) and math.isfinite(x_n_m) and math.isfinite(y_e_m)):
             self.rejected_samples += 1
             return
         self.predict(t_s)
+        reported = std_m > 0.0 and std_m < math.inf  # (NaN fails)
+        r_p = std_m * std_m if reported else self._pos_var_m2
         last = self._last_fix
         dt_fix_s = t_s - last[0] if last is not None else 0.0
         if dt_fix_s > 0.0:
-            if not abs(dt_fix_s - self._dt_R_s) <= _DT_REL_TOL * dt_fix_s:
-                self._vel_var = _quotient_variance(self.velocity_meas_std_mps, self.position_std_m, dt_fix_s)
-                self._dt_R_s = dt_fix_s
-            self._update_position_rate(_X, x_n_m, (x_n_m - last[1]) / dt_fix_s)
-            self._update_position_rate(_Y, y_e_m, (y_e_m - last[2]) / dt_fix_s)
+            if reported:  # its own quotient variance; the cached one is for the configured noise
+                r_v = _quotient_variance(self.velocity_meas_std_mps, std_m, dt_fix_s)
+            else:
+                if not abs(dt_fix_s - self._dt_R_s) <= _DT_REL_TOL * dt_fix_s:
+                    self._vel_var = _quotient_variance(self.velocity_meas_std_mps, self.position_std_m, dt_fix_s)
+                    self._dt_R_s = dt_fix_s
+                r_v = self._vel_var
+            self._update_position_rate(_X, x_n_m, (x_n_m - last[1]) / dt_fix_s, r_p, r_v)
+            self._update_position_rate(_Y, y_e_m, (y_e_m - last[2]) / dt_fix_s, r_p, r_v)
         else:  # first fix, or a repeated timestamp: no usable quotient
-            self._update_position_only(_X, x_n_m, self._pos_var_m2)
-            self._update_position_only(_Y, y_e_m, self._pos_var_m2)
+            self._update_position_only(_X, x_n_m, r_p)
+            self._update_position_only(_Y, y_e_m, r_p)
         self._last_fix = (t_s, x_n_m, y_e_m)
 
-    def update_heading(self, t_s: float, psi_rad: float) -> None:
-        """Fuse a compass heading (any wrapping); the state's psi stays continuous."""
+    def update_heading(self, t_s: float, psi_rad: float, std_rad: float = math.nan) -> None:
+        """Fuse a compass heading (any wrapping); the state's psi stays continuous. std_rad: its
+        reported accuracy (NaN or not positive: the configured heading_std_rad)."""
         if not (math.isfinite(t_s) and math.isfinite(psi_rad)):
             self.rejected_samples += 1
             return
@@ -73,7 +81,8 @@ class PerAxisFixes(_FilterClock):
         psi_state_rad = self.p[_PSI]
         # The measurement on the 2*pi branch nearest the state, exactly as the filterpy references.
         z = psi_state_rad + wrap_angle_rad(psi_rad - psi_state_rad)
-        self._update_position_only(_PSI, z, self._psi_var_rad2)
+        r = std_rad * std_rad if std_rad > 0.0 and std_rad < math.inf else self._psi_var_rad2
+        self._update_position_only(_PSI, z, r)
 
     def pose(self) -> tuple[float, float, float]:
         """[x_n_m, y_e_m, psi_rad] at the filter's own time (psi unwrapped)."""
@@ -156,8 +165,7 @@ class DecoupledKalmanEstimator(PerAxisFixes):
         self._t_s = t_s
 
     # -- measurements (update_position, update_heading: PerAxisFixes) ----------------------------
-    def _update_position_rate(self, i: int, z_p: float, z_v: float) -> None:
-        r_p, r_v = self._pos_var_m2, self._vel_var
+    def _update_position_rate(self, i: int, z_p: float, z_v: float, r_p: float, r_v: float) -> None:
         a, b, c = self.paa[i], self.pab[i], self.pbb[i]
         y_p, y_v = z_p - self.p[i], z_v - self.v[i]
         s_a, s_c = a + r_p, c + r_v

@@ -169,8 +169,9 @@ class _PoseFixKalman(_FilterClock):
     def predict(self, t_s: float) -> None:
         raise NotImplementedError
 
-    def update_position(self, t_s: float, x_n_m: float, y_e_m: float) -> None:
+    def update_position(self, t_s: float, x_n_m: float, y_e_m: float, std_m: float = math.nan) -> None:
         """Fuse a position fix and, from the second fix on, its difference quotient (Remark 2).
+        std_m is the fix's reported accuracy; NaN (or not positive) means position_std_m.
 
         The quotient (p - p_prev)/dt is a velocity measurement with variance
         max(velocity_meas_std^2, 2 position_std^2 / dt^2): it is built from two noisy fixes,
@@ -182,26 +183,35 @@ class _PoseFixKalman(_FilterClock):
             self.rejected_samples += 1
             return
         self.predict(t_s)
+        reported = std_m > 0.0 and std_m < math.inf  # the fix's own accuracy (NaN fails)
         last = self._last_fix
         dt_fix_s = t_s - last[0] if last is not None else 0.0
         if dt_fix_s > 0.0:
-            if not abs(dt_fix_s - self._dt_R_s) <= _DT_REL_TOL * dt_fix_s:
-                vel_var = _quotient_variance(self.velocity_meas_std_mps, self.position_std_m, dt_fix_s)
-                self._R_pos_vel[2, 2] = self._R_pos_vel[3, 3] = vel_var
-                self._dt_R_s = dt_fix_s
+            if reported:
+                var = std_m * std_m
+                vel_var = _quotient_variance(self.velocity_meas_std_mps, std_m, dt_fix_s)
+                R = np.diag([var, var, vel_var, vel_var])
+            else:
+                if not abs(dt_fix_s - self._dt_R_s) <= _DT_REL_TOL * dt_fix_s:
+                    vel_var = _quotient_variance(self.velocity_meas_std_mps, self.position_std_m, dt_fix_s)
+                    self._R_pos_vel[2, 2] = self._R_pos_vel[3, 3] = vel_var
+                    self._dt_R_s = dt_fix_s
+                R = self._R_pos_vel
             z = self._z_pos_vel
             z[0, 0], z[1, 0] = x_n_m, y_e_m
             z[2, 0] = (x_n_m - last[1]) / dt_fix_s
             z[3, 0] = (y_e_m - last[2]) / dt_fix_s
-            self._kf.update(z, R=self._R_pos_vel, H=self._H_pos_vel)
+            self._kf.update(z, R=R, H=self._H_pos_vel)
         else:  # first fix, or a repeated timestamp: no usable quotient
             z = self._z_pos
             z[0, 0], z[1, 0] = x_n_m, y_e_m
-            self._kf.update(z, R=self._R_pos, H=self._H_pos)
+            R = np.diag([std_m * std_m] * 2) if reported else self._R_pos
+            self._kf.update(z, R=R, H=self._H_pos)
         self._last_fix = (t_s, x_n_m, y_e_m)
 
-    def update_heading(self, t_s: float, psi_rad: float) -> None:
-        """Fuse a compass heading (any wrapping); the state's psi stays continuous."""
+    def update_heading(self, t_s: float, psi_rad: float, std_rad: float = math.nan) -> None:
+        """Fuse a compass heading (any wrapping); the state's psi stays continuous. std_rad: its
+        reported accuracy (NaN or not positive: the configured heading_std_rad)."""
         if not (math.isfinite(t_s) and math.isfinite(psi_rad)):
             self.rejected_samples += 1
             return
@@ -210,7 +220,8 @@ class _PoseFixKalman(_FilterClock):
         # filterpy forms the residual as z - Hx, so move z to the 2*pi branch nearest the
         # state: the residual is then the wrapped one and psi never jumps across +-pi.
         self._z_psi[0, 0] = psi_state_rad + wrap_angle_rad(psi_rad - psi_state_rad)
-        self._kf.update(self._z_psi, R=self._R_psi, H=self._H_psi)
+        R = np.array([[std_rad * std_rad]]) if std_rad > 0.0 and std_rad < math.inf else self._R_psi
+        self._kf.update(self._z_psi, R=R, H=self._H_psi)
 
     def pose(self) -> tuple[float, float, float]:
         """[x_n_m, y_e_m, psi_rad] at the filter's own time (psi unwrapped)."""
@@ -442,7 +453,8 @@ class DifferenceEstimator:
         elif self._t_s is None or t_s > self._t_s:
             self._t_s = t_s
 
-    def update_position(self, t_s: float, x_n_m: float, y_e_m: float) -> None:
+    def update_position(self, t_s: float, x_n_m: float, y_e_m: float, std_m: float = math.nan) -> None:
+        """The latest fix is the position (its accuracy has nowhere to go)."""
         if not (math.isfinite(t_s) and math.isfinite(x_n_m) and math.isfinite(y_e_m)):
             self.rejected_samples += 1
             return
@@ -453,7 +465,7 @@ class DifferenceEstimator:
         self._x_n_m, self._y_e_m, self._t_fix_s = x_n_m, y_e_m, t_s
         self.predict(t_s)
 
-    def update_heading(self, t_s: float, psi_rad: float) -> None:
+    def update_heading(self, t_s: float, psi_rad: float, std_rad: float = math.nan) -> None:
         if not (math.isfinite(t_s) and math.isfinite(psi_rad)):
             self.rejected_samples += 1
             return

@@ -173,8 +173,10 @@ class CheckedEstimator:
         if self._takes_input:
             self.inner.set_input(accel_ned)
 
-    def update_position(self, t_s: float, x_n_m: float, y_e_m: float) -> bool:
-        """Gate and fuse a fix; True if it was fused (accepted, or a reset to it)."""
+    def update_position(self, t_s: float, x_n_m: float, y_e_m: float, std_m: float = math.nan) -> bool:
+        """Gate and fuse a fix; True if it was fused (accepted, or a reset to it). std_m: its
+        reported accuracy, the measurement noise of both the gate and the filter (NaN: the
+        configured one)."""
         ch = self.position
         if not (math.isfinite(t_s) and math.isfinite(x_n_m) and math.isfinite(y_e_m)):
             ch.not_finite += 1
@@ -183,10 +185,11 @@ class CheckedEstimator:
         px, py, _ = self.inner.pose()
         vx, vy, _ = self.inner.pose_variances()
         ix, iy = x_n_m - px, y_e_m - py
-        ratio = max(ix * ix / (vx + self._r_pos_m2), iy * iy / (vy + self._r_pos_m2)) / self._gate2
+        r = std_m * std_m if std_m > 0.0 and std_m < math.inf else self._r_pos_m2
+        ratio = max(ix * ix / (vx + r), iy * iy / (vy + r)) / self._gate2
         ch.innovation, ch.test_ratio = (ix, iy), ratio
         if ratio <= 1.0:  # NaN (a broken covariance) fails this too
-            self.inner.update_position(t_s, x_n_m, y_e_m)
+            self.inner.update_position(t_s, x_n_m, y_e_m, std_m)
             self._note(ch.accept(t_s, (x_n_m, y_e_m)))
             self._awaiting_fix = False
             return True
@@ -197,7 +200,7 @@ class CheckedEstimator:
             return True
         return False
 
-    def update_heading(self, t_s: float, psi_rad: float) -> bool:
+    def update_heading(self, t_s: float, psi_rad: float, std_rad: float = math.nan) -> bool:
         """Gate and fuse a heading (any wrapping); True if it was fused."""
         ch = self.heading
         if not (math.isfinite(t_s) and math.isfinite(psi_rad)):
@@ -206,10 +209,11 @@ class CheckedEstimator:
         self.inner.predict(t_s)
         x, y, psi_state = self.inner.pose()
         innovation = wrap_angle_rad(psi_rad - psi_state)
-        ratio = innovation * innovation / (self.inner.pose_variances()[2] + self._r_psi_rad2) / self._gate2
+        r = std_rad * std_rad if std_rad > 0.0 and std_rad < math.inf else self._r_psi_rad2
+        ratio = innovation * innovation / (self.inner.pose_variances()[2] + r) / self._gate2
         ch.innovation, ch.test_ratio = (innovation,), ratio
         if ratio <= 1.0:
-            self.inner.update_heading(t_s, psi_rad)
+            self.inner.update_heading(t_s, psi_rad, std_rad)
             self._note(ch.accept(t_s, (psi_rad,)))
             return True
         self._note(ch.reject(t_s, ratio))

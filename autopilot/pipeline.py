@@ -18,10 +18,10 @@ class ControlPipeline:
         self.controller = controller
 
     def on_position(self, fix: PositionFix) -> None:
-        self.estimator.update_position(fix.t_s, fix.x_n_m, fix.y_e_m)
+        self.estimator.update_position(fix.t_s, fix.x_n_m, fix.y_e_m, fix.std_m)
 
     def on_heading(self, sample: HeadingSample) -> None:
-        self.estimator.update_heading(sample.t_s, sample.psi_rad)
+        self.estimator.update_heading(sample.t_s, sample.psi_rad, sample.std_rad)
 
     def tick(self, t_s: float, dt_s: float) -> tuple[NavState, Reference, ControlOutput]:
         nav = self.estimate(t_s)

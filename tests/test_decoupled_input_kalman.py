@@ -15,6 +15,7 @@ import pytest
 
 from autopilot.decoupled_input_kalman import DecoupledInputKalmanEstimator
 from autopilot.estimator import InputKalmanEstimator, wrap_angle_rad
+from tests.test_decoupled_kalman import reported_std
 
 # (position_std_m, heading_std_rad, accel_std_mps2, yaw_accel_std_radps2, velocity_meas_std_mps,
 #  bias_std_mps2_per_sqrt_s, yaw_bias_std)
@@ -79,16 +80,18 @@ def test_matches_filterpy_on_a_long_random_sequence(settings):
                 zx = math.nan
             elif rng.random() < 0.01:
                 zy = math.inf
+            std_m = reported_std(rng, pos_std_m)
             for est in both:
-                est.update_position(t_call, zx, zy)
+                est.update_position(t_call, zx, zy, std_m)
         if rng.random() < 0.9:  # a heading, any wrapping, sometimes NaN
             z_psi = wrap_angle_rad(psi_rad + rng.normal(0.0, hdg_std_rad))
             if rng.random() < 0.02:
                 z_psi = math.nan
             elif rng.random() < 0.05:
                 z_psi += 2.0 * math.pi * rng.choice([-1, 1])
+            std_rad = reported_std(rng, hdg_std_rad)
             for est in both:
-                est.update_heading(t_call, z_psi)
+                est.update_heading(t_call, z_psi, std_rad)
         for est in both:
             est.predict(t_call)
         _assert_same(fast, ref, step, rng)

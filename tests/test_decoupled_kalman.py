@@ -1,7 +1,7 @@
 """The per-axis Kalman filter the runtime uses is filterpy's filter (KalmanEstimator), to 1e-12.
 
 One long random sequence drives both side by side: fixes at irregular intervals, missing fixes,
-NaN and infinite values, repeated and stale timestamps, non-finite times, headings wrapping
+NaN and infinite values, reported accuracies (or none), repeated and stale timestamps, non-finite times, headings wrapping
 across +-pi, fix rates changing (the quotient's variance is rebuilt) and resets. After every
 call the state vectors, covariances and NavState outputs must agree.
 """
@@ -20,6 +20,17 @@ SETTINGS = [(0.01, 0.005, 0.2, 0.2, 0.05),          # the defaults (configs/cybe
             (0.02, math.radians(0.5), 0.01, 0.005, 0.05)]
 RTOL = 1e-12
 STEPS = 10000
+
+
+def reported_std(rng, typical: float) -> float:
+    """A sample's reported accuracy as receivers give it: mostly none (NaN: the configured
+    noise), often a value, now and then one that means nothing (0, inf, negative)."""
+    roll = rng.random()
+    if roll < 0.6:
+        return math.nan
+    if roll < 0.95:
+        return float(typical * rng.uniform(0.3, 5.0))
+    return float(rng.choice([0.0, math.inf, -1.0]))
 
 
 def _assert_close(fast, ref, what: str, step: int) -> None:
@@ -65,16 +76,18 @@ def test_matches_filterpy_on_a_long_random_sequence(settings):
                 zx = math.nan
             elif rng.random() < 0.01:
                 zy = math.inf
+            std_m = reported_std(rng, settings[0])
             for est in both:
-                est.update_position(t_call, zx, zy)
+                est.update_position(t_call, zx, zy, std_m)
         if rng.random() < 0.9:  # a heading, any wrapping, sometimes NaN
             z_psi = wrap_angle_rad(psi_rad + rng.normal(0.0, settings[1]))
             if rng.random() < 0.02:
                 z_psi = math.nan
             elif rng.random() < 0.05:
                 z_psi += 2.0 * math.pi * rng.choice([-1, 1])
+            std_rad = reported_std(rng, settings[1])
             for est in both:
-                est.update_heading(t_call, z_psi)
+                est.update_heading(t_call, z_psi, std_rad)
         if rng.random() < 0.0005:
             for est in both:
                 est.reset(t_s, (x_m, y_m, psi_rad))

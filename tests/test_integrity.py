@@ -177,6 +177,17 @@ def test_an_inconsistent_state_is_reset_and_never_returned(corrupt):
     assert est.health(2.1, 1.0).ok
 
 
+@pytest.mark.parametrize("kind", TYPES)
+def test_the_reported_accuracy_is_the_measurement_noise(kind):
+    """A fix 0.3 m off is a glitch for a receiver claiming 1 cm, and fine for one claiming 10 cm."""
+    for std_m, accepted in ((0.01, False), (0.1, True), (math.nan, False)):
+        est = _checked(kind)
+        _run(est, 0.0, 2.0)
+        x, y, _ = _track(2.0)
+        assert est.update_position(2.0, x + 0.3, y, std_m) is accepted
+        assert (est.position.test_ratio <= 1.0) is accepted
+
+
 def test_health_names_what_is_missing():
     est = _checked()
     _run(est, 0.0, 1.0, heading=lambda t, psi: None if t > 0.5 else psi)
