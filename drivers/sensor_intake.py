@@ -16,9 +16,10 @@ import threading
 
 from autopilot.messages import FIX_3D
 
-NOT_FINITE, FUTURE, TOO_OLD, OUT_OF_ORDER, OVERSIZE, NO_FIX = (
-    "not finite", "stamped in the future", "too old", "out of order", "oversize", "no fix")
-REASONS = (NOT_FINITE, FUTURE, TOO_OLD, OUT_OF_ORDER, OVERSIZE, NO_FIX)
+NOT_FINITE, FUTURE, TOO_OLD, OUT_OF_ORDER, OVERSIZE, NO_FIX, DISCONNECTED = (
+    "not finite", "stamped in the future", "too old", "out of order", "oversize", "no fix",
+    "receiver disconnected")
+REASONS = (NOT_FINITE, FUTURE, TOO_OLD, OUT_OF_ORDER, OVERSIZE, NO_FIX, DISCONNECTED)
 
 
 def stamp_rejection(sample, now_s: float, last_t_s: float | None, *, max_age_s: float,
