@@ -114,7 +114,7 @@ def _run_daemon(args) -> int:
 def _run_demo(args) -> int:
     from autopilot.runtime.demo import run_demo
 
-    return run_demo(args.duration or 120.0, args.out, args.config, args.overrides)
+    return run_demo(args.duration or 120.0, args.out, args.config, args.overrides, sensors=args.sensors)
 
 
 def _run_robustness(args) -> int:
@@ -205,6 +205,9 @@ def build_parser() -> argparse.ArgumentParser:
                                "separate processes run Experiment I's circle")
     demo.add_argument("--duration", type=float, default=120.0, help="seconds of circle (default 120)")
     demo.add_argument("--out", type=Path, default=Path("out/demo"), help="where report.json and the plot go")
+    demo.add_argument("--sensors", choices=("zenoh", "nmea", "nmea_udp"), default="zenoh",
+                      help="the wire of the simulator's position and heading: Zenoh JSON (default), NMEA 0183 "
+                           "on a pseudo-terminal, or NMEA over UDP")
     _add_config_arguments(demo)
     demo.set_defaults(handler=_run_demo)
 

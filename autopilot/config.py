@@ -306,6 +306,42 @@ class LinkConfig:
 
 
 @dataclass(frozen=True)
+class GnssConfig:
+    """Where the position comes from (docs/sensors.md)."""
+
+    source: str = param("zenoh", "", "the wire: zenoh (JSON samples in local metres, from the "
+                        "simulator or a custom bridge), nmea_serial or nmea_udp (NMEA 0183 GGA/RMC), "
+                        "ubx_serial (u-blox NAV-PVT)",
+                        choices=("zenoh", "nmea_serial", "nmea_udp", "ubx_serial"))
+    device: str = param("/dev/ttyACM0", "", "serial device of the receiver (a udev symlink such as "
+                        "/dev/gnss0 survives replugging); the simulator creates a pseudo-terminal there")
+    baud_bps: int = param(115200, "bit/s", "serial bit rate", ge=300, le=4000000)
+    udp_host: str = param("127.0.0.1", "", "nmea_udp: the address to listen on (0.0.0.0 for a "
+                          "multiplexer on the vessel's network)")
+    udp_port: int = param(10110, "", "nmea_udp: the port to listen on (10110: the marine convention)",
+                          ge=1, le=65535)
+    delay_s: float = param(0.0, "s", "the receiver's latency (as ArduPilot's GPS_DELAY_MS): a "
+                           "sample is stamped at its arrival time less this", ge=0, le=1)
+    uere_m: float = param(1.0, "m", "user equivalent range error: NMEA's horizontal accuracy is "
+                          "HDOP times this (about 0.01 for RTK fixed, 1-3 for a plain receiver)", gt=0, le=100)
+    min_rate_hz: float = param(5.0, "Hz", "the slowest the receiver may send: no fix for two of its "
+                               "periods (and at least failsafe.sensor_timeout_s) is a stale-sensor fault",
+                               gt=0, le=1000)
+
+
+@dataclass(frozen=True)
+class HeadingConfig:
+    """Where the heading comes from (docs/sensors.md)."""
+
+    source: str = param("zenoh", "", "the wire: zenoh (JSON), nmea (HDT or THS from a gyrocompass or "
+                        "dual-antenna receiver, on the gnss wire), ubx (NAV-RELPOSNED of a moving-base "
+                        "pair, on the gnss wire)", choices=("zenoh", "nmea", "ubx"))
+    min_rate_hz: float = param(5.0, "Hz", "the slowest the heading may come: none for two of its "
+                               "periods (and at least failsafe.sensor_timeout_s) is a stale-sensor fault",
+                               gt=0, le=1000)
+
+
+@dataclass(frozen=True)
 class FailsafeConfig:
     """What puts the daemon in its fault state: stale or implausible sensors, an unhealthy estimate."""
 
@@ -400,6 +436,8 @@ class SimulatorConfig:
     rate_hz: float = param(200.0, "Hz", "real-time plant loop rate", gt=0, le=1000)
     truth_rate_hz: float = param(50.0, "Hz", "rate of the ground-truth samples it publishes",
                                  gt=0, le=1000)
+    nmea_decimals: int = param(7, "", "decimals of minutes in the NMEA positions it sends: 4, a common "
+                               "default, is 0.19 m; 7 (u-blox high precision) is 0.2 mm", ge=1, le=8)
 
 
 @dataclass(frozen=True)
@@ -420,6 +458,8 @@ class Config:
     can: CanConfig = field(default_factory=CanConfig)
     esc: EscConfig = field(default_factory=EscConfig)
     link: LinkConfig = field(default_factory=LinkConfig)
+    gnss: GnssConfig = field(default_factory=GnssConfig)
+    heading: HeadingConfig = field(default_factory=HeadingConfig)
     failsafe: FailsafeConfig = field(default_factory=FailsafeConfig)
     autopilot: DaemonConfig = field(default_factory=DaemonConfig)
     mavlink: MavlinkConfig = field(default_factory=MavlinkConfig)
@@ -613,6 +653,10 @@ class _Layers:
                                                                           "defaults")
                     raise ConfigError(_prefix(source, spec.key, f"[{i}]" if matrix else "")
                                       + f"expected a list of {m} numbers, got {len(row)}")
+        heading, gnss = self.values["heading.source"], self.values["gnss.source"]
+        if heading != "zenoh" and not gnss.startswith(heading):  # the heading shares the gnss wire
+            raise ConfigError(_prefix(self.origin.get("heading.source", "defaults"), "heading.source", "")
+                              + f"{heading!r} is read from the gnss wire, but gnss.source is {gnss!r}")
         return Config(**{s: cls(**{sp.name: self.values[k] for k, sp in _SPECS.items()
                                    if sp.section == s}) for s, cls in _SECTIONS.items()})
 

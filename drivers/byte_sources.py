@@ -131,6 +131,7 @@ class SerialSource(ByteSource):
         import serial  # pyserial; imported only where a serial sensor is configured
 
         self._port = serial.Serial(self.device, self.baud_bps, timeout=0.05)
+        self._port.reset_input_buffer()  # what queued while nobody read is old: it would look fresh
 
     def _read(self) -> bytes:
         # pyserial raises SerialException ("returned no data") when the device has gone (EOF).

@@ -45,11 +45,13 @@ class SampleIntake:
     newest sample of that sensor was refused (None once one is accepted), for the fault's name.
     """
 
-    def __init__(self, mailboxes: dict, clock, *, max_age_s: float = 0.5, max_future_s: float = 0.05,
+    def __init__(self, mailboxes: dict, clock, *, max_age_s: float | dict = 0.5, max_future_s: float = 0.05,
                  min_fix_type: int = FIX_3D):
         self.mailboxes = mailboxes
         self.clock = clock
-        self.max_age_s, self.max_future_s = float(max_age_s), float(max_future_s)
+        # Per sensor: a sample older than its sensor's timeout is refused.
+        self.max_age_s = {s: float(max_age_s[s] if isinstance(max_age_s, dict) else max_age_s) for s in mailboxes}
+        self.max_future_s = float(max_future_s)
         self.min_fix_type = int(min_fix_type)
         self.received = dict.fromkeys(mailboxes, 0)
         self.rejected = {sensor: dict.fromkeys(REASONS, 0) for sensor in mailboxes}
@@ -61,7 +63,7 @@ class SampleIntake:
         """Check a sample and, if it passes, put it in its mailbox; the rejection reason or None."""
         now_s = self.clock.now_s()
         with self._lock:
-            reason = stamp_rejection(sample, now_s, self._last_t_s[sensor], max_age_s=self.max_age_s,
+            reason = stamp_rejection(sample, now_s, self._last_t_s[sensor], max_age_s=self.max_age_s[sensor],
                                      max_future_s=self.max_future_s, min_fix_type=self.min_fix_type)
             if reason is None:  # under the lock: mailbox order is stamp order
                 self._last_t_s[sensor] = sample.t_s

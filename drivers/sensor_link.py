@@ -80,7 +80,8 @@ class SensorSubscriber:
     intake (drivers/sensor_intake.py), which checks it and fills the mailbox. `malformed` counts
     payloads that are not samples at all."""
 
-    def __init__(self, session, vessel_id: str, intake: SampleIntake, *, max_payload_bytes: int = 4096):
+    def __init__(self, session, vessel_id: str, intake: SampleIntake, *, max_payload_bytes: int = 4096,
+                 sensors: tuple[str, ...] | None = None):
         self.intake = intake
         self.max_payload_bytes = int(max_payload_bytes)
         self.malformed = 0
@@ -88,7 +89,7 @@ class SensorSubscriber:
         self._lock = threading.Lock()
         self._subscribers = [
             session.declare_subscriber(sensor_key(vessel_id, sensor), self._callback(sensor))
-            for sensor in intake.mailboxes
+            for sensor in (intake.mailboxes if sensors is None else sensors)
         ]
 
     def _callback(self, sensor: str):

@@ -11,6 +11,7 @@ import threading
 
 import can
 
+from autopilot.mission.geo import LocalFrame
 from autopilot.runtime.clock import MonotonicClock
 from autopilot.runtime.loop import FixedRateLoop, Task, divisor_rate
 from drivers.can_bus import open_bus
@@ -19,6 +20,7 @@ from drivers.zenoh_session import open_session
 from simulator.esc import EscBank
 from simulator.plant import Plant
 from simulator.sensors import SensorSuite
+from simulator.wires import open_sensor_wire
 
 log = logging.getLogger("simulator")
 
@@ -35,6 +37,8 @@ class Simulator:
         self.session = open_session(listen=[cfg.link.sensor_endpoint])
         self.publisher = Publisher(self.session, cfg.link.vessel_id)
         self.bus = open_bus(cfg.can, role="simulator")
+        # Position (and heading) on the wire gnss.source names, through the daemon's own origin.
+        self.wire = open_sensor_wire(cfg, LocalFrame(cfg.mavlink.origin_lat_deg, cfg.mavlink.origin_lon_deg))
         self.frames_tx = 0
         self.frames_rx = 0
         self.send_errors = 0
@@ -65,10 +69,17 @@ class Simulator:
         self.plant.command(self.escs.shaft_targets())
         self.plant.step(self.dt_s)
         fix, heading = self.sensors.sample(self.plant.t_s, self.plant.state[:3])
+        wire = self.wire
         if fix is not None:
-            self.publisher.put("sensors/position", {"t_s": now_s, "x_n_m": fix.x_n_m, "y_e_m": fix.y_e_m})
+            if wire is None:
+                self.publisher.put("sensors/position", {"t_s": now_s, "x_n_m": fix.x_n_m, "y_e_m": fix.y_e_m})
+            else:
+                wire.fix(self.plant.t_s, fix.x_n_m, fix.y_e_m)
         if heading is not None:
-            self.publisher.put("sensors/heading", {"t_s": now_s, "psi_rad": heading.psi_rad})
+            if wire is not None and wire.with_heading:
+                wire.heading(heading.psi_rad)
+            else:
+                self.publisher.put("sensors/heading", {"t_s": now_s, "psi_rad": heading.psi_rad})
             self.publisher.put("sensors/yaw_rate", {"t_s": now_s, "r_radps": self.plant.state[5]})
 
     def esc_status(self, now_s: float) -> None:
@@ -103,11 +114,15 @@ class Simulator:
             self._rx.join(timeout=1.0)
         summary = loop.stats.summary()
         summary.update(frames_tx=self.frames_tx, frames_rx=self.frames_rx, esc_commands_rx=self.escs.commands_rx,
-                       esc_timeouts=self.escs.timeouts, bad_frames=self.escs.reassembler.bad_frames)
+                       esc_timeouts=self.escs.timeouts, bad_frames=self.escs.reassembler.bad_frames,
+                       sensor_source=self.cfg.gnss.source,
+                       sensor_wire=None if self.wire is None else self.wire.report())
         log.info("simulator stopped; schedule:\n%s", loop.format_table())
         return summary
 
     def close(self) -> None:
+        if self.wire is not None:
+            self.wire.wire.close()
         self.publisher.close()
         self.bus.shutdown()
         self.session.close()

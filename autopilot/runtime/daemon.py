@@ -52,6 +52,7 @@ from autopilot.runtime.supervisor import assess
 from drivers.can_bus import open_bus
 from drivers.sensor_intake import SampleIntake
 from drivers.sensor_link import Publisher, SensorSubscriber
+from drivers.sensor_sources import open_wire_source, sensor_timeouts_s, zenoh_sensors
 from drivers.thruster_driver import FAULTED as DRIVER_FAULTED
 from drivers.thruster_driver import ThrusterDriver
 from drivers.zenoh_session import open_session
@@ -104,8 +105,12 @@ class Daemon:
         self.faults: list[dict] = []  # episodes: {"t_s", "reason"}
         self.warnings: set[str] = set()
         self.mailboxes = {name: Mailbox() for name in (*SENSORS, "yaw_rate")}
-        self.intake = SampleIntake(self.mailboxes, self.clock, max_age_s=cfg.failsafe.sensor_timeout_s,
+        self.sensor_timeout_s = sensor_timeouts_s(cfg)
+        self.intake = SampleIntake(self.mailboxes, self.clock, max_age_s=self.sensor_timeout_s,
                                    max_future_s=cfg.failsafe.max_future_s)
+        # No accepted sample for this long is an unhealthy estimate (never shorter than a sensor's period).
+        self.estimate_timeout_s = max(cfg.failsafe.estimate_timeout_s, self.sensor_timeout_s["position"],
+                                      self.sensor_timeout_s["heading"])
         self.notifier = SystemdNotifier()
         self.pipeline: ControlPipeline | None = None
         self.guidance_t0_s: float | None = None  # when the start mode (or the last mode) began
@@ -145,11 +150,13 @@ class Daemon:
         # The ground link first: a bad endpoint or signing key fails here with a clear error,
         # before Zenoh and CAN threads exist that would keep a failed start from exiting.
         self.ground = self._open_ground_link() if cfg.mavlink.endpoints else None
-        self.session = self.subscriber = self.telemetry = self.driver = None
+        self.session = self.subscriber = self.telemetry = self.driver = self.wire = None
         try:
             self.session = open_session(connect=[cfg.link.sensor_endpoint], listen=[cfg.link.telemetry_endpoint])
             self.subscriber = SensorSubscriber(self.session, cfg.link.vessel_id, self.intake,
-                                               max_payload_bytes=cfg.link.max_payload_bytes)
+                                               max_payload_bytes=cfg.link.max_payload_bytes,
+                                               sensors=zenoh_sensors(cfg))
+            self.wire = open_wire_source(cfg, self.frame, self.intake, self.clock)
             self.telemetry = Publisher(self.session, cfg.link.vessel_id)
             self.driver = ThrusterDriver(open_bus(cfg.can, role="autopilot"), cfg.can.node_id, cfg.esc.indices,
                                          cfg.esc.full_scale_rps, self.clock)
@@ -194,7 +201,7 @@ class Daemon:
     def control(self, now_s: float) -> None:
         self._note_can(now_s)
         samples = {name: self.mailboxes[name].get() for name in SENSORS}
-        health = assess(now_s, samples, self.driver.status_times(), sensor_timeout_s=self.cfg.failsafe.sensor_timeout_s,
+        health = assess(now_s, samples, self.driver.status_times(), sensor_timeout_s=self.sensor_timeout_s,
                         esc_timeout_s=self.cfg.esc.status_timeout_s, thruster_names=self.cfg.thrusters.names,
                         rejections=self.intake.latest_rejection)
         nav = estimate = None
@@ -239,7 +246,7 @@ class Daemon:
             if event.kind in ("glitch", "reset", "inconsistent"):
                 self.estimator_events.append({"t_s": now_s, "kind": event.kind, "channel": event.channel,
                                               "text": event.text})
-        return estimator.health(now_s, self.cfg.failsafe.estimate_timeout_s)
+        return estimator.health(now_s, self.estimate_timeout_s)
 
     def _dead_reckon(self, now_s: float, nav) -> bool:
         """FS_EKF_ACTION while the estimate is unhealthy: hold the position where it went bad on
@@ -565,6 +572,7 @@ class Daemon:
             "sensor_samples_rx": self.intake.samples_received,
             "sensor_samples_malformed": self.subscriber.malformed,
             "sensor_samples_rejected": self.intake.rejected_by_kind(),
+            "sensor_wire": None if self.wire is None else self.wire.counters(),
             "estimator": self._estimator_summary(now_s), "can_frames_rx": self.driver.frames_rx,
             "can_bad_frames": self.driver.bad_frames, "can_send_errors": self.driver.send_errors,
             "armed": self.armed, "mode": self.navigator.mode.name, "mission_seq": self.navigator.mission_seq,
@@ -606,6 +614,8 @@ class Daemon:
 
     def run(self, stop_event: threading.Event, duration_s: float | None = None) -> dict:
         self.driver.start()
+        if self.wire is not None:
+            self.wire.start()
         if self.ground is not None:
             self.ground.start()
         self.loop = FixedRateLoop(self.clock, self.cfg.loop.rate_hz, self.schedule(), stop_event=stop_event)
@@ -634,6 +644,8 @@ class Daemon:
             "can_send_errors": self.driver.send_errors, "sensor_samples_rx": self.intake.samples_received,
             "sensor_samples_malformed": self.subscriber.malformed,
             "sensor_samples_rejected": self.intake.rejected_by_kind(),
+            "sensor_source": self.cfg.gnss.source, "heading_source": self.cfg.heading.source,
+            "sensor_wire": None if self.wire is None else self.wire.counters(),
             "estimator": self._estimator_summary(self.clock.now_s()),
             "estimator_events": list(self.estimator_events), "faults": self.faults,
             "warnings": sorted(self.warnings), "state": self.state, "guidance": self.guidance_name,
@@ -646,7 +658,7 @@ class Daemon:
 
     def close(self) -> None:
         """Close whatever is open (also a half-opened start)."""
-        for part in (self.subscriber, self.telemetry, self.driver, self.session):
+        for part in (self.wire, self.subscriber, self.telemetry, self.driver, self.session):
             if part is not None:
                 part.close()
         if self.ground is not None:

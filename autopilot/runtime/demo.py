@@ -95,10 +95,25 @@ def demo_mission(duration_s: float) -> list[MissionItem]:
             local(2, mi.NAV_LOITER_TURNS, 0.0, 0.0, param1=turns, param3=CIRCLE_RADIUS_M)]
 
 
-def run_demo(duration_s: float, out_dir: Path, config: Path | None, overrides: list[str]) -> int:
+# The simulator's NMEA fixes claim HDOP 0.6; this UERE makes that the 1 cm the Zenoh path assumes.
+NMEA_UERE_M = 0.0167
+
+
+def sensor_overrides(sensors: str, out_dir: Path) -> list[str]:
+    """--set values that put the simulator's position and heading on the named wire."""
+    if sensors == "zenoh":
+        return []
+    wire = {"nmea": ["gnss.source=nmea_serial", f"gnss.device={out_dir / 'state' / 'gnss.pty'}"],
+            "nmea_udp": ["gnss.source=nmea_udp", f"gnss.udp_port={_free_udp_port()}"]}[sensors]
+    return [*wire, "heading.source=nmea", f"gnss.uere_m={NMEA_UERE_M}"]
+
+
+def run_demo(duration_s: float, out_dir: Path, config: Path | None, overrides: list[str],
+             sensors: str = "zenoh") -> int:
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
     gcs_port = _free_udp_port()
+    overrides = [*sensor_overrides(sensors, out_dir), *overrides]  # the user's own --set win
     cfg = load_config(config, overrides=overrides)
     endpoints = [*cfg.mavlink.endpoints, f"udpout:127.0.0.1:{gcs_port}"]  # QGroundControl's, and the demo's own
     demo_sets = [f"mavlink.endpoints={json.dumps(endpoints)}", f"storage.state_dir={out_dir / 'state'}"]
@@ -198,7 +213,8 @@ def _report(cfg, watcher, daemon_report, t0_s, duration_s) -> dict:
                                                   "tick_lateness_max_ms", "can_frames_tx", "can_frames_rx",
                                                   "can_bad_frames", "sensor_samples_rx", "sensor_samples_malformed",
                                                   "faults", "warnings", "modes", "reached")}
-    report.update(rse_mean_m=summary["rse_steady_mean_m"], rse_steady_max_m=summary["rse_steady_max_m"],
+    report.update(sensor_source=cfg.gnss.source, heading_source=cfg.heading.source,
+                  rse_mean_m=summary["rse_steady_mean_m"], rse_steady_max_m=summary["rse_steady_max_m"],
                   rse_max_m=summary["rse_max_m"], steady_start_s=summary["steady_start_s"], duration_s=duration_s,
                   truth_samples=len(rows), inprocess_rse_mean_m=inprocess["rse_steady_mean_m"],
                   rse_ratio_to_inprocess=summary["rse_steady_mean_m"] / inprocess["rse_steady_mean_m"])

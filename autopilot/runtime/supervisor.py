@@ -23,21 +23,23 @@ class Health:
         return not self.faults
 
 
-def assess(now_s: float, sensors: dict, esc_status_times, *, sensor_timeout_s: float,
+def assess(now_s: float, sensors: dict, esc_status_times, *, sensor_timeout_s: float | dict,
            esc_timeout_s: float, thruster_names, rejections: dict | None = None) -> Health:
     """What is wrong right now.
 
     sensors: name -> (latest sample or None, receive time or None); esc_status_times: per
-    thruster, the receive time of its last esc.Status, None if it never reported; rejections:
+    thruster, the receive time of its last esc.Status, None if it never reported;
+    sensor_timeout_s: one for all, or per sensor (a 1 Hz receiver needs more than 0.5 s); rejections:
     name -> why the newest sample on that topic was rejected (None if it was accepted).
     """
     faults = []
     rejections = rejections or {}
     for name, (sample, received_s) in sensors.items():
         why = rejections.get(name)
+        timeout_s = sensor_timeout_s[name] if isinstance(sensor_timeout_s, dict) else sensor_timeout_s
         if sample is None:
             faults.append(f"{name}: {why or 'no data'}")
-        elif now_s - received_s > sensor_timeout_s:
+        elif now_s - received_s > timeout_s:
             faults.append(f"{name}: {why or 'stale'}")
         elif not _finite(sample):
             faults.append(f"{name}: not finite")

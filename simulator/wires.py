@@ -1,0 +1,105 @@
+"""The simulator's sensors on the wires real sensors use: NMEA 0183 on a pseudo-terminal or over
+UDP, so that hardware-in-the-loop runs the daemon's real parsing path (drivers/nmea.py).
+
+The truth is encoded honestly: lat/lon from the local pose through the same origin as the
+daemon's, the configured noise (simulator/sensors.py), and the wire's own precision
+(simulator.nmea_decimals decimals of minutes).
+"""
+from __future__ import annotations
+
+import errno
+import logging
+import os
+import socket
+from pathlib import Path
+
+from drivers.nmea import encode_gga, encode_hdt
+
+log = logging.getLogger("simulator")
+
+
+class PtyWire:
+    """A pseudo-terminal whose slave end is linked at `link_path`, where the daemon opens it as a
+    serial port. Writes never block: with nobody reading, the terminal's buffer fills and what
+    does not fit is dropped and counted, as bytes on an unread serial line are lost."""
+
+    def __init__(self, link_path: str):
+        self.master_fd, self._slave_fd = os.openpty()  # the slave stays open: no EIO while the reader is away
+        os.set_blocking(self.master_fd, False)
+        self.slave_path = os.ttyname(self._slave_fd)
+        self.link_path = Path(link_path).expanduser()
+        self.link_path.parent.mkdir(parents=True, exist_ok=True)
+        if self.link_path.is_symlink() or self.link_path.exists():
+            self.link_path.unlink()
+        self.link_path.symlink_to(self.slave_path)
+        self.bytes_tx = self.bytes_dropped = 0
+        log.info("sensors on pseudo-terminal %s (linked at %s)", self.slave_path, self.link_path)
+
+    def describe(self) -> dict:
+        return {"kind": "pty", "slave_path": self.slave_path, "link": str(self.link_path)}
+
+    def write(self, data: bytes) -> None:
+        try:
+            self.bytes_tx += os.write(self.master_fd, data)
+        except OSError as exc:
+            if exc.errno not in (errno.EAGAIN, errno.EIO):
+                raise
+            self.bytes_dropped += len(data)
+
+    def close(self) -> None:
+        for fd in (self.master_fd, self._slave_fd):
+            os.close(fd)
+        if self.link_path.is_symlink():
+            self.link_path.unlink()
+
+
+class UdpWire:
+    def __init__(self, host: str, port: int):
+        self.address = (host, int(port))
+        self._sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        self.bytes_tx = self.bytes_dropped = 0
+        log.info("sensors as NMEA over UDP to %s:%d", *self.address)
+
+    def describe(self) -> dict:
+        return {"kind": "udp", "to": f"{self.address[0]}:{self.address[1]}"}
+
+    def write(self, data: bytes) -> None:
+        try:
+            self.bytes_tx += self._sock.sendto(data, self.address)
+        except OSError:  # nobody listening yet (ECONNREFUSED): a UDP sender goes on
+            self.bytes_dropped += len(data)
+
+    def close(self) -> None:
+        self._sock.close()
+
+
+class NmeaSensors:
+    """Turns the simulated fix and heading into GGA and HDT sentences on a wire."""
+
+    def __init__(self, wire, frame, decimals: int, with_heading: bool):
+        self.wire, self.frame, self.decimals, self.with_heading = wire, frame, int(decimals), with_heading
+
+    def fix(self, utc_s: float, x_n_m: float, y_e_m: float) -> None:
+        lat, lon = self.frame.to_global(x_n_m, y_e_m)
+        self.wire.write(encode_gga(lat, lon, utc_s=utc_s, decimals=self.decimals))
+
+    def heading(self, psi_rad: float) -> None:
+        if self.with_heading:
+            self.wire.write(encode_hdt(psi_rad))
+
+    def report(self) -> dict:
+        return {**self.wire.describe(), "bytes_tx": self.wire.bytes_tx, "bytes_dropped": self.wire.bytes_dropped}
+
+
+def open_sensor_wire(cfg, frame) -> NmeaSensors | None:
+    """What gnss.source asks the daemon to read, spoken by the simulator; None for zenoh."""
+    g = cfg.gnss
+    if g.source == "zenoh":
+        return None
+    if g.source == "nmea_serial":
+        wire = PtyWire(g.device)
+    elif g.source == "nmea_udp":
+        wire = UdpWire(g.udp_host, g.udp_port)
+    else:
+        raise ValueError(f"the simulator does not speak gnss.source = {g.source!r} yet")
+    return NmeaSensors(wire, frame, cfg.simulator.nmea_decimals, with_heading=cfg.heading.source == "nmea")
