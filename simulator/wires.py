@@ -1,5 +1,6 @@
 """The simulator's sensors on the wires real sensors use: NMEA 0183 on a pseudo-terminal or over
-UDP, so that hardware-in-the-loop runs the daemon's real parsing path (drivers/nmea.py).
+UDP, u-blox UBX on a pseudo-terminal, so that hardware-in-the-loop runs the daemon's real parsing
+path (drivers/nmea.py, drivers/ubx.py).
 
 The truth is encoded honestly: lat/lon from the local pose through the same origin as the
 daemon's, the configured noise (simulator/sensors.py), and the wire's own precision
@@ -91,15 +92,28 @@ class NmeaSensors:
         return {**self.wire.describe(), "bytes_tx": self.wire.bytes_tx, "bytes_dropped": self.wire.bytes_dropped}
 
 
+class UbxSensors(NmeaSensors):
+    """NAV-PVT (1e-7 deg, the wire's precision; hAcc 10 mm, RTK fixed) and NAV-RELPOSNED."""
+
+    def fix(self, utc_s: float, x_n_m: float, y_e_m: float) -> None:
+        from drivers.ubx import encode_nav_pvt
+
+        lat, lon = self.frame.to_global(x_n_m, y_e_m)
+        self.wire.write(encode_nav_pvt(lat, lon, itow_ms=int(utc_s * 1000.0) % 604_800_000))
+
+    def heading(self, psi_rad: float) -> None:
+        from drivers.ubx import encode_nav_relposned
+
+        if self.with_heading:
+            self.wire.write(encode_nav_relposned(psi_rad))
+
+
 def open_sensor_wire(cfg, frame) -> NmeaSensors | None:
     """What gnss.source asks the daemon to read, spoken by the simulator; None for zenoh."""
     g = cfg.gnss
     if g.source == "zenoh":
         return None
-    if g.source == "nmea_serial":
-        wire = PtyWire(g.device)
-    elif g.source == "nmea_udp":
-        wire = UdpWire(g.udp_host, g.udp_port)
-    else:
-        raise ValueError(f"the simulator does not speak gnss.source = {g.source!r} yet")
+    if g.source == "ubx_serial":
+        return UbxSensors(PtyWire(g.device), frame, 7, with_heading=cfg.heading.source == "ubx")
+    wire = PtyWire(g.device) if g.source == "nmea_serial" else UdpWire(g.udp_host, g.udp_port)
     return NmeaSensors(wire, frame, cfg.simulator.nmea_decimals, with_heading=cfg.heading.source == "nmea")

@@ -1,5 +1,6 @@
 """Hardware-in-the-loop through the sensors' real wires: the simulator speaks NMEA 0183 on a
-pseudo-terminal or over UDP, the daemon parses it (pyserial, pynmea2), both as processes."""
+pseudo-terminal or over UDP, or u-blox UBX on a pseudo-terminal, and the daemon parses it
+(pyserial, pynmea2, pyubx2), both as processes."""
 from __future__ import annotations
 
 import json
@@ -17,14 +18,15 @@ UERE = "gnss.uere_m=0.0167"
 
 
 def _wires(tmp_path):
-    return {"nmea_serial": [f"gnss.device={tmp_path / 'gnss.pty'}"],
-            "nmea_udp": [f"gnss.udp_port={free_udp_port()}"]}
+    return {"nmea_serial": [f"gnss.device={tmp_path / 'gnss.pty'}", "heading.source=nmea", UERE],
+            "nmea_udp": [f"gnss.udp_port={free_udp_port()}", "heading.source=nmea", UERE],
+            "ubx_serial": [f"gnss.device={tmp_path / 'gnss.pty'}", "heading.source=ubx"]}
 
 
-@pytest.mark.parametrize("source", ["nmea_serial", "nmea_udp"])
-def test_the_circle_over_nmea(tmp_path, source):
+@pytest.mark.parametrize("source", ["nmea_serial", "nmea_udp", "ubx_serial"])
+def test_the_circle_over_a_sensor_wire(tmp_path, source):
     report = tmp_path / "report.json"
-    extra = [f"gnss.source={source}", "heading.source=nmea", UERE, *_wires(tmp_path)[source]]
+    extra = [f"gnss.source={source}", *_wires(tmp_path)[source]]
     bench = Bench(tmp_path, guidance="circle", extra=extra, daemon_args=["--report", str(report)])
     try:
         start = bench.wait_active()
@@ -41,7 +43,7 @@ def test_the_circle_over_nmea(tmp_path, source):
         assert not wire.get("bad_checksum") and not wire.get("unparseable"), wire
         assert stop(bench.daemon, signal.SIGINT) == 0
         summary = json.loads(report.read_text())
-        assert summary["sensor_source"] == source and summary["heading_source"] == "nmea"
+        assert summary["sensor_source"] == source and summary["heading_source"] == source.split("_")[0]
         assert not summary["faults"], summary["faults"]
     finally:
         bench.close()

@@ -103,6 +103,8 @@ def sensor_overrides(sensors: str, out_dir: Path) -> list[str]:
     """--set values that put the simulator's position and heading on the named wire."""
     if sensors == "zenoh":
         return []
+    if sensors == "ubx":  # NAV-PVT reports its own accuracy: no UERE to choose
+        return ["gnss.source=ubx_serial", f"gnss.device={out_dir / 'state' / 'gnss.pty'}", "heading.source=ubx"]
     wire = {"nmea": ["gnss.source=nmea_serial", f"gnss.device={out_dir / 'state' / 'gnss.pty'}"],
             "nmea_udp": ["gnss.source=nmea_udp", f"gnss.udp_port={_free_udp_port()}"]}[sensors]
     return [*wire, "heading.source=nmea", f"gnss.uere_m={NMEA_UERE_M}"]
