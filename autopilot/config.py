@@ -324,6 +324,10 @@ class GnssConfig:
                            "sample is stamped at its arrival time less this", ge=0, le=1)
     uere_m: float = param(1.0, "m", "user equivalent range error: NMEA's horizontal accuracy is "
                           "HDOP times this (about 0.01 for RTK fixed, 1-3 for a plain receiver)", gt=0, le=100)
+    origin: str = param("config", "", "the local frame's origin: config (mavlink.origin_lat_deg / "
+                        "_lon_deg) or first_fix (the first good fix of an NMEA or UBX receiver, as ArduPilot "
+                        "sets its EKF origin: a mission on any lake works without editing the config)",
+                        choices=("config", "first_fix"))
     min_rate_hz: float = param(5.0, "Hz", "the slowest the receiver may send: no fix for two of its "
                                "periods (and at least failsafe.sensor_timeout_s) is a stale-sensor fault",
                                gt=0, le=1000)

@@ -54,6 +54,26 @@ def test_the_wire_precision_is_the_decimals_of_minutes(decimals, bound_m):
     assert worst < bound_m
 
 
+@pytest.mark.parametrize("decoder", ["nmea", "ubx"])
+def test_the_first_good_fix_can_be_the_origin_on_any_lake(decoder):
+    from drivers.ubx import UbxDecoder, encode_nav_pvt
+
+    frame = LocalFrame(63.4389, 10.399, first_fix=True)
+    far = LocalFrame(47.6, 9.3)  # Lake Constance: 1800 km from the configured origin
+    lat1, lon1 = far.to_global(0.0, 0.0)
+    lat2, lon2 = far.to_global(10.0, 5.0)
+    if decoder == "nmea":
+        dec, wire = NmeaDecoder(frame), lambda lat, lon: encode_gga(lat, lon, utc_s=0.0)
+        assert dec.feed(encode_gga(lat2, lon2, utc_s=0.0, quality=0), 0.5) == []  # no fix: not an origin
+        assert frame.awaiting_first_fix
+    else:
+        dec, wire = UbxDecoder(frame), lambda lat, lon: encode_nav_pvt(lat, lon)
+    [(_, first)] = dec.feed(wire(lat1, lon1), 1.0)
+    [(_, second)] = dec.feed(wire(lat2, lon2), 2.0)
+    assert math.hypot(first.x_n_m, first.y_e_m) < 0.012 and not frame.awaiting_first_fix
+    assert second.x_n_m == pytest.approx(10.0, abs=0.012) and second.y_e_m == pytest.approx(5.0, abs=0.012)
+
+
 def test_headings_from_hdt_and_ths():
     dec = NmeaDecoder(FRAME)
     [(s1, h1)] = dec.feed(encode_hdt(math.radians(274.07)), 1.0)

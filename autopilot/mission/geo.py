@@ -13,8 +13,22 @@ from autopilot.mission.items import FRAME_LOCAL_NED, GLOBAL_FRAMES, MissionItem
 
 
 class LocalFrame:
-    def __init__(self, origin_lat_deg: float, origin_lon_deg: float):
+    """first_fix: the origin is the configured one only until `first_fix` moves it to the first
+    good fix of a global receiver (as ArduPilot sets its EKF origin), once; a mission on any lake
+    then works without a config edit. Items are stored as lat/lon and turned local when sailed,
+    so a mission uploaded before that first fix still goes where it says."""
+
+    def __init__(self, origin_lat_deg: float, origin_lon_deg: float, first_fix: bool = False):
         self.lat0_deg, self.lon0_deg = float(origin_lat_deg), float(origin_lon_deg)
+        self.awaiting_first_fix = bool(first_fix)
+
+    def first_fix(self, lat_deg: float, lon_deg: float) -> bool:
+        """A receiver's first good fix; True if it became the origin."""
+        if not self.awaiting_first_fix:
+            return False
+        self.lat0_deg, self.lon0_deg = float(lat_deg), float(lon_deg)
+        self.awaiting_first_fix = False
+        return True
 
     def to_local(self, lat_deg: float, lon_deg: float) -> tuple[float, float]:
         n, e, _ = pymap3d.geodetic2ned(lat_deg, lon_deg, 0.0, self.lat0_deg, self.lon0_deg, 0.0)

@@ -133,7 +133,8 @@ class Daemon:
         self._fresh_t_s: list[float] = []  # stamps of the samples this tick's command answers
         self.loop: FixedRateLoop | None = None
         # Vehicle state: armed, mode, home, mission; and the link to ground stations.
-        self.frame = LocalFrame(cfg.mavlink.origin_lat_deg, cfg.mavlink.origin_lon_deg)
+        self.frame = LocalFrame(cfg.mavlink.origin_lat_deg, cfg.mavlink.origin_lon_deg,
+                                first_fix=cfg.gnss.origin == "first_fix" and cfg.gnss.source != "zenoh")
         self.mission_store = MissionStore(state_dir(cfg))
         self.navigator = Navigator(self.frame, mission_settings(cfg))
         self.navigator.mission = self.mission_store.load()
