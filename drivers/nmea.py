@@ -15,8 +15,8 @@ garbage without a line end), `unparseable`, `unknown` (other talkers' sentences)
 negative HDOP) and `superseded` (an older sentence of a kind that the same read carries again: a
 flood must cost one parse per kind per read, not one per sentence).
 
-The horizontal accuracy is HDOP times the receiver's UERE (gnss.uere_m): NMEA has no better
-figure. A sample is stamped at its arrival time less the receiver's latency (gnss.delay_s).
+The horizontal accuracy is HDOP times the receiver's UERE (gnss.uere_m), NMEA having no better
+figure, combined with the rounding of the sentence's own decimals of minutes. A sample is stamped at its arrival time less the receiver's latency (gnss.delay_s).
 Pure: bytes, arrival times and a LocalFrame in; samples and counters out.
 """
 from __future__ import annotations
@@ -40,6 +40,14 @@ log = logging.getLogger("autopilot.sensors")
 KINDS = ("sentences", "bad_checksum", "no_checksum", "overlong", "unparseable", "unknown", "no_fix",
          "out_of_range", "superseded", "positions", "headings", "courses")
 RMC_AFTER_GGA_S = 2.0  # RMC gives the position only when no GGA has come for this long
+
+
+def quantisation_std_m(ddmm: str) -> float:
+    """The wire's own rounding as a standard deviation: the last decimal of minutes is 1852 m x
+    10^-decimals (4 decimals: 0.19 m), uniform over one step (step / sqrt 12). A receiver's HDOP
+    knows nothing of it, and on a 1:70 model it can be most of the error."""
+    decimals = len(ddmm) - ddmm.index(".") - 1 if "." in ddmm else 0
+    return 1852.0 * 10.0 ** -decimals / math.sqrt(12.0)
 
 
 def checksum_ok(line: bytes) -> bool | None:
@@ -146,7 +154,8 @@ class NmeaDecoder:
             return None
         self.satellites = int(msg.num_sats) if msg.num_sats else -1
         self.hdop = hdop
-        return self._position(msg, t_s, GGA_FIX[quality], self.satellites, hdop * self.uere_m)
+        return self._position(msg, t_s, GGA_FIX[quality], self.satellites,
+                              math.hypot(hdop * self.uere_m, quantisation_std_m(msg.lat)))
 
     def _rmc(self, msg, t_s: float):
         if msg.status != "A":

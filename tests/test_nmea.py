@@ -39,19 +39,21 @@ def test_gga_is_a_fix_in_the_local_frame_with_its_quality():
     [(sensor, fix)] = dec.feed(_gga(), arrival_s=100.0)
     assert sensor == "position" and fix.t_s == pytest.approx(99.9)
     assert math.hypot(fix.x_n_m - 12.0, fix.y_e_m + 3.0) < 2e-4  # 7 decimals of minutes: 0.2 mm
-    assert fix.fix_type == FIX_RTK_FIXED and fix.satellites == 12 and fix.std_m == pytest.approx(0.3)
+    assert fix.fix_type == FIX_RTK_FIXED and fix.satellites == 12 and fix.std_m == pytest.approx(0.3, rel=1e-6)
 
 
 @pytest.mark.parametrize("decimals, bound_m", [(4, 0.19), (5, 0.019), (7, 0.0002)])
-def test_the_wire_precision_is_the_decimals_of_minutes(decimals, bound_m):
-    dec = NmeaDecoder(FRAME)
+def test_the_wire_precision_is_the_decimals_of_minutes_and_is_in_the_accuracy(decimals, bound_m):
+    dec = NmeaDecoder(FRAME, uere_m=0.001)
     worst = 0.0
     for k in range(200):
         x, y = 0.37 * k, -0.11 * k
         lat, lon = FRAME.to_global(x, y)
-        [(_, fix)] = dec.feed(encode_gga(lat, lon, utc_s=k, decimals=decimals), arrival_s=k)
+        [(_, fix)] = dec.feed(encode_gga(lat, lon, utc_s=k, decimals=decimals, hdop=1.0), arrival_s=k)
         worst = max(worst, math.hypot(fix.x_n_m - x, fix.y_e_m - y))
     assert worst < bound_m
+    # The claimed accuracy includes the rounding: one step of 10^-decimals minutes over sqrt(12).
+    assert fix.std_m == pytest.approx(math.hypot(0.001, 1852.0 * 10.0 ** -decimals / math.sqrt(12.0)))
 
 
 @pytest.mark.parametrize("decoder", ["nmea", "ubx"])
