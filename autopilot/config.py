@@ -271,15 +271,19 @@ class EscConfig:
     """DroneCAN ESCs: shaft speed to esc.RawCommand, and when an ESC counts as silent."""
 
     indices: tuple[int, ...] = param((0, 1, 2, 3), "", "esc.RawCommand array index of each "
-                                     "thruster", ge=0, le=19, per_thruster=True)
+                                     "thruster", ge=0, le=19, per_thruster=True, unique=True)
     full_scale_rps: float = param(100.0, "rps", "shaft speed commanded by RawCommand 8191", gt=0)
     status_timeout_s: float = param(0.5, "s", "an ESC whose esc.Status is older than this is "
                                     "reported silent", gt=0)
     command_timeout_s: float = param(0.5, "s", "a simulated ESC stops its motor when commands "
                                      "stop for this long, as real ESCs do", gt=0)
     status_rate_hz: float = param(20.0, "Hz", "esc.Status rate of each simulated ESC", gt=0, le=100)
-    node_ids: tuple[int, ...] = param((20, 21, 22, 23), "", "DroneCAN node ids of the simulated "
-                                      "ESCs", ge=1, le=127, per_thruster=True)
+    node_ids: tuple[int, ...] = param((20, 21, 22, 23), "", "DroneCAN node id of each thruster's ESC: "
+                                      "esc.Status counts for a thruster only from its node (the simulated "
+                                      "ESCs take these ids)", ge=1, le=127, per_thruster=True, unique=True)
+    battery_node_id: int = param(0, "", "DroneCAN node id of the battery monitor whose "
+                                 "uavcan.equipment.power.BatteryInfo is read; 0: none (the battery is "
+                                 "known from the ESCs' esc.Status only)", ge=0, le=127)
 
 
 @dataclass(frozen=True)
@@ -455,7 +459,7 @@ def _range_text(spec: _Spec) -> str:
                                f"each {b}" if b else ""],
              "list of int": [f"length {m['length']}" if m["length"] else "",
                                "one per thruster" if m["per_thruster"] else "",
-                               f"each {b}" if b else ""],
+                               f"each {b}" if b else "", "unique" if m["unique"] else ""],
              "matrix of float": [f"{m['length']} rows" if m["length"] else "",
                                  "one column per thruster" if m["per_thruster"] else ""],
              "list of str": ["non-empty, unique" if m["unique"] else ""]}[spec.kind]
@@ -523,7 +527,10 @@ def _convert(spec: _Spec, v: Any) -> Any:
         n = m["length"]
         if not isinstance(v, (list, tuple)) or (n is not None and len(v) != n):
             raise _Invalid(f"expected a list of {n or ''} integers, got {v!r}".replace("  ", " "))
-        return _each(v, lambda x: _scalar("int", m, x))
+        out = _each(v, lambda x: _scalar("int", m, x))
+        if m["unique"] and len(set(out)) != len(out):
+            raise _Invalid(f"expected a list of unique integers, got {list(out)!r}")
+        return out
     if spec.kind == "matrix of float":
         n = m["length"]
         if not isinstance(v, (list, tuple)) or (n is not None and len(v) != n):
@@ -590,8 +597,37 @@ class _Layers:
                                                                           "defaults")
                     raise ConfigError(_prefix(source, spec.key, f"[{i}]" if matrix else "")
                                       + f"expected a list of {m} numbers, got {len(row)}")
+        self._check_node_ids()
+        self._check_state_dir()
         return Config(**{s: cls(**{sp.name: self.values[k] for k, sp in _SPECS.items()
                                    if sp.section == s}) for s, cls in _SECTIONS.items()})
+
+    def _blame(self, *keys: str) -> tuple[str, str]:
+        """(source, key) of whichever key was set last: the layer that made them clash."""
+        set_keys = [k for k in self.origin if k in keys]
+        key = set_keys[-1] if set_keys else keys[0]
+        return self.origin.get(key, "defaults"), key
+
+    def _check_node_ids(self) -> None:
+        """One node id, one node: the autopilot, each ESC and the battery monitor differ."""
+        own, escs = self.values["can.node_id"], self.values["esc.node_ids"]
+        if own in escs:
+            source, key = self._blame("can.node_id", "esc.node_ids")
+            raise ConfigError(_prefix(source, key) + f"the autopilot's can.node_id {own} is also an ESC's "
+                              f"(esc.node_ids = {list(escs)}): expected node ids that differ")
+        battery = self.values["esc.battery_node_id"]
+        if battery and (battery == own or battery in escs):
+            source, key = self._blame("esc.battery_node_id", "can.node_id", "esc.node_ids")
+            raise ConfigError(_prefix(source, key) + f"esc.battery_node_id {battery} is also "
+                              f"{'the autopilot' if battery == own else 'an ESC'}'s node id: expected node ids "
+                              "that differ")
+
+    def _check_state_dir(self) -> None:
+        path = Path(self.values["storage.state_dir"]).expanduser()
+        if path.exists() and not path.is_dir():
+            source = self.origin.get("storage.state_dir", "defaults")
+            raise ConfigError(_prefix(source, "storage.state_dir") + f"expected a folder (or a path to create "
+                              f"one at), but {path} exists and is not a folder")
 
 
 def _read_toml(path: str | os.PathLike) -> dict[str, Any]:

@@ -1,4 +1,4 @@
-"""Pure DroneCAN (UAVCAN v0) codec for the three messages our thrusters use.
+"""Pure DroneCAN (UAVCAN v0) codec for the messages our thrusters and battery monitor use.
 
 No bus, no clock: bytes and ints in, frozen dataclasses out.  Written from the UAVCAN v0 spec
 and DSDL; the `dronecan` package is used only by the tests, as an independent cross-check.
@@ -19,8 +19,9 @@ import struct
 from dataclasses import dataclass
 
 # Default data type ids, from the DSDL file names (uavcan/equipment/esc/1030.RawCommand.uavcan,
-# uavcan/equipment/esc/1034.Status.uavcan, uavcan/protocol/341.NodeStatus.uavcan).
-DATA_TYPE_IDS = {"RawCommand": 1030, "EscStatus": 1034, "NodeStatus": 341}
+# uavcan/equipment/esc/1034.Status.uavcan, uavcan/protocol/341.NodeStatus.uavcan,
+# uavcan/equipment/power/1092.BatteryInfo.uavcan).
+DATA_TYPE_IDS = {"RawCommand": 1030, "EscStatus": 1034, "NodeStatus": 341, "BatteryInfo": 1092}
 # Data type signatures: CRC-64-WE of the normalised DSDL definition (UAVCAN v0 spec, "data type
 # signature"), as emitted by the DSDL compilers (e.g. libcanard's *_SIGNATURE macros). The tests
 # check them against the signature `dronecan` computes from the same DSDL files.
@@ -28,6 +29,7 @@ DATA_TYPE_SIGNATURES = {
     "RawCommand": 0x217F5C87D7EC951D,
     "EscStatus": 0xA9AF28AEA2FBB254,
     "NodeStatus": 0x0F0868D0C1A7C6F1,
+    "BatteryInfo": 0x249C26548A711966,
 }
 MAX_CMD_LEN = 20
 RAW_FULL_SCALE = 8191          # ESCs map +8191 to full power (int14 range is -8192..8191)
@@ -64,8 +66,36 @@ class NodeStatus:
 
 
 @dataclass(frozen=True)
+class BatteryInfo:
+    """uavcan.equipment.power.BatteryInfo: one battery, from a battery monitor (0.2-1 Hz)."""
+
+    temperature_k: float
+    voltage_v: float
+    current_a: float
+    average_power_10s_w: float
+    remaining_capacity_wh: float
+    full_charge_capacity_wh: float
+    hours_to_full_charge_h: float
+    status_flags: int              # uint11: IN_USE 1, CHARGING 2, CHARGED 4, ... BMS_ERROR 256
+    state_of_health_pct: int       # 127: unknown
+    state_of_charge_pct: int       # 0..100
+    state_of_charge_pct_stdev: int
+    battery_id: int = 0
+    model_instance_id: int = 0
+    model_name: bytes = b""        # up to 31 bytes
+
+    def __post_init__(self):
+        object.__setattr__(self, "model_name", bytes(self.model_name))
+
+
+_BATTERY_FLOATS = ("temperature_k", "voltage_v", "current_a", "average_power_10s_w", "remaining_capacity_wh",
+                   "full_charge_capacity_wh", "hours_to_full_charge_h")
+MAX_MODEL_NAME = 31
+
+
+@dataclass(frozen=True)
 class Decoded:
-    message: RawCommand | EscStatus | NodeStatus
+    message: RawCommand | EscStatus | NodeStatus | BatteryInfo
     source_node_id: int
     transfer_id: int
     priority: int
@@ -122,6 +152,9 @@ class _BitReader:
     def f16(self) -> float:
         return struct.unpack("<e", self.get(16).to_bytes(2, "little"))[0]
 
+    def rest(self) -> bytes:           # a tail array of bytes: whatever is left
+        return bytes(self.get(8) for _ in range(self.left // 8))
+
 
 def _int(name: str, value, lo: int, hi: int) -> int:
     try:
@@ -148,7 +181,7 @@ def _f16_bits(name: str, value) -> int:
 
 def _serialise(msg) -> tuple[str, bytes]:
     w = _BitWriter()
-    name = next((c.__name__ for c in (RawCommand, EscStatus, NodeStatus) if isinstance(msg, c)), None)
+    name = next((c.__name__ for c in (RawCommand, EscStatus, NodeStatus, BatteryInfo) if isinstance(msg, c)), None)
     if isinstance(msg, RawCommand):
         if len(msg.cmd) > MAX_CMD_LEN:
             raise ValueError(f"RawCommand.cmd has {len(msg.cmd)} values, at most {MAX_CMD_LEN}")
@@ -167,17 +200,32 @@ def _serialise(msg) -> tuple[str, bytes]:
         w.put(_int("mode", msg.mode, 0, 7), 3)
         w.put(_int("sub_mode", msg.sub_mode, 0, 7), 3)
         w.put(_int("vendor_status", msg.vendor_status, 0, 0xFFFF), 16)
+    elif isinstance(msg, BatteryInfo):
+        for field in _BATTERY_FLOATS:
+            w.put(_f16_bits(field, getattr(msg, field)), 16)
+        w.put(_int("status_flags", msg.status_flags, 0, 2**11 - 1), 11)
+        for field in ("state_of_health_pct", "state_of_charge_pct", "state_of_charge_pct_stdev"):
+            w.put(_int(field, getattr(msg, field), 0, 127), 7)
+        w.put(_int("battery_id", msg.battery_id, 0, 255), 8)
+        w.put(_int("model_instance_id", msg.model_instance_id, 0, 2**32 - 1), 32)
+        if len(msg.model_name) > MAX_MODEL_NAME:
+            raise ValueError(f"model_name has {len(msg.model_name)} bytes, at most {MAX_MODEL_NAME}")
+        for byte in msg.model_name:        # tail array optimisation: no length prefix
+            w.put(byte, 8)
     else:
-        raise TypeError(f"cannot encode {type(msg).__name__}; expected RawCommand, EscStatus or NodeStatus")
+        raise TypeError(f"cannot encode {type(msg).__name__}; expected RawCommand, EscStatus, NodeStatus or BatteryInfo")
     return name, w.to_bytes()
 
 
-_MAX_PAYLOAD = {"RawCommand": 35, "EscStatus": 14, "NodeStatus": 7}   # bytes
+_BATTERY_FIXED = 23   # bytes before BatteryInfo's model name
+_MAX_PAYLOAD = {"RawCommand": 35, "EscStatus": 14, "NodeStatus": 7, "BatteryInfo": _BATTERY_FIXED + MAX_MODEL_NAME}
 
 
 def _payload_ok(name: str, n: int) -> bool:
     if name == "RawCommand":   # TAO: n bytes hold k = 8n//14 values; other lengths carry junk
         return n <= 35 and (n * 8 // 14 * 14 + 7) // 8 == n
+    if name == "BatteryInfo":  # TAO: the model name is whatever follows the fixed part
+        return _BATTERY_FIXED <= n <= _MAX_PAYLOAD[name]
     return n == _MAX_PAYLOAD[name]
 
 
@@ -187,6 +235,9 @@ def _deserialise(name: str, payload: bytes):
         return RawCommand(tuple(r.get(14, signed=True) for _ in range(len(payload) * 8 // 14)))
     if name == "EscStatus":
         return EscStatus(r.get(32), r.f16(), r.f16(), r.f16(), r.get(18, signed=True), r.get(7), r.get(5))
+    if name == "BatteryInfo":
+        floats = [r.f16() for _ in _BATTERY_FLOATS]
+        return BatteryInfo(*floats, r.get(11), r.get(7), r.get(7), r.get(7), r.get(8), r.get(32), r.rest())
     return NodeStatus(r.get(32), r.get(2), r.get(3), r.get(3), r.get(16))
 
 

@@ -1,24 +1,42 @@
 """The autopilot's side of the thrusters: shaft speeds out as DroneCAN esc.RawCommand, ESC
-status back into mailboxes. States: configured -> active -> faulted (a bus error); any state
-can stop the thrusters with `stop()`.
+status (and a battery monitor's BatteryInfo) back into mailboxes. States: configured -> active ->
+faulted (a bus error); any state can stop the thrusters with `stop()`.
+
+Trust no frame: an esc.Status counts for a thruster only when it comes from the node configured
+for that thruster (`esc.node_ids`) and claims that thruster's index (`esc.indices`); another node
+claiming one of our indices is counted and logged once per node, never believed. BatteryInfo counts
+only from `esc.battery_node_id`. A message with a non-finite or implausible field
+(drivers/can_checks.py) is a bad frame, counted by kind, never stored.
 """
 from __future__ import annotations
 
+import logging
 import threading
+from collections import Counter
 
 import can
 
 from autopilot.runtime.mailbox import Mailbox
-from drivers.dronecan_codec import EscStatus, NodeStatus, RawCommand, TransferReassembler, encode_frames, rps_to_raw
+from drivers.can_checks import bad_field
+from drivers.dronecan_codec import (BatteryInfo, EscStatus, NodeStatus, RawCommand, TransferReassembler, encode_frames,
+                                    rps_to_raw)
+
+log = logging.getLogger("autopilot.can")
 
 CONFIGURED, ACTIVE, FAULTED = "configured", "active", "faulted"
 
 
 class ThrusterDriver:
-    def __init__(self, bus: can.BusABC, node_id: int, esc_indices, full_scale_rps: float, clock):
+    def __init__(self, bus: can.BusABC, node_id: int, esc_indices, full_scale_rps: float, clock, *, esc_node_ids,
+                 battery_node_id: int = 0):
         self.bus = bus
         self.node_id = int(node_id)
         self.esc_indices = tuple(int(i) for i in esc_indices)
+        self.esc_node_ids = tuple(int(n) for n in esc_node_ids)  # one per thruster, in thruster order
+        if len(self.esc_node_ids) != len(self.esc_indices):
+            raise ValueError(f"{len(self.esc_indices)} ESC indices but {len(self.esc_node_ids)} ESC node ids")
+        self._node_by_index = dict(zip(self.esc_indices, self.esc_node_ids))
+        self.battery_node_id = int(battery_node_id)  # 0: no battery monitor is expected
         self.full_scale_rps = float(full_scale_rps)
         self.clock = clock
         self.state = CONFIGURED
@@ -31,6 +49,10 @@ class ThrusterDriver:
         # Per thruster: the latest esc.Status, stamped with its receive time on our clock.
         self.esc_status = [Mailbox() for _ in self.esc_indices]
         self.node_status: dict[int, Mailbox] = {}
+        self.battery = Mailbox()  # the battery monitor's latest BatteryInfo
+        self.bad_values: Counter = Counter()  # decoded, but a field not finite or out of range, by kind
+        self.foreign_esc_status: Counter = Counter()  # esc.Status claiming our index from another node, by node
+        self.foreign_battery_info: Counter = Counter()  # BatteryInfo from a node other than the monitor's
         self._transfer_id = 0
         self._stop = threading.Event()
         self._rx_thread: threading.Thread | None = None
@@ -82,14 +104,38 @@ class ThrusterDriver:
             decoded = self.reassembler.feed(msg.arbitration_id, bytes(msg.data), msg.is_extended_id, self.clock.now_s())
             if decoded is None:
                 continue
-            now_s = self.clock.now_s()
-            message = decoded.message
-            if isinstance(message, EscStatus):
-                for thruster, index in enumerate(self.esc_indices):
-                    if index == message.esc_index:
-                        self.esc_status[thruster].put(message, now_s)
-            elif isinstance(message, NodeStatus):
-                self.node_status.setdefault(decoded.source_node_id, Mailbox()).put(message, now_s)
+            self._take(decoded, self.clock.now_s())
+
+    def _take(self, decoded, now_s: float) -> None:
+        """Store one decoded transfer where it belongs, if it is believable and from whom it must be."""
+        message, source = decoded.message, decoded.source_node_id
+        kind = bad_field(message)
+        if kind is not None:
+            if not self.bad_values[kind]:
+                log.warning("CAN: node %d sent %s (dropped; counted in can_bad_frame_kinds)", source, kind)
+            self.bad_values[kind] += 1
+            return
+        if isinstance(message, EscStatus):
+            expected = self._node_by_index.get(message.esc_index)
+            if expected is None:
+                return  # another ESC on the bus, not one of ours
+            if source != expected:
+                if not self.foreign_esc_status[source]:
+                    log.warning("CAN: node %d claims ESC index %d, which is node %d's: ignored", source,
+                                message.esc_index, expected)
+                self.foreign_esc_status[source] += 1
+                return
+            self.esc_status[self.esc_indices.index(message.esc_index)].put(message, now_s)
+        elif isinstance(message, BatteryInfo):
+            if source != self.battery_node_id:
+                if not self.foreign_battery_info[source]:
+                    log.warning("CAN: BatteryInfo from node %d, not the battery monitor (esc.battery_node_id = %d): "
+                                "ignored", source, self.battery_node_id)
+                self.foreign_battery_info[source] += 1
+                return
+            self.battery.put(message, now_s)
+        elif isinstance(message, NodeStatus):
+            self.node_status.setdefault(source, Mailbox()).put(message, now_s)
 
     def status_times(self) -> list[float | None]:
         """Receive time of each thruster's latest esc.Status (None: never heard)."""
@@ -97,7 +143,13 @@ class ThrusterDriver:
 
     @property
     def bad_frames(self) -> int:
-        return self.reassembler.bad_frames
+        return self.reassembler.bad_frames + sum(dict(self.bad_values).values())  # a copy: the rx thread adds kinds
+
+    def bad_frame_kinds(self) -> dict[str, int]:
+        """Every kind of frame counted and ignored: the reassembler's and the implausible values."""
+        kinds = {k: v for k, v in self.reassembler.counters.items() if v and k != "decoded"}
+        kinds.update(self.bad_values)
+        return kinds
 
     def close(self) -> None:
         self._stop.set()

@@ -3,6 +3,7 @@ own ports and vessel id, watched over Zenoh like a ground tool would."""
 from __future__ import annotations
 
 import json
+import math
 import os
 import queue
 import signal
@@ -15,6 +16,7 @@ import time
 import uuid
 from pathlib import Path
 
+from drivers.sensor_link import encode, sensor_key
 from drivers.zenoh_session import open_session
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -142,3 +144,21 @@ class FrameCollector:
 
 def session_for(*endpoints: str):
     return open_session(connect=list(endpoints))
+
+
+class SensorSource:
+    """The test as a sensor bridge: publishes position and heading at about 50 Hz."""
+
+    def __init__(self, session, vessel):
+        self.position = session.declare_publisher(sensor_key(vessel, "position"))
+        self.heading = session.declare_publisher(sensor_key(vessel, "heading"))
+        self.nan = threading.Event()
+        self.done = threading.Event()
+        self.thread = threading.Thread(target=self._run, daemon=True)
+
+    def _run(self) -> None:
+        while not self.done.wait(0.02):  # the sample rate of this fake sensor, not a test wait
+            now = time.monotonic()
+            x = math.nan if self.nan.is_set() else 10.0
+            self.position.put(encode({"t_s": now, "x_n_m": x, "y_e_m": 0.0}))
+            self.heading.put(encode({"t_s": now, "psi_rad": 1.57}))

@@ -230,6 +230,50 @@ def test_set_errors(text, message):
     assert str(err.value) == message
 
 
+NODE_ID_ERRORS = [
+    ("esc.indices=[0,1,1,2]", "--set esc.indices=[0,1,1,2]: expected a list of unique integers, got [0, 1, 1, 2]"),
+    ("esc.node_ids=[20,21,21,23]",
+     "--set esc.node_ids=[20,21,21,23]: expected a list of unique integers, got [20, 21, 21, 23]"),
+    ("can.node_id=22", "--set can.node_id=22: the autopilot's can.node_id 22 is also an ESC's "
+                       "(esc.node_ids = [20, 21, 22, 23]): expected node ids that differ"),
+    ("esc.node_ids=[20,10,22,23]", "--set esc.node_ids=[20,10,22,23]: the autopilot's can.node_id 10 is also an "
+                                   "ESC's (esc.node_ids = [20, 10, 22, 23]): expected node ids that differ"),
+    ("esc.battery_node_id=23", "--set esc.battery_node_id=23: esc.battery_node_id 23 is also an ESC's node id: "
+                               "expected node ids that differ"),
+    ("esc.battery_node_id=10", "--set esc.battery_node_id=10: esc.battery_node_id 10 is also the autopilot's "
+                               "node id: expected node ids that differ"),
+]
+
+
+@pytest.mark.parametrize("text, message", NODE_ID_ERRORS)
+def test_duplicate_esc_indices_and_node_ids_are_refused(text, message):
+    with pytest.raises(ConfigError) as err:
+        load_config(overrides=[text])
+    assert str(err.value) == message
+
+
+def test_a_node_id_clash_in_a_file_names_the_file_and_the_key(tmp_path):
+    path = write(tmp_path, "[can]\nnode_id = 21\n")
+    with pytest.raises(ConfigError) as err:
+        load_config(path)
+    assert str(err.value).startswith(f"{path}: can.node_id: the autopilot's can.node_id 21 is also an ESC's")
+    assert load_config(path, overrides=["esc.node_ids=[30,31,32,33]"]).can.node_id == 21  # a later layer fixes it
+
+
+def test_a_state_dir_that_is_a_file_is_refused(tmp_path):
+    (tmp_path / "state").write_text("not a folder")
+    with pytest.raises(ConfigError) as err:
+        load_config(overrides=[f"storage.state_dir={tmp_path / 'state'}"])
+    assert str(err.value) == (f"--set storage.state_dir={tmp_path / 'state'}: expected a folder (or a path to "
+                              f"create one at), but {tmp_path / 'state'} exists and is not a folder")
+    path = write(tmp_path, f'[storage]\nstate_dir = "{tmp_path / "state"}"\n')
+    with pytest.raises(ConfigError, match=f"^{path}: storage.state_dir: expected a folder"):
+        load_config(path)
+    # A folder, or one not made yet, is fine.
+    assert load_config(overrides=[f"storage.state_dir={tmp_path}"]).storage.state_dir == str(tmp_path)
+    assert load_config(overrides=[f"storage.state_dir={tmp_path / 'new'}"])
+
+
 def test_layers_apply_file_then_presets_then_set(tmp_path):
     path = write(tmp_path, "[controller]\nk = 600\nmu = 0.2\n[loop]\nrate_hz = 50\n")
     presets = {"controller.k": 700, "controller.mu": 0.3}

@@ -16,8 +16,8 @@ import pytest
 from hypothesis import given, settings, strategies as st
 
 from drivers.dronecan_codec import (
-    DATA_TYPE_IDS, DATA_TYPE_SIGNATURES, Decoded, EscStatus, NodeStatus, RawCommand,
-    TransferReassembler, crc16_ccitt, encode_frames, raw_to_rps, rps_to_raw,
+    DATA_TYPE_IDS, DATA_TYPE_SIGNATURES, BatteryInfo, Decoded, EscStatus, NodeStatus, RawCommand,
+    TransferReassembler, crc16_ccitt, encode_frames, raw_to_rps, rps_to_raw, transfer_crc,
 )
 
 try:
@@ -28,7 +28,7 @@ except ImportError:   # test-only dependency
 needs_dronecan = pytest.mark.skipif(dronecan is None, reason="dronecan not installed")
 
 DC_NAMES = {"RawCommand": "uavcan.equipment.esc.RawCommand", "EscStatus": "uavcan.equipment.esc.Status",
-            "NodeStatus": "uavcan.protocol.NodeStatus"}
+            "NodeStatus": "uavcan.protocol.NodeStatus", "BatteryInfo": "uavcan.equipment.power.BatteryInfo"}
 
 
 # ------------------------------------------------------------------ helpers
@@ -41,6 +41,14 @@ def to_dc(msg):
             error_count=msg.error_count, voltage=msg.voltage_v, current=msg.current_a,
             temperature=msg.temperature_k, rpm=msg.rpm, power_rating_pct=msg.power_rating_pct,
             esc_index=msg.esc_index)
+    if isinstance(msg, BatteryInfo):
+        return dronecan.uavcan.equipment.power.BatteryInfo(
+            temperature=msg.temperature_k, voltage=msg.voltage_v, current=msg.current_a,
+            average_power_10sec=msg.average_power_10s_w, remaining_capacity_wh=msg.remaining_capacity_wh,
+            full_charge_capacity_wh=msg.full_charge_capacity_wh, hours_to_full_charge=msg.hours_to_full_charge_h,
+            status_flags=msg.status_flags, state_of_health_pct=msg.state_of_health_pct,
+            state_of_charge_pct=msg.state_of_charge_pct, state_of_charge_pct_stdev=msg.state_of_charge_pct_stdev,
+            battery_id=msg.battery_id, model_instance_id=msg.model_instance_id, model_name=list(msg.model_name))
     return dronecan.uavcan.protocol.NodeStatus(
         uptime_sec=msg.uptime_s, health=msg.health, mode=msg.mode, sub_mode=msg.sub_mode,
         vendor_specific_status_code=msg.vendor_status)
@@ -53,6 +61,11 @@ def from_dc(p):
         return RawCommand(tuple(p.cmd))
     if name.endswith("esc.Status"):
         return EscStatus(p.error_count, p.voltage, p.current, p.temperature, p.rpm, p.power_rating_pct, p.esc_index)
+    if name.endswith("BatteryInfo"):
+        return BatteryInfo(p.temperature, p.voltage, p.current, p.average_power_10sec, p.remaining_capacity_wh,
+                           p.full_charge_capacity_wh, p.hours_to_full_charge, p.status_flags, p.state_of_health_pct,
+                           p.state_of_charge_pct, p.state_of_charge_pct_stdev, p.battery_id, p.model_instance_id,
+                           bytes(p.model_name))
     return NodeStatus(p.uptime_sec, p.health, p.mode, p.sub_mode, p.vendor_specific_status_code)
 
 
@@ -97,8 +110,13 @@ def esc_statuses(floats):
                      st.integers(-(2**17), 2**17 - 1), st.integers(0, 127), st.integers(0, 31))
 
 
+def battery_infos(floats):
+    return st.builds(BatteryInfo, *[floats] * 7, st.integers(0, 2**11 - 1), *[st.integers(0, 127)] * 3,
+                     st.integers(0, 255), st.integers(0, 2**32 - 1), st.binary(max_size=31))
+
+
 def messages(floats=f16):
-    return st.one_of(raw_cmds, esc_statuses(floats), node_statuses)
+    return st.one_of(raw_cmds, esc_statuses(floats), node_statuses, battery_infos(floats))
 
 
 ESC_EXAMPLES = [
@@ -111,7 +129,17 @@ ESC_EXAMPLES = [
 RAW_EXAMPLES = [(0,), (8191,), (-8192,), (1, -1), (8191, -8192, 0), (100, -100, 4000, -4000),
                 (1, 2, 3, 4, 5), (-1, -2, -3, -4, -5, -6), (8191,) * 7, (-8192, 8191) * 4]
 NODE_EXAMPLES = [NodeStatus(0, 0, 0, 0, 0), NodeStatus(1234, 1, 2, 3, 0xBEEF), NodeStatus(2**32 - 1, 3, 7, 7, 0xFFFF)]
-ALL_EXAMPLES = [RawCommand(c) for c in RAW_EXAMPLES] + ESC_EXAMPLES + NODE_EXAMPLES
+BATTERY_EXAMPLES = [
+    BatteryInfo(0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0, 0, 0, 0),                        # no model name: 23 B
+    BatteryInfo(298.25, 12.5, -3.25, 40.0, 20.5, 55.0, 1.5, 0x7FF, 127, 100, 127, 255, 2**32 - 1, b"x" * 31),
+    BatteryInfo(310.0, 11.125, 8.0, 88.75, 5.0, 50.0, 0.0, 1, 90, 10, 2, 1, 42, b"Zubax Smart Battery LiPo"),
+    BatteryInfo(float("nan"), 16.75, float("nan"), float("nan"), 1.0, 2.0, 0.0, 0, 127, 50, 5),  # NaN: unknown
+]
+ALL_EXAMPLES = [RawCommand(c) for c in RAW_EXAMPLES] + ESC_EXAMPLES + NODE_EXAMPLES + BATTERY_EXAMPLES
+
+
+def has_nan(msg) -> bool:
+    return any(isinstance(v, float) and math.isnan(v) for v in vars(msg).values())
 
 
 # ------------------------------------------------------------------ constants and primitives
@@ -144,6 +172,8 @@ def test_frame_counts():
     assert len(encode_frames(RawCommand((0,) * 20), 1, 0)) == 6      # 35 B + 2 B CRC
     assert len(encode_frames(ESC_EXAMPLES[1], 1, 0)) == 3           # 14 B + 2 B CRC
     assert len(encode_frames(NODE_EXAMPLES[0], 1, 0)) == 1          # 7 B
+    assert len(encode_frames(BATTERY_EXAMPLES[0], 1, 0)) == 4       # 23 B + 2 B CRC
+    assert len(encode_frames(BATTERY_EXAMPLES[1], 1, 0)) == 8       # 54 B + 2 B CRC
 
 
 # ------------------------------------------------------------------ cross-checks with dronecan
@@ -154,7 +184,7 @@ def test_our_frames_decode_in_dronecan(msg):
     t = dc_decode(frames)
     assert (t.source_node_id, t.transfer_id, t.transfer_priority) == (42, 7, 20)
     assert same(from_dc(t.payload), msg)
-    if not isinstance(msg, EscStatus) or not math.isnan(msg.voltage_v):   # NaN bit patterns differ
+    if not has_nan(msg):                                                # NaN bit patterns differ
         assert frames == dc_encode(msg, node=42, tid=7, prio=20)         # byte-identical
 
 
@@ -224,6 +254,10 @@ def test_float16_tie_example():
     (EscStatus(0, 0.0, 0.0, 0.0, 0, 0, 32), {}, "esc_index"),
     (NodeStatus(0, 4, 0, 0, 0), {}, "health"),
     (NodeStatus(0, 0, 8, 0, 0), {}, "mode"),
+    (BatteryInfo(0.0, 1e5, 0.0, 0.0, 0.0, 0.0, 0.0, 0, 0, 0, 0), {}, "voltage_v"),
+    (BatteryInfo(0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 2**11, 0, 0, 0), {}, "status_flags"),
+    (BatteryInfo(0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0, 128, 0, 0), {}, "state_of_health_pct"),
+    (BatteryInfo(0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0, 0, 0, 0, model_name=b"x" * 32), {}, "model_name"),
     (NodeStatus(0, 0, 0, 0, 0x10000), {}, "vendor_status"),
 ])
 def test_encode_validates(msg, kw, match):
@@ -314,6 +348,18 @@ def test_single_bad_frame_counters(can_id, data, extended, key):
     assert r.feed(can_id, data, extended, 0.0) is None
     assert counts(r) == {key: 1}
     assert set(TransferReassembler.COUNTER_KEYS) <= r.counters.keys()
+
+
+def test_battery_info_shorter_than_its_fixed_part_is_bad_length():
+    payload = b"\x00" * 22                                  # one byte short of the model name's start
+    stream = transfer_crc("BatteryInfo", payload).to_bytes(2, "little") + payload
+    can_id = (16 << 24) | (1092 << 8) | 30
+    chunks = [stream[i:i + 7] for i in range(0, len(stream), 7)]
+    frames = [(can_id, c + bytes([(0x80 if i == 0 else 0) | (0x40 if i == len(chunks) - 1 else 0) | (0x20 if i % 2 else 0)]))
+              for i, c in enumerate(chunks)]
+    r = TransferReassembler()
+    assert feed_all(r, frames) is None
+    assert counts(r) == {"bad_length": 1}
 
 
 def test_transfer_id_mismatch_is_bad_tail():

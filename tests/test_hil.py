@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import math
 import signal
-import threading
 import time
 
 import can
@@ -12,10 +11,10 @@ import pytest
 
 from autopilot.guidance import CircleGuidance
 from drivers.dronecan_codec import DATA_TYPE_IDS, RawCommand, TransferReassembler, encode_frames
-from drivers.sensor_link import encode, key, sensor_key
+from drivers.sensor_link import key, sensor_key
 from drivers.zenoh_session import wait_for_subscribers
-from tests.hil_support import (START_TIMEOUT_S, FrameCollector, Watch, bench_overrides, session_for, spawn, stop,
-                               value)
+from tests.hil_support import (START_TIMEOUT_S, FrameCollector, SensorSource, Watch, bench_overrides, session_for, spawn,
+                               stop, value)
 
 ESC_TIMEOUT_S = 0.5
 
@@ -167,27 +166,9 @@ def _esc_status():
                      power_rating_pct=10, esc_index=0)
 
 
-class _SensorSource:
-    """The test as a sensor bridge: publishes position and heading at about 50 Hz."""
-
-    def __init__(self, session, vessel):
-        self.position = session.declare_publisher(sensor_key(vessel, "position"))
-        self.heading = session.declare_publisher(sensor_key(vessel, "heading"))
-        self.nan = threading.Event()
-        self.done = threading.Event()
-        self.thread = threading.Thread(target=self._run, daemon=True)
-
-    def _run(self) -> None:
-        while not self.done.wait(0.02):  # the sample rate of this fake sensor, not a test wait
-            now = time.monotonic()
-            x = math.nan if self.nan.is_set() else 10.0
-            self.position.put(encode({"t_s": now, "x_n_m": x, "y_e_m": 0.0}))
-            self.heading.put(encode({"t_s": now, "psi_rad": 1.57}))
-
-
 def test_a_nan_sample_stops_the_thrusters_until_fresh_data_returns(tmp_path):
     rig = Bench(tmp_path, guidance="station_keeping", with_simulator=False)
-    source = _SensorSource(rig.session, rig.vessel)
+    source = SensorSource(rig.session, rig.vessel)
     try:
         assert wait_for_subscribers(source.position, START_TIMEOUT_S)
         source.thread.start()
@@ -219,7 +200,7 @@ def test_systemd_readiness_watchdog_and_sigterm(tmp_path):
     listener.settimeout(START_TIMEOUT_S)
     rig = Bench(tmp_path, guidance="station_keeping", with_simulator=False,
                 daemon_env={"NOTIFY_SOCKET": str(notify_path), "WATCHDOG_USEC": "400000"})
-    source = _SensorSource(rig.session, rig.vessel)
+    source = SensorSource(rig.session, rig.vessel)
     try:
         assert wait_for_subscribers(source.position, START_TIMEOUT_S)
         source.thread.start()

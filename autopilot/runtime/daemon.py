@@ -138,7 +138,8 @@ class Daemon:
             self.subscriber = SensorSubscriber(self.session, cfg.link.vessel_id, self.mailboxes, self.clock)
             self.telemetry = Publisher(self.session, cfg.link.vessel_id)
             self.driver = ThrusterDriver(open_bus(cfg.can, role="autopilot"), cfg.can.node_id, cfg.esc.indices,
-                                         cfg.esc.full_scale_rps, self.clock)
+                                         cfg.esc.full_scale_rps, self.clock, esc_node_ids=cfg.esc.node_ids,
+                                         battery_node_id=cfg.esc.battery_node_id)
         except BaseException:
             # Whatever opened must close, or its threads keep a failed start from exiting.
             self.close()
@@ -483,6 +484,7 @@ class Daemon:
             "sensor_samples_rx": self.subscriber.samples_received,
             "sensor_samples_malformed": self.subscriber.malformed, "can_frames_rx": self.driver.frames_rx,
             "can_bad_frames": self.driver.bad_frames, "can_send_errors": self.driver.send_errors,
+            "esc_foreign_status": sum(dict(self.driver.foreign_esc_status).values()),
             "armed": self.armed, "mode": self.navigator.mode.name, "mission_seq": self.navigator.mission_seq,
             "mission_items": len(self.navigator.mission), "mission_finished": self.navigator.mission_finished,
             "reached": list(self.reached)[-20:], "leg": type(leg).__name__ if leg is not None else None,
@@ -538,7 +540,9 @@ class Daemon:
             "tick_lateness_p50_ms": stats["lateness_ms_p50"], "tick_lateness_p99_ms": stats["lateness_ms_p99"],
             "tick_lateness_max_ms": stats["lateness_ms_max"], "can_frames_tx": self.driver.frames_tx,
             "can_frames_rx": self.driver.frames_rx, "can_bad_frames": self.driver.bad_frames,
-            "can_bad_frame_kinds": {k: v for k, v in self.driver.reassembler.counters.items() if v and k != "decoded"},
+            "can_bad_frame_kinds": self.driver.bad_frame_kinds(),
+            "esc_foreign_status": {str(node): n for node, n in dict(self.driver.foreign_esc_status).items()},
+            "battery_foreign_info": {str(node): n for node, n in dict(self.driver.foreign_battery_info).items()},
             "can_send_errors": self.driver.send_errors, "sensor_samples_rx": self.subscriber.samples_received,
             "sensor_samples_malformed": self.subscriber.malformed, "faults": self.faults,
             "warnings": sorted(self.warnings), "state": self.state, "guidance": self.guidance_name,

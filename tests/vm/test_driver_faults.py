@@ -56,7 +56,7 @@ def _status_frames(index: int) -> list[can.Message]:
 
 def test_send_failures_fault_the_driver_until_the_bus_takes_a_frame_again():
     bus = FlakyBus()
-    driver = ThrusterDriver(bus, 10, (0, 1, 2, 3), 100.0, MonotonicClock())
+    driver = ThrusterDriver(bus, 10, (0, 1, 2, 3), 100.0, MonotonicClock(), esc_node_ids=(20, 21, 22, 23))
     assert driver.send([1.0] * 4) and driver.state == ACTIVE
     bus.down = True
     assert not driver.send([1.0] * 4) and not driver.send([1.0] * 4)
@@ -69,7 +69,7 @@ def test_send_failures_fault_the_driver_until_the_bus_takes_a_frame_again():
 
 def test_the_receive_thread_survives_errors_from_a_downed_interface():
     bus = FlakyBus()
-    driver = ThrusterDriver(bus, 10, (0, 1, 2, 3), 100.0, MonotonicClock())
+    driver = ThrusterDriver(bus, 10, (0, 1, 2, 3), 100.0, MonotonicClock(), esc_node_ids=(20, 21, 22, 23))
     for error in (can.CanOperationError("Error receiving: Network is down", errno.ENETDOWN),
                   OSError(errno.ENETDOWN, "Network is down"), can.CanOperationError("Failed to receive")):
         bus.recv_errors.put(error)

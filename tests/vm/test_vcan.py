@@ -177,7 +177,8 @@ def monitor():
 def test_the_driver_sends_dronecan_rawcommand_through_socketcan(monitor):
     cfg = load_config(overrides=list(SOCKETCAN))
     bus = open_bus(cfg.can, "autopilot")
-    driver = ThrusterDriver(bus, cfg.can.node_id, cfg.esc.indices, cfg.esc.full_scale_rps, MonotonicClock())
+    driver = ThrusterDriver(bus, cfg.can.node_id, cfg.esc.indices, cfg.esc.full_scale_rps, MonotonicClock(),
+                            esc_node_ids=cfg.esc.node_ids)
     try:
         assert type(bus).__name__ == "SocketcanBus", type(bus)
         assert cfg.esc.indices == (0, 1, 2, 3) and cfg.esc.full_scale_rps == 100.0 and cfg.can.node_id == 10
@@ -299,7 +300,7 @@ def test_the_simulated_escs_answer_the_driver_from_another_process(rig):
     cfg = rig.cfg
     assert rig.daemon is None, "the ESC test must have the bus to itself"
     driver = ThrusterDriver(open_bus(cfg.can, "autopilot"), TEST_NODE, cfg.esc.indices, cfg.esc.full_scale_rps,
-                            MonotonicClock())
+                            MonotonicClock(), esc_node_ids=cfg.esc.node_ids)
     driver.start()
     first_frame = rig.monitor.count()
     target = (20.0, -20.0, 10.0, -10.0)

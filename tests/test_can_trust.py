@@ -1,0 +1,91 @@
+"""Trust no CAN frame: the daemon as its own process, a ground station on MAVLink, and the test
+as the other nodes on the Zenoh CAN bus, sending what a broken or foreign node would."""
+from __future__ import annotations
+
+import threading
+
+import can
+import pytest
+
+from autopilot.mavlink.link import mavlink as mv
+from drivers.dronecan_codec import EscStatus, encode_frames
+from drivers.zenoh_session import open_session, wait_for_subscribers
+from drivers.sensor_link import key
+from tests.hil_support import START_TIMEOUT_S, SensorSource, Watch, session_for, value
+from tests.mavlink_rig import Vessel
+
+TIMEOUT_S = 10.0
+
+
+class EscImpostor:
+    """The test as ESC nodes: esc.Status for every thruster index at about 20 Hz, from given nodes."""
+
+    def __init__(self, can_endpoint: str, nodes, **fields):
+        self.bus = can.Bus(interface="zenoh", channel="hil0", connect=[can_endpoint])
+        assert self.bus.wait_for_peers(START_TIMEOUT_S), "no CAN peer: the daemon did not start"
+        self.nodes, self.fields = tuple(nodes), fields
+        self.done = threading.Event()
+        self.thread = threading.Thread(target=self._run, daemon=True)
+        self.thread.start()
+
+    def _run(self) -> None:
+        tid = 0
+        while not self.done.wait(0.05):  # the status rate of these fake ESCs, not a test wait
+            for index, node in enumerate(self.nodes):
+                status = EscStatus(**(dict(error_count=0, voltage_v=12.0, current_a=1.0, temperature_k=300.0,
+                                            rpm=0, power_rating_pct=0, esc_index=index) | self.fields))
+                for arbitration_id, data in encode_frames(status, node, tid):
+                    self.bus.send(can.Message(arbitration_id=arbitration_id, data=data, is_extended_id=True))
+            tid = (tid + 1) % 32
+
+    def close(self) -> None:
+        self.done.set()
+        self.thread.join(timeout=2.0)
+        self.bus.shutdown()
+
+
+@pytest.fixture
+def vessel_without_escs(tmp_path):
+    """The daemon, the test as its sensors (fresh, finite), and no simulator: no ESC answers."""
+    rig = Vessel(tmp_path, simulator=False)
+    session = open_session(listen=[value(rig.overrides, "link.sensor_endpoint")])
+    source = SensorSource(session, value(rig.overrides, "link.vessel_id"))
+    assert wait_for_subscribers(source.position, START_TIMEOUT_S), rig.logs()
+    source.thread.start()
+    watcher = session_for(value(rig.overrides, "link.telemetry_endpoint"))
+    rig.telemetry = Watch(watcher, key(value(rig.overrides, "link.vessel_id"), "telemetry"))
+    yield rig
+    source.done.set()
+    source.thread.join(timeout=2.0)
+    rig.telemetry.close()
+    watcher.close()
+    rig.close()
+    session.close()
+
+
+def wait_heard(rig, frames: int = 60) -> None:
+    """Until the daemon has taken `frames` CAN frames (some rounds of the impostor's esc.Status)."""
+    assert rig.telemetry.wait_for(lambda s: s["can_frames_rx"] >= frames, START_TIMEOUT_S) is not None, rig.logs()
+
+
+def test_esc_status_from_a_node_not_configured_for_the_thruster_does_not_let_the_vessel_arm(vessel_without_escs):
+    rig = vessel_without_escs
+    impostor = EscImpostor(value(rig.overrides, "can.zenoh_endpoint"), nodes=(99, 99, 99, 99))
+    try:
+        wait_heard(rig)
+        with rig.client() as gcs:
+            # The sensors are fresh: the position stream is the estimator's, so the vessel is running.
+            assert gcs.recv({"GLOBAL_POSITION_INT"}, START_TIMEOUT_S) is not None, rig.logs()
+            result = gcs.command(mv.MAV_CMD_COMPONENT_ARM_DISARM, 1.0)
+            assert result != mv.MAV_RESULT_ACCEPTED, rig.logs()
+            text = next((t for t in gcs.statustexts if t.startswith("PreArm")), None) or \
+                gcs.recv({"STATUSTEXT"}, TIMEOUT_S, lambda m: m.text.startswith("PreArm")).text
+            assert "ESCs silent" in text
+            hb = gcs.recv({"HEARTBEAT"}, TIMEOUT_S, lambda m: m.type != mv.MAV_TYPE_GCS)
+            assert not hb.base_mode & mv.MAV_MODE_FLAG_SAFETY_ARMED
+    finally:
+        impostor.close()
+    report = rig.stop_daemon()
+    assert not report["armed"] and report["esc_foreign_status"]["99"] > 0
+    assert any("silent" in w for w in report["warnings"])
+    assert "node 99 claims ESC index 0" in (rig.tmp_path / "autopilot1.log").read_text()
