@@ -2,6 +2,7 @@
 as the other nodes on the Zenoh CAN bus, sending what a broken or foreign node would."""
 from __future__ import annotations
 
+import math
 import threading
 
 import can
@@ -89,3 +90,26 @@ def test_esc_status_from_a_node_not_configured_for_the_thruster_does_not_let_the
     assert not report["armed"] and report["esc_foreign_status"]["99"] > 0
     assert any("silent" in w for w in report["warnings"])
     assert "node 99 claims ESC index 0" in (rig.tmp_path / "autopilot1.log").read_text()
+
+
+@pytest.mark.parametrize("field", ["voltage_v", "current_a", "temperature_k"])
+def test_a_nan_in_esc_status_is_counted_and_telemetry_goes_on(vessel_without_escs, field):
+    """Seen before the fix: round(NaN) raised in the MAVLink thread once a second and took
+    MISSION_CURRENT and ESC_TELEMETRY_1_TO_4 with it, while HEARTBEAT went on."""
+    rig = vessel_without_escs
+    impostor = EscImpostor(value(rig.overrides, "can.zenoh_endpoint"), nodes=(20, 21, 22, 23), **{field: math.nan})
+    try:
+        wait_heard(rig)
+        with rig.client() as gcs:
+            assert gcs.recv({"GLOBAL_POSITION_INT"}, START_TIMEOUT_S) is not None, rig.logs()
+            for name in ("MISSION_CURRENT", "ESC_TELEMETRY_1_TO_4"):  # three of each, at 1 Hz
+                for _ in range(3):
+                    assert gcs.recv({name}, TIMEOUT_S) is not None, (name, rig.logs())
+            esc = gcs.last["ESC_TELEMETRY_1_TO_4"]
+            assert list(esc.rpm) == [65535] * 4  # unknown (UINT16_MAX): no esc.Status was believed
+    finally:
+        impostor.close()
+    report = rig.stop_daemon()
+    assert report["can_bad_frame_kinds"][f"esc_status_{field}_not_finite"] > 0
+    assert report["mavlink"]["mavlink_stream_errors"] == {}
+    assert all("esc" not in f.get("reason", "") for f in report["faults"])

@@ -19,6 +19,7 @@ from collections import Counter
 from dataclasses import replace
 
 from autopilot.mavlink import commands, telemetry
+from autopilot.mavlink.failures import FailureCounter
 from autopilot.mavlink.link import MavlinkLink, Received, mavlink as mv
 from autopilot.mavlink.mission_protocol import MissionServer, Out
 from autopilot.mavlink.params import ParamServer
@@ -43,6 +44,7 @@ class GroundLink:
         self.streams = telemetry.Streams(cfg.mavlink.stream_rate_hz)
         self.gcs_last_heard_s: float | None = None  # read by the loop for the GCS failsafe
         self.ignored = Counter()  # why messages went unanswered, by reason
+        self.failures = FailureCounter(log)  # messages that could not be built or sent, by kind
         self._routes: dict[tuple[int, int], tuple] = {}  # (sys, comp) -> (endpoint, address)
         self._last_home = None
         self._builders = {  # message id -> (name, fields from a snapshot, or None)
@@ -228,6 +230,11 @@ class GroundLink:
             self._send_message_id(msg_id, snapshot)
 
     def _send_message_id(self, msg_id: int, s, rec: Received | None = None) -> None:
+        """Build and send one message; a failure is this message's alone (counted, logged once)."""
+        kind = self._builders.get(msg_id, (f"message {msg_id}",))[0]
+        self.failures.run(kind, self._build_and_send, msg_id, s, rec)
+
+    def _build_and_send(self, msg_id: int, s, rec: Received | None) -> None:
         built = self._build(msg_id, s)
         if built is None:
             return
@@ -250,5 +257,6 @@ class GroundLink:
         c = self.link.counters
         return {"mavlink_rx": c.messages_rx, "mavlink_tx": c.messages_tx, "mavlink_bad_frames": c.bad_frames,
                 "mavlink_bad_signatures": c.bad_signatures, "mavlink_send_errors": c.send_errors,
-                "mavlink_ignored": dict(self.ignored), "mission": dict(self.mission.counters),
+                "mavlink_ignored": dict(self.ignored), "mavlink_stream_errors": dict(self.failures.counts),
+                "mission": dict(self.mission.counters),
                 "params": dict(self.params.counters)}

@@ -3,11 +3,16 @@
 What a ground station needs to draw the vessel: HEARTBEAT (1 Hz), SYS_STATUS, GLOBAL_POSITION_INT,
 LOCAL_POSITION_NED, ATTITUDE, VFR_HUD, ESC_TELEMETRY_1_TO_4, MISSION_CURRENT; HOME_POSITION and
 AUTOPILOT_VERSION on request. Intervals change with MAV_CMD_SET_MESSAGE_INTERVAL. Pure.
+
+Every builder turns whatever the snapshot holds into encodable fields: a non-finite number goes out
+as its field's "unknown" (autopilot/mavlink/fields.py), never as an exception.
 """
 from __future__ import annotations
 
 import math
 
+from autopilot.mavlink.fields import (INT16_MAX, INT16_MIN, INT32_MAX, INT32_MIN, UINT8_MAX, UINT16_MAX, f32, finite,
+                                      scaled)
 from autopilot.mavlink.link import mavlink as mv
 from autopilot.mission.geo import LocalFrame
 from autopilot.modes import Mode
@@ -53,10 +58,20 @@ def sys_status(s: VehicleSnapshot, errors_comm: int) -> dict:
     if s.health.escs_alive:
         healthy |= SENSOR_BITS["escs"]
     return {"onboard_control_sensors_present": present, "onboard_control_sensors_enabled": present,
-            "onboard_control_sensors_health": healthy, "load": min(1000, int(s.loop_load * 1000)),
+            "onboard_control_sensors_health": healthy, "load": scaled(s.loop_load, 1000, 0, 1000, UINT16_MAX),
             "voltage_battery": 65535, "current_battery": -1, "battery_remaining": -1, "drop_rate_comm": 0,
             "errors_comm": min(errors_comm, 65535), "errors_count1": 0, "errors_count2": 0, "errors_count3": 0,
             "errors_count4": 0}
+
+
+MAX_LOCAL_M = 2.0e7  # half the Earth's circumference: a local position beyond it is no place
+
+
+def _lat_lon_e7(frame: LocalFrame, x, y) -> tuple[int, int]:
+    if not finite(x, y) or max(abs(x), abs(y)) > MAX_LOCAL_M:
+        return INT32_MAX, INT32_MAX  # unknown, as the messages that define an unknown latitude have it
+    lat, lon = frame.to_global(x, y)
+    return scaled(lat, 1e7, INT32_MIN, INT32_MAX, INT32_MAX), scaled(lon, 1e7, INT32_MIN, INT32_MAX, INT32_MAX)
 
 
 def global_position_int(s: VehicleSnapshot, frame: LocalFrame) -> dict | None:
@@ -65,10 +80,11 @@ def global_position_int(s: VehicleSnapshot, frame: LocalFrame) -> dict | None:
         return None
     x, y, psi = s.eta
     vx, vy, _ = s.eta_dot or (0.0, 0.0, 0.0)
-    lat, lon = frame.to_global(x, y)
-    return {"time_boot_ms": _time_boot_ms(s), "lat": round(lat * 1e7), "lon": round(lon * 1e7), "alt": 0,
-            "relative_alt": 0, "vx": _cm(vx), "vy": _cm(vy), "vz": 0,
-            "hdg": int(round(_heading_deg(psi) * 100)) % 36000}
+    lat, lon = _lat_lon_e7(frame, x, y)
+    hdg = scaled(_heading_deg(psi), 100, 0, 36000, UINT16_MAX)  # UINT16_MAX: unknown, per its definition
+    hdg = 0 if hdg == 36000 else hdg  # 359.996 deg rounds to north
+    return {"time_boot_ms": _time_boot_ms(s), "lat": lat, "lon": lon, "alt": 0,
+            "relative_alt": 0, "vx": _cm(vx), "vy": _cm(vy), "vz": 0, "hdg": hdg}
 
 
 def local_position_ned(s: VehicleSnapshot) -> dict | None:
@@ -76,15 +92,16 @@ def local_position_ned(s: VehicleSnapshot) -> dict | None:
         return None
     x, y, _ = s.eta
     vx, vy, _ = s.eta_dot or (0.0, 0.0, 0.0)
-    return {"time_boot_ms": _time_boot_ms(s), "x": x, "y": y, "z": 0.0, "vx": vx, "vy": vy, "vz": 0.0}
+    return {"time_boot_ms": _time_boot_ms(s), "x": f32(x), "y": f32(y), "z": 0.0, "vx": f32(vx), "vy": f32(vy),
+            "vz": 0.0}
 
 
 def attitude(s: VehicleSnapshot) -> dict | None:
     if s.eta is None:
         return None
     r = (s.eta_dot or (0.0, 0.0, 0.0))[2]
-    return {"time_boot_ms": _time_boot_ms(s), "roll": 0.0, "pitch": 0.0, "yaw": s.eta[2], "rollspeed": 0.0,
-            "pitchspeed": 0.0, "yawspeed": r}
+    return {"time_boot_ms": _time_boot_ms(s), "roll": 0.0, "pitch": 0.0, "yaw": f32(s.eta[2]), "rollspeed": 0.0,
+            "pitchspeed": 0.0, "yawspeed": f32(r)}
 
 
 def vfr_hud(s: VehicleSnapshot) -> dict | None:
@@ -93,30 +110,41 @@ def vfr_hud(s: VehicleSnapshot) -> dict | None:
         return None
     vx, vy, _ = s.eta_dot or (0.0, 0.0, 0.0)
     throttle = 0
-    if s.n_cmd_rps and s.n_limit_rps > 0 and math.isfinite(s.n_limit_rps):
-        throttle = int(min(100.0, 100.0 * max(abs(n) for n in s.n_cmd_rps) / s.n_limit_rps))
-    return {"airspeed": 0.0, "groundspeed": math.hypot(vx, vy), "heading": int(_heading_deg(s.eta[2])) % 360,
-            "throttle": throttle, "alt": 0.0, "climb": 0.0}
+    if s.n_cmd_rps and finite(s.n_limit_rps) and s.n_limit_rps > 0:
+        largest = max(abs(n) if finite(n) else math.nan for n in s.n_cmd_rps)
+        throttle = scaled(100.0 * largest / s.n_limit_rps, 1, 0, 100, UINT16_MAX)
+    heading = math.floor(_heading_deg(s.eta[2])) if finite(_heading_deg(s.eta[2])) else math.nan
+    return {"airspeed": 0.0, "groundspeed": f32(math.hypot(vx, vy) if finite(vx, vy) else math.nan),
+            "heading": scaled(heading, 1, 0, 359, INT16_MAX), "throttle": throttle, "alt": 0.0, "climb": 0.0}
 
 
-def _heading_deg(psi_rad: float) -> float:
-    return math.degrees(psi_rad) % 360.0
+def _heading_deg(psi_rad) -> float:
+    return math.degrees(psi_rad) % 360.0 if finite(psi_rad) else math.nan
 
 
-def _cm(v_mps: float) -> int:
-    return max(-32768, min(32767, round(v_mps * 100)))
+def _cm(v_mps) -> int:  # int16 cm/s; INT16_MAX for unknown (the field defines none)
+    return scaled(v_mps, 100, INT16_MIN, INT16_MAX, INT16_MAX)
+
+
+_NO_ESC = object()  # a slot beyond the vessel's thrusters: zeros, as ArduPilot sends
 
 
 def esc_telemetry(s: VehicleSnapshot) -> dict | None:
-    """ESC_TELEMETRY_1_TO_4 for the first four ESCs (ArduPilot's message for DroneCAN ESCs)."""
+    """ESC_TELEMETRY_1_TO_4 for the first four ESCs (ArduPilot's message for DroneCAN ESCs). An ESC
+    never heard, or a value not finite, is unknown: the field type's largest value (the message
+    defines none)."""
     if not s.escs:
         return None
-    four = (list(s.escs) + [None] * 4)[:4]
-    return {"temperature": [0 if e is None else max(0, min(255, round(e.temperature_k - 273.15))) for e in four],
-            "voltage": [0 if e is None else max(0, min(65535, round(e.voltage_v * 100))) for e in four],
-            "current": [0 if e is None else max(0, min(65535, round(abs(e.current_a) * 100))) for e in four],
+    four = (list(s.escs) + [_NO_ESC] * 4)[:4]
+
+    def each(get, scale, high):
+        return [0 if e is _NO_ESC else high if e is None else scaled(get(e), scale, 0, high, high) for e in four]
+
+    return {"temperature": each(lambda e: e.temperature_k - 273.15, 1, UINT8_MAX),
+            "voltage": each(lambda e: e.voltage_v, 100, UINT16_MAX),
+            "current": each(lambda e: abs(e.current_a), 100, UINT16_MAX),
             "totalcurrent": [0, 0, 0, 0],
-            "rpm": [0 if e is None else max(0, min(65535, abs(e.rpm))) for e in four],
+            "rpm": each(lambda e: abs(e.rpm), 1, UINT16_MAX),
             "count": [0, 0, 0, 0]}
 
 
@@ -129,9 +157,9 @@ def mission_current(s: VehicleSnapshot) -> dict:
 def home_position(s: VehicleSnapshot, frame: LocalFrame) -> dict | None:
     if s.home_xy is None:
         return None
-    lat, lon = frame.to_global(*s.home_xy)
-    return {"latitude": round(lat * 1e7), "longitude": round(lon * 1e7), "altitude": 0, "x": s.home_xy[0],
-            "y": s.home_xy[1], "z": 0.0, "q": [1.0, 0.0, 0.0, 0.0], "approach_x": 0.0, "approach_y": 0.0,
+    lat, lon = _lat_lon_e7(frame, *s.home_xy)
+    return {"latitude": lat, "longitude": lon, "altitude": 0, "x": f32(s.home_xy[0]),
+            "y": f32(s.home_xy[1]), "z": 0.0, "q": [1.0, 0.0, 0.0, 0.0], "approach_x": 0.0, "approach_y": 0.0,
             "approach_z": 0.0, "time_usec": 0}
 
 
