@@ -45,6 +45,10 @@ class VehicleHealth:
     warnings: tuple[str, ...] = ()
     home_set: bool = False
     mission_items: int = 0
+    position_ok: bool = False  # a fresh, finite position the estimator accepts
+    heading_ok: bool = False  # a fresh, finite heading the estimator accepts
+    estimate_ok: bool = False  # the estimate is healthy (the estimate failsafe is not active)
+    battery_ok: bool = True  # the battery failsafe has not triggered (true while it is off or the voltage unknown)
 
 
 def prearm_failures(health: VehicleHealth, mode: Mode) -> list[str]:
@@ -57,6 +61,8 @@ def prearm_failures(health: VehicleHealth, mode: Mode) -> list[str]:
     failures.extend(health.faults)
     if mode == Mode.AUTO and health.mission_items < 2:
         failures.append("no mission")
+    if not health.battery_ok:
+        failures.append("battery low")
     return failures
 
 

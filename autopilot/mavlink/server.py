@@ -23,6 +23,7 @@ from autopilot.mavlink.failures import FailureCounter
 from autopilot.mavlink.link import MavlinkLink, Received, mavlink as mv
 from autopilot.mavlink.mission_protocol import MissionServer, Out
 from autopilot.mavlink.params import ParamServer
+from autopilot.mavlink.prearm import PrearmTexts
 from autopilot.mission.geo import LocalFrame
 from autopilot.runtime.mailbox import Mailbox
 from autopilot.modes import Mode
@@ -45,6 +46,7 @@ class GroundLink:
         self.gcs_last_heard_s: float | None = None  # read by the loop for the GCS failsafe
         self.ignored = Counter()  # why messages went unanswered, by reason
         self.failures = FailureCounter(log)  # messages that could not be built or sent, by kind
+        self.prearm = PrearmTexts()  # "PreArm: ..." while disarmed and failing, from the snapshot
         self._routes: dict[tuple[int, int], tuple] = {}  # (sys, comp) -> (endpoint, address)
         self._last_home = None
         self._builders = {  # message id -> (name, fields from a snapshot, or None)
@@ -228,6 +230,11 @@ class GroundLink:
             self._send_message_id(mv.MAVLINK_MSG_ID_HOME_POSITION, snapshot)
         for msg_id in self.streams.due(now_s):
             self._send_message_id(msg_id, snapshot)
+        self.failures.run("prearm_statustext", self._prearm_texts, now_s, snapshot)
+
+    def _prearm_texts(self, now_s: float, snapshot) -> None:
+        for text in self.prearm.due(now_s, snapshot, self.gcs_last_heard_s is not None):
+            self.statustext(mv.MAV_SEVERITY_WARNING, text)
 
     def _send_message_id(self, msg_id: int, s, rec: Received | None = None) -> None:
         """Build and send one message; a failure is this message's alone (counted, logged once)."""

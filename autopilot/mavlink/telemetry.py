@@ -15,7 +15,7 @@ from autopilot.mavlink.fields import (INT16_MAX, INT16_MIN, INT32_MAX, INT32_MIN
                                       scaled)
 from autopilot.mavlink.link import mavlink as mv
 from autopilot.mission.geo import LocalFrame
-from autopilot.modes import Mode
+from autopilot.modes import Mode, prearm_failures
 from autopilot.vehicle import MISSION_STATE_ACTIVE, VehicleSnapshot
 
 VERSION = (0, 1, 0)
@@ -23,9 +23,11 @@ CAPABILITIES = (mv.MAV_PROTOCOL_CAPABILITY_MISSION_FLOAT | mv.MAV_PROTOCOL_CAPAB
                 | mv.MAV_PROTOCOL_CAPABILITY_COMMAND_INT | mv.MAV_PROTOCOL_CAPABILITY_PARAM_FLOAT
                 | mv.MAV_PROTOCOL_CAPABILITY_MAVLINK2 | mv.MAV_PROTOCOL_CAPABILITY_SET_POSITION_TARGET_LOCAL_NED
                 | mv.MAV_PROTOCOL_CAPABILITY_SET_POSITION_TARGET_GLOBAL_INT)
-# onboard_control_sensors bits: what the vessel has and reports the health of.
+# onboard_control_sensors bits: what the vessel has and reports the health of. PREARM_CHECK is
+# what MAVSDK's health.is_armable and QGroundControl's "Ready to arm" read.
 SENSOR_BITS = {"position": mv.MAV_SYS_STATUS_SENSOR_GPS, "heading": mv.MAV_SYS_STATUS_SENSOR_3D_MAG,
-               "escs": mv.MAV_SYS_STATUS_SENSOR_MOTOR_OUTPUTS, "ahrs": mv.MAV_SYS_STATUS_AHRS}
+               "escs": mv.MAV_SYS_STATUS_SENSOR_MOTOR_OUTPUTS, "ahrs": mv.MAV_SYS_STATUS_AHRS,
+               "prearm": mv.MAV_SYS_STATUS_PREARM_CHECK}
 
 
 def _time_boot_ms(s: VehicleSnapshot) -> int:
@@ -50,13 +52,23 @@ def heartbeat(s: VehicleSnapshot) -> dict:
             "custom_mode": int(s.mode), "system_status": status, "mavlink_version": 3}
 
 
+def sensor_health(s: VehicleSnapshot) -> int:
+    """The healthy bits of SYS_STATUS. PREARM_CHECK is healthy exactly when an ARM now would be
+    accepted: the same prearm_failures the daemon asks (and always while armed, as MAVLink says)."""
+    h = s.health
+    healthy = 0
+    for ok, bit in ((h.position_ok, "position"), (h.heading_ok, "heading"), (h.estimate_ok, "ahrs"),
+                    (h.escs_alive, "escs")):
+        if ok:
+            healthy |= SENSOR_BITS[bit]
+    if s.armed or not prearm_failures(h, s.mode):
+        healthy |= SENSOR_BITS["prearm"]
+    return healthy
+
+
 def sys_status(s: VehicleSnapshot, errors_comm: int) -> dict:
     present = sum(SENSOR_BITS.values())
-    healthy = 0
-    if s.health.sensors_fresh:
-        healthy |= SENSOR_BITS["position"] | SENSOR_BITS["heading"] | SENSOR_BITS["ahrs"]
-    if s.health.escs_alive:
-        healthy |= SENSOR_BITS["escs"]
+    healthy = sensor_health(s)
     return {"onboard_control_sensors_present": present, "onboard_control_sensors_enabled": present,
             "onboard_control_sensors_health": healthy, "load": scaled(s.loop_load, 1000, 0, 1000, UINT16_MAX),
             "voltage_battery": 65535, "current_battery": -1, "battery_remaining": -1, "drop_rate_comm": 0,

@@ -193,7 +193,10 @@ class Daemon:
             nav = self.pipeline.estimate(now_s)
             self._last["nav"] = nav
         self._health = VehicleHealth(sensors_fresh=nav is not None, escs_alive=not health.warnings,
-                                     faults=tuple(health.faults), warnings=tuple(health.warnings))
+                                     faults=tuple(health.faults), warnings=tuple(health.warnings),
+                                     position_ok=nav is not None,
+                                     heading_ok=nav is not None,
+                                     estimate_ok=nav is not None)
         self._apply_requests(now_s, nav)
         self._auto_start(now_s, nav)
         self._check_gcs(now_s, nav)
