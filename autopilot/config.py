@@ -299,10 +299,21 @@ class LinkConfig:
 
 @dataclass(frozen=True)
 class FailsafeConfig:
-    """What puts the daemon in its fault state (thrusters at zero)."""
+    """What puts the daemon in its fault state (thrusters at zero), and the battery failsafe."""
 
     sensor_timeout_s: float = param(0.5, "s", "a position fix or heading older than this is "
                                     "stale", gt=0)
+    batt_voltage_v: float = param(0.0, "V", "FS_BATT_VOLTAGE: the battery failsafe triggers when "
+                                  "the battery's voltage stays below this for batt_timer_s; it latches "
+                                  "until restart and refuses arming. 0: off, the default, since the "
+                                  "threshold belongs to the battery (10.5 V suits the simulator's and a "
+                                  "3S LiPo: 3.5 V a cell)", ge=0, le=100)
+    batt_timer_s: float = param(10.0, "s", "FS_BATT_TIMER: how long the voltage must stay below "
+                                "batt_voltage_v, so that a sag under load does not trigger", gt=0, le=600)
+    batt_action: str = param("rtl", "", "FS_BATT_ACTION: what the battery failsafe does while armed: "
+                             "none (warn only), hold (thrusters off), loiter (station keeping where it "
+                             "is), rtl (home, then station keeping)",
+                             choices=("none", "hold", "loiter", "rtl"))
 
 
 @dataclass(frozen=True)
@@ -381,6 +392,14 @@ class SimulatorConfig:
     rate_hz: float = param(200.0, "Hz", "real-time plant loop rate", gt=0, le=1000)
     truth_rate_hz: float = param(50.0, "Hz", "rate of the ground-truth samples it publishes",
                                  gt=0, le=1000)
+    battery_capacity_ah: float = param(5.0, "Ah", "simulator truth: capacity of the battery the "
+                                       "simulated ESCs draw from (each 2 A per newton of its thrust)", gt=0)
+    battery_full_v: float = param(12.6, "V", "simulator truth: the battery's open-circuit voltage when "
+                                  "full (a 3S LiPo); it falls linearly with the charge used", gt=0, le=100)
+    battery_empty_v: float = param(9.9, "V", "simulator truth: open-circuit voltage with the whole "
+                                   "capacity used (3.3 V a cell); must be below battery_full_v", ge=0, le=100)
+    battery_resistance_ohm: float = param(0.05, "ohm", "simulator truth: internal resistance: the "
+                                          "voltage sags by current x this under load", ge=0, le=10)
 
 
 @dataclass(frozen=True)
@@ -599,6 +618,7 @@ class _Layers:
                                       + f"expected a list of {m} numbers, got {len(row)}")
         self._check_node_ids()
         self._check_state_dir()
+        self._check_battery()
         return Config(**{s: cls(**{sp.name: self.values[k] for k, sp in _SPECS.items()
                                    if sp.section == s}) for s, cls in _SECTIONS.items()})
 
@@ -621,6 +641,13 @@ class _Layers:
             raise ConfigError(_prefix(source, key) + f"esc.battery_node_id {battery} is also "
                               f"{'the autopilot' if battery == own else 'an ESC'}'s node id: expected node ids "
                               "that differ")
+
+    def _check_battery(self) -> None:
+        full, empty = self.values["simulator.battery_full_v"], self.values["simulator.battery_empty_v"]
+        if empty >= full:
+            source, key = self._blame("simulator.battery_empty_v", "simulator.battery_full_v")
+            raise ConfigError(_prefix(source, key) + f"expected simulator.battery_empty_v below "
+                              f"simulator.battery_full_v, got {empty:g} V and {full:g} V")
 
     def _check_state_dir(self) -> None:
         path = Path(self.values["storage.state_dir"]).expanduser()

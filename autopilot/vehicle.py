@@ -10,6 +10,7 @@ from __future__ import annotations
 import queue
 from dataclasses import dataclass
 
+from autopilot.battery import BatteryReading
 from autopilot.modes import VehicleHealth, Mode
 
 # MISSION_STATE (MISSION_CURRENT.mission_state)
@@ -45,6 +46,7 @@ class VehicleSnapshot:
     n_limit_rps: float = 100.0
     escs: tuple[EscReading | None, ...] = ()
     loop_load: float = 0.0  # share of the tick budget the control task uses
+    battery: BatteryReading | None = None  # None: nothing fresh says what the battery is
 
 
 # -- link -> loop --------------------------------------------------------------------------

@@ -1,6 +1,7 @@
 """Emulated DroneCAN ESC nodes, simulated at the wire: they decode the same esc.RawCommand frames
 a real ESC would, drive the plant's shaft-speed targets, stop their motor when commands stop,
-and answer with esc.Status and NodeStatus frames.
+and answer with esc.Status and NodeStatus frames. They share one battery (simulator/battery.py):
+each reports its bus voltage and its own current, which grows with its thrust.
 """
 from __future__ import annotations
 
@@ -11,7 +12,9 @@ from drivers.dronecan_codec import (EscStatus, NodeStatus, RawCommand, TransferR
 
 HEALTH_OK, HEALTH_WARNING = 0, 1
 MODE_OPERATIONAL = 0
-BUS_VOLTAGE_V = 12.0
+BUS_VOLTAGE_V = 12.0  # what status_frames reports when no battery voltage is given
+AMPS_PER_NEWTON = 2.0  # an ESC's current per newton of its thruster's thrust (either sign)
+MAX_CURRENT_A = 100.0
 ROOM_TEMPERATURE_K = 293.15
 
 
@@ -62,12 +65,18 @@ class EscBank:
                 self.targets_rps = [0.0] * len(self.names)
             return list(self.targets_rps)
 
-    def status_frames(self, shaft_rps, thrust_n) -> list[tuple[int, bytes]]:
-        """esc.Status from every ESC: rpm from the real shaft speed, power from the thrust."""
+    @staticmethod
+    def currents_a(thrust_n) -> list[float]:
+        """Each ESC's current, from its thruster's thrust."""
+        return [min(abs(float(f)) * AMPS_PER_NEWTON, MAX_CURRENT_A) for f in thrust_n]
+
+    def status_frames(self, shaft_rps, thrust_n, bus_voltage_v: float = BUS_VOLTAGE_V) -> list[tuple[int, bytes]]:
+        """esc.Status from every ESC: rpm from the real shaft speed, current from the thrust, the
+        battery's voltage."""
         frames = []
-        for i, (n, f) in enumerate(zip(shaft_rps, thrust_n)):
-            status = EscStatus(error_count=self.timeouts, voltage_v=BUS_VOLTAGE_V,
-                               current_a=min(abs(float(f)) * 2.0, 100.0), temperature_k=ROOM_TEMPERATURE_K,
+        for i, (n, current_a) in enumerate(zip(shaft_rps, self.currents_a(thrust_n))):
+            status = EscStatus(error_count=self.timeouts, voltage_v=bus_voltage_v,
+                               current_a=current_a, temperature_k=ROOM_TEMPERATURE_K,
                                rpm=int(round(n * 60.0)), power_rating_pct=min(int(abs(n) / self.full_scale_rps * 100), 127),
                                esc_index=self.indices[i])
             frames += encode_frames(status, self.node_ids[i], self._transfer_ids[i])

@@ -2,7 +2,8 @@
 
 It listens for the daemon on two loopback endpoints: Zenoh for the sensor samples it publishes
 (drivers/sensor_link.py), and the CAN bus on which its emulated ESCs take esc.RawCommand and
-answer with esc.Status and NodeStatus (simulator/esc.py).
+answer with esc.Status and NodeStatus (simulator/esc.py), drawing on one simulated battery
+(simulator/battery.py) whose voltage they report.
 """
 from __future__ import annotations
 
@@ -16,6 +17,7 @@ from autopilot.runtime.loop import FixedRateLoop, Task, divisor_rate
 from drivers.can_bus import open_bus
 from drivers.sensor_link import Publisher
 from drivers.zenoh_session import open_session
+from simulator.battery import Battery
 from simulator.esc import EscBank
 from simulator.plant import Plant
 from simulator.sensors import SensorSuite
@@ -32,6 +34,9 @@ class Simulator:
         self.plant = Plant(cfg, eta0=cfg.simulator.initial_pose)
         self.sensors = SensorSuite(cfg.sensors)
         self.escs = EscBank(cfg.esc, cfg.thrusters.names, self.clock)
+        sc = cfg.simulator
+        self.battery = Battery(sc.battery_capacity_ah, sc.battery_full_v, sc.battery_empty_v, sc.battery_resistance_ohm)
+        self._battery_t_s: float | None = None
         self.session = open_session(listen=[cfg.link.sensor_endpoint])
         self.publisher = Publisher(self.session, cfg.link.vessel_id)
         self.bus = open_bus(cfg.can, role="simulator")
@@ -72,7 +77,13 @@ class Simulator:
             self.publisher.put("sensors/yaw_rate", {"t_s": now_s, "r_radps": self.plant.state[5]})
 
     def esc_status(self, now_s: float) -> None:
-        self._send(self.escs.status_frames(self.plant.thrusters.n_rps, self.plant.thrust_n()))
+        thrust_n = self.plant.thrust_n()
+        # The draw since the last status is taken at today's current: the thrust changes slowly
+        # against the status period, and the battery is drained over minutes (or seconds in tests).
+        dt_s = 0.0 if self._battery_t_s is None else now_s - self._battery_t_s
+        self._battery_t_s = now_s
+        self.battery.draw(sum(self.escs.currents_a(thrust_n)), dt_s)
+        self._send(self.escs.status_frames(self.plant.thrusters.n_rps, thrust_n, self.battery.voltage_v))
 
     def node_status(self, now_s: float) -> None:
         self._send(self.escs.node_status_frames())
@@ -82,7 +93,8 @@ class Simulator:
         self.publisher.put("truth", {
             "t_s": now_s, "sim_t_s": self.plant.t_s, "eta": self.plant.state[:3], "nu": self.plant.state[3:],
             "n_rps": list(self.plant.thrusters.n_rps), "thrust_n": self.plant.thrust_n().tolist(),
-            "esc_timed_out": self.escs.timed_out, "esc_cut_after_s": self.escs.cut_after_s})
+            "esc_timed_out": self.escs.timed_out, "esc_cut_after_s": self.escs.cut_after_s,
+            "battery_v": self.battery.voltage_v, "battery_used_ah": self.battery.used_ah})
 
     def run(self, stop_event: threading.Event, duration_s: float | None = None) -> dict:
         rate = self.cfg.simulator.rate_hz
@@ -103,7 +115,8 @@ class Simulator:
             self._rx.join(timeout=1.0)
         summary = loop.stats.summary()
         summary.update(frames_tx=self.frames_tx, frames_rx=self.frames_rx, esc_commands_rx=self.escs.commands_rx,
-                       esc_timeouts=self.escs.timeouts, bad_frames=self.escs.reassembler.bad_frames)
+                       esc_timeouts=self.escs.timeouts, bad_frames=self.escs.reassembler.bad_frames,
+                       battery_used_ah=self.battery.used_ah, battery_v=self.battery.voltage_v)
         log.info("simulator stopped; schedule:\n%s", loop.format_table())
         return summary
 

@@ -60,6 +60,9 @@ PARAMS = (
     ParamSpec("FS_GCS_ACTION", "mavlink.gcs_failsafe_action", choices=("hold", "loiter", "rtl", "continue")),
     ParamSpec("FS_SENSOR_TMO", "failsafe.sensor_timeout_s"),
     ParamSpec("ESC_STATUS_TMO", "esc.status_timeout_s"),
+    ParamSpec("FS_BATT_VOLTAGE", "failsafe.batt_voltage_v"),
+    ParamSpec("FS_BATT_TIMER", "failsafe.batt_timer_s"),
+    ParamSpec("FS_BATT_ACTION", "failsafe.batt_action", choices=("none", "hold", "loiter", "rtl")),
 )
 BY_NAME = {p.name: p for p in PARAMS}
 

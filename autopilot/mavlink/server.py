@@ -55,6 +55,7 @@ class GroundLink:
             mv.MAVLINK_MSG_ID_MISSION_CURRENT: ("mission_current", telemetry.mission_current),
             mv.MAVLINK_MSG_ID_HOME_POSITION: ("home_position", lambda s: telemetry.home_position(s, self.frame)),
             mv.MAVLINK_MSG_ID_ESC_TELEMETRY_1_TO_4: ("esc_telemetry_1_to_4", telemetry.esc_telemetry),
+            mv.MAVLINK_MSG_ID_BATTERY_STATUS: ("battery_status", telemetry.battery_status),
             mv.MAVLINK_MSG_ID_GLOBAL_POSITION_INT: ("global_position_int",
                                                     lambda s: telemetry.global_position_int(s, self.frame)),
             mv.MAVLINK_MSG_ID_LOCAL_POSITION_NED: ("local_position_ned", telemetry.local_position_ned),

@@ -1,7 +1,7 @@
 """Telemetry messages from a VehicleSnapshot, and the streams that send them at their intervals.
 
 What a ground station needs to draw the vessel: HEARTBEAT (1 Hz), SYS_STATUS, GLOBAL_POSITION_INT,
-LOCAL_POSITION_NED, ATTITUDE, VFR_HUD, ESC_TELEMETRY_1_TO_4, MISSION_CURRENT; HOME_POSITION and
+LOCAL_POSITION_NED, ATTITUDE, VFR_HUD, ESC_TELEMETRY_1_TO_4, MISSION_CURRENT, BATTERY_STATUS; HOME_POSITION and
 AUTOPILOT_VERSION on request. Intervals change with MAV_CMD_SET_MESSAGE_INTERVAL. Pure.
 
 Every builder turns whatever the snapshot holds into encodable fields: a non-finite number goes out
@@ -28,6 +28,7 @@ CAPABILITIES = (mv.MAV_PROTOCOL_CAPABILITY_MISSION_FLOAT | mv.MAV_PROTOCOL_CAPAB
 SENSOR_BITS = {"position": mv.MAV_SYS_STATUS_SENSOR_GPS, "heading": mv.MAV_SYS_STATUS_SENSOR_3D_MAG,
                "escs": mv.MAV_SYS_STATUS_SENSOR_MOTOR_OUTPUTS, "ahrs": mv.MAV_SYS_STATUS_AHRS,
                "prearm": mv.MAV_SYS_STATUS_PREARM_CHECK}
+BATTERY_BIT = mv.MAV_SYS_STATUS_SENSOR_BATTERY  # present only while the battery's voltage is known
 
 
 def _time_boot_ms(s: VehicleSnapshot) -> int:
@@ -63,15 +64,30 @@ def sensor_health(s: VehicleSnapshot) -> int:
             healthy |= SENSOR_BITS[bit]
     if s.armed or not prearm_failures(h, s.mode):
         healthy |= SENSOR_BITS["prearm"]
+    if s.battery is not None and h.battery_ok:
+        healthy |= BATTERY_BIT
     return healthy
 
 
+def _battery_mv(b) -> int:
+    return UINT16_MAX if b is None else scaled(b.voltage_v, 1000, 0, UINT16_MAX - 1, UINT16_MAX)
+
+
+def _battery_ca(b) -> int:  # -1: not measured (also the value for -0.01 A, as MAVLink has it)
+    return -1 if b is None else scaled(b.current_a, 100, INT16_MIN, INT16_MAX, -1)
+
+
+def _battery_remaining(b) -> int:
+    return -1 if b is None or b.remaining_pct is None else scaled(b.remaining_pct, 1, 0, 100, -1)
+
+
 def sys_status(s: VehicleSnapshot, errors_comm: int) -> dict:
-    present = sum(SENSOR_BITS.values())
+    present = sum(SENSOR_BITS.values()) | (BATTERY_BIT if s.battery is not None else 0)
     healthy = sensor_health(s)
     return {"onboard_control_sensors_present": present, "onboard_control_sensors_enabled": present,
             "onboard_control_sensors_health": healthy, "load": scaled(s.loop_load, 1000, 0, 1000, UINT16_MAX),
-            "voltage_battery": 65535, "current_battery": -1, "battery_remaining": -1, "drop_rate_comm": 0,
+            "voltage_battery": _battery_mv(s.battery), "current_battery": _battery_ca(s.battery),
+            "battery_remaining": _battery_remaining(s.battery), "drop_rate_comm": 0,
             "errors_comm": min(errors_comm, 65535), "errors_count1": 0, "errors_count2": 0, "errors_count3": 0,
             "errors_count4": 0}
 
@@ -160,6 +176,27 @@ def esc_telemetry(s: VehicleSnapshot) -> dict | None:
             "count": [0, 0, 0, 0]}
 
 
+def battery_status(s: VehicleSnapshot) -> dict | None:
+    """BATTERY_STATUS of the one battery the ESCs share; None while nothing says what it is. No cell
+    voltages are measured: the whole battery's voltage goes in cell 0, the rest are UINT16_MAX."""
+    b = s.battery
+    if b is None:
+        return None
+    total_mv = _battery_mv(b)
+    cells = [total_mv] + [UINT16_MAX] * 9
+    if total_mv == UINT16_MAX - 1:  # beyond 65.534 V: the rest in cell 1, as the field's definition says
+        cells[1] = scaled(b.voltage_v * 1000 - (UINT16_MAX - 1), 1, 0, UINT16_MAX - 1, UINT16_MAX)
+    if not s.health.battery_ok:
+        charge_state = mv.MAV_BATTERY_CHARGE_STATE_LOW
+    else:
+        charge_state = mv.MAV_BATTERY_CHARGE_STATE_OK
+    return {"id": 0, "battery_function": mv.MAV_BATTERY_FUNCTION_ALL, "type": mv.MAV_BATTERY_TYPE_UNKNOWN,
+            "temperature": scaled(b.temperature_k - 273.15, 100, INT16_MIN, INT16_MAX - 1, INT16_MAX),
+            "voltages": cells, "current_battery": _battery_ca(b), "current_consumed": -1, "energy_consumed": -1,
+            "battery_remaining": _battery_remaining(b), "time_remaining": 0, "charge_state": charge_state,
+            "voltages_ext": [0, 0, 0, 0], "mode": 0, "fault_bitmask": 0}
+
+
 def mission_current(s: VehicleSnapshot) -> dict:
     return {"seq": s.mission_seq, "total": max(0, s.mission_total - 1) if s.mission_total else 0xFFFF,
             "mission_state": s.mission_state,
@@ -192,6 +229,7 @@ class Streams:
                           mv.MAVLINK_MSG_ID_GLOBAL_POSITION_INT: fast, mv.MAVLINK_MSG_ID_LOCAL_POSITION_NED: fast,
                           mv.MAVLINK_MSG_ID_ATTITUDE: fast, mv.MAVLINK_MSG_ID_VFR_HUD: fast,
                           mv.MAVLINK_MSG_ID_ESC_TELEMETRY_1_TO_4: 1.0, mv.MAVLINK_MSG_ID_MISSION_CURRENT: 1.0,
+                          mv.MAVLINK_MSG_ID_BATTERY_STATUS: 1.0,
                           mv.MAVLINK_MSG_ID_HOME_POSITION: 0.0}  # 0: only on request
         self.interval_s = dict(self.default_s)
         self._next_s: dict[int, float] = {}

@@ -30,6 +30,7 @@ import numpy as np
 
 from autopilot import vehicle as v
 from autopilot.allocation import PseudoInverseAllocator, saturate, thrust_to_shaft_speed
+from autopilot.battery import BatteryFailsafe, battery_reading
 from autopilot.controllers import ESTIMATORS, estimator_for, make_controller
 from autopilot.estimator import make_estimator
 from autopilot.mavlink.params import ParamStore, apply_stored
@@ -123,6 +124,9 @@ class Daemon:
         self.mode_log: deque[dict] = deque(maxlen=1000)  # {"t_s", "mode", "armed", "why"}
         self.reached: deque[int] = deque(maxlen=1000)  # mission items reached, in order (the latest 1000)
         self.gcs_failsafe = GcsFailsafe(cfg.mavlink.gcs_timeout_s, cfg.mavlink.gcs_failsafe_action)
+        self.battery_failsafe = BatteryFailsafe(cfg.failsafe.batt_voltage_v, cfg.failsafe.batt_timer_s,
+                                                cfg.failsafe.batt_action)
+        self._battery = None  # this tick's BatteryReading (None: unknown)
         self._health = VehicleHealth(sensors_fresh=False, escs_alive=False)
         self._sticks: v.ManualSticks | None = None
         self._start_mode: Mode | None = None  # autopilot.guidance's mode, until it could arm
@@ -196,10 +200,12 @@ class Daemon:
                                      faults=tuple(health.faults), warnings=tuple(health.warnings),
                                      position_ok=nav is not None,
                                      heading_ok=nav is not None,
-                                     estimate_ok=nav is not None)
+                                     estimate_ok=nav is not None,
+                                     battery_ok=not self.battery_failsafe.triggered)
         self._apply_requests(now_s, nav)
         self._auto_start(now_s, nav)
         self._check_gcs(now_s, nav)
+        self._check_battery(now_s, nav)
         beyond_capacity = False
         if not health.ok:
             self._command_zero(FAULT if self.state != WAITING else WAITING)
@@ -368,6 +374,10 @@ class Daemon:
         elif key.startswith("mavlink.gcs"):
             self.gcs_failsafe.timeout_s, self.gcs_failsafe.action = (cfg.mavlink.gcs_timeout_s,
                                                                      cfg.mavlink.gcs_failsafe_action)
+        elif key.startswith("failsafe.batt"):
+            f = cfg.failsafe
+            self.battery_failsafe.threshold_v, self.battery_failsafe.timer_s = f.batt_voltage_v, f.batt_timer_s
+            self.battery_failsafe.action = f.batt_action
         if self.ground is not None:
             self.ground.cfg = cfg
 
@@ -385,6 +395,23 @@ class Daemon:
         self._say(2, f"Failsafe: GCS lost, {self.cfg.mavlink.gcs_failsafe_action}")
         if mode != self.navigator.mode:
             self._set_mode(mode, now_s, nav, "GCS failsafe")
+
+    def _check_battery(self, now_s: float, nav) -> None:
+        """The battery from this tick's ESC status (or monitor), and its failsafe (autopilot/battery.py)."""
+        self._battery = battery_reading([m.get() for m in self.driver.esc_status], self.driver.battery.get(), now_s,
+                                        self.cfg.esc.status_timeout_s)
+        voltage_v = math.nan if self._battery is None else self._battery.voltage_v
+        if not self.battery_failsafe.check(now_s, voltage_v):
+            return
+        action = self.battery_failsafe.action
+        self._health = replace(self._health, battery_ok=False)
+        self.faults.append({"t_s": now_s, "reason": "battery low"})
+        log.error("FAILSAFE: battery %.2f V below %.2f V for %.1f s: %s", voltage_v,
+                  self.battery_failsafe.threshold_v, self.battery_failsafe.timer_s, action)
+        self._say(2, f"Failsafe: battery low {voltage_v:.2f} V, {action}")
+        mode = self.battery_failsafe.mode()
+        if self.armed and mode is not None and mode != self.navigator.mode:
+            self._set_mode(mode, now_s, nav, "battery failsafe")
 
     # -- what the link sees ------------------------------------------------------------------
     def _say(self, severity: int, text: str) -> None:
@@ -423,7 +450,7 @@ class Daemon:
             home_xy=nav_.home_xy, mission_seq=nav_.mission_seq if total else 0, mission_total=total,
             mission_state=state, n_cmd_rps=tuple(float(x) for x in self._last["n_rps"]),
             n_limit_rps=min(self.cfg.plant.max_shaft_speed_rps, self.cfg.esc.full_scale_rps),
-            escs=self._esc_readings(now_s), loop_load=self._loop_load()), now_s)
+            escs=self._esc_readings(now_s), loop_load=self._loop_load(), battery=self._battery), now_s)
 
     def _esc_readings(self, now_s: float):
         readings = []
@@ -488,7 +515,7 @@ class Daemon:
             "sensor_samples_malformed": self.subscriber.malformed, "can_frames_rx": self.driver.frames_rx,
             "can_bad_frames": self.driver.bad_frames, "can_send_errors": self.driver.send_errors,
             "esc_foreign_status": sum(dict(self.driver.foreign_esc_status).values()),
-            "armed": self.armed, "mode": self.navigator.mode.name, "mission_seq": self.navigator.mission_seq,
+            **self._battery_fields(), "armed": self.armed, "mode": self.navigator.mode.name, "mission_seq": self.navigator.mission_seq,
             "mission_items": len(self.navigator.mission), "mission_finished": self.navigator.mission_finished,
             "reached": list(self.reached)[-20:], "leg": type(leg).__name__ if leg is not None else None,
             "leg_t0_s": getattr(leg, "t0_s", None)})
@@ -554,7 +581,14 @@ class Daemon:
             "modes": list(self.mode_log), "reached": list(self.reached), "mission_items": len(self.navigator.mission),
             "mavlink": None if self.ground is None else self.ground.counters(), **self.latency.summary(),
             "beyond_capacity_ticks": self.beyond_capacity_ticks, "beyond_capacity_episodes": self.capacity_episodes,
+            **self._battery_fields(),
         }
+
+    def _battery_fields(self) -> dict:
+        b = self._battery
+        return {"battery_v": None if b is None else b.voltage_v, "battery_a": None if b is None else b.current_a,
+                "battery_source": None if b is None else b.source,
+                "battery_failsafe": self.battery_failsafe.triggered}
 
     def close(self) -> None:
         """Close whatever is open (also a half-opened start)."""

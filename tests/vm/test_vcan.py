@@ -316,7 +316,8 @@ def test_the_simulated_escs_answer_the_driver_from_another_process(rig):
     try:
         assert wait_until(spinning_as_told, START_TIMEOUT_S), (statuses(), driver.node_status, rig.logs())
         assert [s.esc_index for s in statuses()] == list(cfg.esc.indices)
-        assert all(abs(s.voltage_v - 12.0) < 0.01 for s in statuses())
+        # The simulated battery's terminal voltage: nearly full, sagging a little under the draw.
+        assert all(cfg.simulator.battery_empty_v < s.voltage_v <= cfg.simulator.battery_full_v for s in statuses())
         assert driver.send_errors == 0 and driver.recv_errors == 0
         # Joining a busy bus: at most the two trailing frames of each ESC's transfer in progress are
         # orphans (see the report check of the last test); the frames themselves are intact.
