@@ -1,7 +1,8 @@
 """The battery failsafe with the simulator and the daemon as processes: the simulated ESCs draw on a
-tiny battery (0.02 Ah: drained in seconds by the circle's thrust), report its sagging voltage in esc.Status,
-and the daemon, past FS_BATT_TIMER below FS_BATT_VOLTAGE, says so and returns home; a ground
-station sees the battery in SYS_STATUS and BATTERY_STATUS, and arming is refused afterwards."""
+tiny battery (0.03 Ah: drained in seconds by the circle's thrust), report its sagging voltage in
+esc.Status, and the daemon, past FS_BATT_TIMER below FS_BATT_VOLTAGE (both set over MAVLink), says
+so and returns home; a ground station sees the battery in SYS_STATUS and BATTERY_STATUS, and arming
+is refused afterwards."""
 from __future__ import annotations
 
 import pytest
@@ -17,9 +18,8 @@ THRESHOLD_V = 11.8  # the battery starts at 12.6 V open circuit: about 30 % of i
 
 @pytest.fixture
 def draining_vessel(tmp_path):
-    rig = Vessel(tmp_path, extra=["autopilot.guidance=circle", "simulator.battery_capacity_ah=0.02",
-                                  f"failsafe.batt_voltage_v={THRESHOLD_V}", "failsafe.batt_timer_s=1.0",
-                                  "failsafe.batt_action=rtl"])
+    # The failsafe itself is off (the default) until the ground station sets its parameters.
+    rig = Vessel(tmp_path, extra=["autopilot.guidance=circle", "simulator.battery_capacity_ah=0.03"])
     yield rig
     rig.close()
 
@@ -27,6 +27,11 @@ def draining_vessel(tmp_path):
 def test_a_draining_battery_triggers_the_failsafe_once_and_the_vessel_returns_home(draining_vessel):
     rig = draining_vessel
     with rig.client() as gcs:
+        for name, value in (("FS_BATT_TIMER", 1.0), ("FS_BATT_ACTION", 3.0), ("FS_BATT_VOLTAGE", THRESHOLD_V)):
+            gcs.link.send("param_set", {"target_system": 1, "target_component": 1, "param_id": name.encode(),
+                                        "param_value": value, "param_type": mv.MAV_PARAM_TYPE_REAL32})
+            echo = gcs.recv({"PARAM_VALUE"}, TIMEOUT_S, lambda m: m.param_id == name)
+            assert echo is not None and echo.param_value == pytest.approx(value), name
         # Full, armed in CIRCLE by autopilot.guidance: the battery is known and healthy.
         status = gcs.recv({"SYS_STATUS"}, START_TIMEOUT_S,
                           lambda m: m.onboard_control_sensors_present & mv.MAV_SYS_STATUS_SENSOR_BATTERY)
@@ -60,4 +65,5 @@ def test_a_draining_battery_triggers_the_failsafe_once_and_the_vessel_returns_ho
     assert [f["reason"] for f in report["faults"]].count("battery low") == 1
     assert any(m["mode"] == "RTL" and m["why"] == "battery failsafe" for m in report["modes"])
     assert report["battery_failsafe"] and report["battery_source"] == "escs"
+    assert report["mavlink"]["params"]["sets_accepted"] == 3
     assert sum(t.startswith("Failsafe: battery low") for t in gcs.statustexts) == 1

@@ -9,7 +9,7 @@ import can
 import pytest
 
 from autopilot.mavlink.link import mavlink as mv
-from drivers.dronecan_codec import EscStatus, encode_frames
+from drivers.dronecan_codec import BatteryInfo, EscStatus, encode_frames
 from drivers.zenoh_session import open_session, wait_for_subscribers
 from drivers.sensor_link import key
 from tests.hil_support import START_TIMEOUT_S, SensorSource, Watch, session_for, value
@@ -46,9 +46,9 @@ class EscImpostor:
 
 
 @pytest.fixture
-def vessel_without_escs(tmp_path):
+def vessel_without_escs(tmp_path, request):
     """The daemon, the test as its sensors (fresh, finite), and no simulator: no ESC answers."""
-    rig = Vessel(tmp_path, simulator=False)
+    rig = Vessel(tmp_path, simulator=False, extra=getattr(request, "param", ()))
     session = open_session(listen=[value(rig.overrides, "link.sensor_endpoint")])
     source = SensorSource(session, value(rig.overrides, "link.vessel_id"))
     assert wait_for_subscribers(source.position, START_TIMEOUT_S), rig.logs()
@@ -113,3 +113,34 @@ def test_a_nan_in_esc_status_is_counted_and_telemetry_goes_on(vessel_without_esc
     assert report["can_bad_frame_kinds"][f"esc_status_{field}_not_finite"] > 0
     assert report["mavlink"]["mavlink_stream_errors"] == {}
     assert all("esc" not in f.get("reason", "") for f in report["faults"])
+
+
+MONITOR = 30
+
+
+@pytest.mark.parametrize("vessel_without_escs", [[f"esc.battery_node_id={MONITOR}"]], indirect=True)
+def test_a_battery_monitors_battery_info_wins_over_the_escs_and_only_from_its_node(vessel_without_escs):
+    rig = vessel_without_escs
+    escs = EscImpostor(value(rig.overrides, "can.zenoh_endpoint"), nodes=(20, 21, 22, 23), voltage_v=12.5, current_a=1.25)
+    bus = escs.bus
+    try:
+        wait_heard(rig)
+        with rig.client() as gcs:
+            # ESCs only: their mean voltage, their summed current, no state of charge.
+            status = gcs.recv({"SYS_STATUS"}, TIMEOUT_S, lambda m: m.voltage_battery != 65535)
+            assert status is not None, rig.logs()
+            assert (status.voltage_battery, status.current_battery, status.battery_remaining) == (12500, 500, -1)
+            # A BatteryInfo from another node is not the monitor's; then the monitor's own.
+            for node, volts in ((31, 10.0), (MONITOR, 11.75)):
+                info = BatteryInfo(300.0, volts, 7.5, 88.0, 20.0, 50.0, 0.0, 1, 127, 42, 2, model_name=b"3S")
+                for arbitration_id, data in encode_frames(info, node, 0):
+                    bus.send(can.Message(arbitration_id=arbitration_id, data=data, is_extended_id=True))
+            status = gcs.recv({"SYS_STATUS"}, TIMEOUT_S, lambda m: m.voltage_battery == 11750)
+            assert status is not None, rig.logs()
+            assert (status.current_battery, status.battery_remaining) == (750, 42)
+            battery = gcs.recv({"BATTERY_STATUS"}, TIMEOUT_S, lambda m: m.voltages[0] == 11750)
+            assert battery.temperature == 2685 and battery.battery_remaining == 42
+    finally:
+        escs.close()
+    report = rig.stop_daemon()
+    assert report["battery_foreign_info"] == {"31": 1}
