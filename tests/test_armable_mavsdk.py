@@ -58,6 +58,8 @@ def test_is_armable_is_true_exactly_when_arming_would_be_accepted(tmp_path):
 
         rig.simulator = spawn("simulator.cli", ["run"], rig.overrides, tmp_path / "simulator.log")
         assert await armable_becomes(telemetry, True, START_TIMEOUT_S), rig.logs()
+        battery = await telemetry.battery()  # BATTERY_STATUS: the simulated ESCs' full 3S battery
+        assert 11.0 < battery.voltage_v <= 12.61, battery  # 12.6 V is 12.6016 V in a float16
         await action.arm()
         hb = watcher.recv({"HEARTBEAT"}, TIMEOUT_S,
                           lambda m: m.type != mv.MAV_TYPE_GCS and m.base_mode & mv.MAV_MODE_FLAG_SAFETY_ARMED)
