@@ -56,6 +56,11 @@ def prearm_failures(health: VehicleHealth, mode: Mode) -> list[str]:
     failures = []
     if not health.sensors_fresh:
         failures.append("position or heading not fresh")
+    else:  # fresh, but are they believed? (an unhealthy estimate is in faults already)
+        if not health.position_ok:
+            failures.append("position glitch")
+        if not health.heading_ok:
+            failures.append("heading glitch")
     if not health.escs_alive:
         failures.append("ESCs silent")
     failures.extend(health.faults)
