@@ -37,7 +37,7 @@ def test_a_draining_battery_triggers_the_failsafe_once_and_the_vessel_returns_ho
                           lambda m: m.onboard_control_sensors_present & mv.MAV_SYS_STATUS_SENSOR_BATTERY)
         assert status is not None, rig.logs()
         assert status.onboard_control_sensors_health & mv.MAV_SYS_STATUS_SENSOR_BATTERY
-        assert THRESHOLD_V * 1000 < status.voltage_battery <= 12600 and status.battery_remaining == -1
+        assert THRESHOLD_V * 1000 < status.voltage_battery <= 12602 and status.battery_remaining == -1  # 12.6 V in float16
         battery = gcs.recv({"BATTERY_STATUS"}, TIMEOUT_S)
         assert battery.charge_state == mv.MAV_BATTERY_CHARGE_STATE_OK and battery.voltages[1] == 65535
         armed = gcs.recv({"HEARTBEAT"}, START_TIMEOUT_S,

@@ -79,9 +79,9 @@ def test_esc_status_from_a_node_not_configured_for_the_thruster_does_not_let_the
             assert gcs.recv({"GLOBAL_POSITION_INT"}, START_TIMEOUT_S) is not None, rig.logs()
             result = gcs.command(mv.MAV_CMD_COMPONENT_ARM_DISARM, 1.0)
             assert result != mv.MAV_RESULT_ACCEPTED, rig.logs()
-            text = next((t for t in gcs.statustexts if t.startswith("PreArm")), None) or \
-                gcs.recv({"STATUSTEXT"}, TIMEOUT_S, lambda m: m.text.startswith("PreArm")).text
-            assert "ESCs silent" in text
+            said = any(t.startswith("PreArm") and "ESCs silent" in t for t in gcs.statustexts) or \
+                gcs.recv({"STATUSTEXT"}, TIMEOUT_S, lambda m: m.text.startswith("PreArm") and "ESCs silent" in m.text)
+            assert said, gcs.statustexts
             hb = gcs.recv({"HEARTBEAT"}, TIMEOUT_S, lambda m: m.type != mv.MAV_TYPE_GCS)
             assert not hb.base_mode & mv.MAV_MODE_FLAG_SAFETY_ARMED
     finally:
