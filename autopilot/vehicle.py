@@ -28,6 +28,29 @@ class EscReading:
 
 
 @dataclass(frozen=True)
+class GnssReading:
+    """The latest position sample as its wire gave it (for GPS_RAW_INT)."""
+
+    age_s: float
+    x_n_m: float
+    y_e_m: float
+    fix_type: int  # GPS_FIX_TYPE
+    satellites: int  # -1: unknown
+    std_m: float  # horizontal accuracy; NaN: unknown
+
+
+@dataclass(frozen=True)
+class EstimatorReading:
+    """The estimator's gates (for ESTIMATOR_STATUS): test ratios (1 is the gate) and glitches."""
+
+    healthy: bool
+    position_test_ratio: float  # NaN: no sample tested yet
+    heading_test_ratio: float
+    position_glitch: bool
+    heading_glitch: bool
+
+
+@dataclass(frozen=True)
 class VehicleSnapshot:
     t_s: float  # the loop's clock (monotonic)
     boot_t_s: float  # when the daemon started, for time_boot_ms
@@ -47,6 +70,8 @@ class VehicleSnapshot:
     escs: tuple[EscReading | None, ...] = ()
     loop_load: float = 0.0  # share of the tick budget the control task uses
     battery: BatteryReading | None = None  # None: nothing fresh says what the battery is
+    gnss: GnssReading | None = None  # None: no position sample yet
+    estimator: EstimatorReading | None = None  # None: not estimating
 
 
 # -- link -> loop --------------------------------------------------------------------------

@@ -2,8 +2,9 @@
 subscriber that fills the daemon's latest-value mailboxes.
 
 Key expressions, all under `vessel/<vessel_id>/`:
-    sensors/position   {"t_s": float, "x_n_m": float, "y_e_m": float}
-    sensors/heading    {"t_s": float, "psi_rad": float}
+    sensors/position   {"t_s": float, "x_n_m": float, "y_e_m": float}, optionally its quality:
+                       "std_m" (1-sigma accuracy), "fix_type" (GPS_FIX_TYPE), "satellites"
+    sensors/heading    {"t_s": float, "psi_rad": float}, optionally "std_rad"
     sensors/yaw_rate   {"t_s": float, "r_radps": float}
     truth              {"t_s", "eta": [3], "nu": [3], "n_rps": [m]}      (simulator only)
     telemetry          {"t_s", "state", "eta", "eta_d", "n_cmd_rps", "faults"}   (daemon)
@@ -26,6 +27,8 @@ from autopilot.messages import HeadingSample, PositionFix
 from drivers.sensor_intake import OVERSIZE, SampleIntake
 
 SENSOR_TOPICS = {"position": ("x_n_m", "y_e_m"), "heading": ("psi_rad",), "yaw_rate": ("r_radps",)}
+# Optional fields: the sample's quality, as a bridge that knows it reports it (absent: unknown).
+OPTIONAL_QUALITY = {"position": {"std_m": float, "fix_type": int, "satellites": int}, "heading": {"std_rad": float}}
 
 
 @dataclass(frozen=True, slots=True)
@@ -72,7 +75,14 @@ def decode_sample(sensor: str, payload: bytes):
         values.append(float(value))
     if not math.isfinite(values[0]):
         raise SampleError(f"{sensor}: t_s must be finite")
-    return {"position": PositionFix, "heading": HeadingSample, "yaw_rate": YawRateSample}[sensor](*values)
+    quality = {}
+    for name, kind in OPTIONAL_QUALITY.get(sensor, {}).items():  # a bridge may say what its fix is worth
+        if name in obj:
+            value = obj[name]
+            if isinstance(value, bool) or not isinstance(value, int if kind is int else (int, float)):
+                raise SampleError(f"{sensor}: {name} must be a{'n integer' if kind is int else ' number'}, got {value!r}")
+            quality[name] = kind(value)
+    return {"position": PositionFix, "heading": HeadingSample, "yaw_rate": YawRateSample}[sensor](*values, **quality)
 
 
 class SensorSubscriber:

@@ -1,7 +1,8 @@
 """Telemetry messages from a VehicleSnapshot, and the streams that send them at their intervals.
 
 What a ground station needs to draw the vessel: HEARTBEAT (1 Hz), SYS_STATUS, GLOBAL_POSITION_INT,
-LOCAL_POSITION_NED, ATTITUDE, VFR_HUD, ESC_TELEMETRY_1_TO_4, MISSION_CURRENT, BATTERY_STATUS; HOME_POSITION and
+LOCAL_POSITION_NED, ATTITUDE, VFR_HUD, ESC_TELEMETRY_1_TO_4, MISSION_CURRENT, BATTERY_STATUS, GPS_RAW_INT,
+ESTIMATOR_STATUS; HOME_POSITION and
 AUTOPILOT_VERSION on request. Intervals change with MAV_CMD_SET_MESSAGE_INTERVAL. Pure.
 
 Every builder turns whatever the snapshot holds into encodable fields: a non-finite number goes out
@@ -197,6 +198,36 @@ def battery_status(s: VehicleSnapshot) -> dict | None:
             "voltages_ext": [0, 0, 0, 0], "mode": 0, "fault_bitmask": 0}
 
 
+def gps_raw_int(s: VehicleSnapshot, frame: LocalFrame) -> dict | None:
+    """The receiver's own latest fix (not the estimate): fix type, satellites, accuracy."""
+    g = s.gnss
+    if g is None:
+        return None
+    lat, lon = _lat_lon_e7(frame, g.x_n_m, g.y_e_m)
+    return {"time_usec": _time_boot_ms(s) * 1000, "fix_type": int(g.fix_type), "lat": lat, "lon": lon, "alt": 0,
+            "eph": UINT16_MAX, "epv": UINT16_MAX, "vel": UINT16_MAX, "cog": UINT16_MAX,
+            "satellites_visible": g.satellites if 0 <= g.satellites < UINT8_MAX else UINT8_MAX,
+            "h_acc": scaled(g.std_m, 1000, 0, 2 ** 32 - 2, 0)}  # uint32 mm; 0 is its "unknown"
+
+
+def estimator_status(s: VehicleSnapshot) -> dict | None:
+    """The gates as EKF2 reports them: test ratios (above 1: rejected) and flags; a glitch sets
+    ESTIMATOR_GPS_GLITCH, as ground stations expect."""
+    e = s.estimator
+    if e is None:
+        return None
+    flags = 0
+    if e.healthy:
+        flags |= (mv.ESTIMATOR_ATTITUDE | mv.ESTIMATOR_VELOCITY_HORIZ | mv.ESTIMATOR_POS_HORIZ_REL
+                  | mv.ESTIMATOR_POS_HORIZ_ABS | mv.ESTIMATOR_PRED_POS_HORIZ_REL | mv.ESTIMATOR_PRED_POS_HORIZ_ABS)
+    if e.position_glitch:
+        flags |= mv.ESTIMATOR_GPS_GLITCH
+    return {"time_usec": _time_boot_ms(s) * 1000, "flags": flags, "vel_ratio": math.nan,
+            "pos_horiz_ratio": f32(e.position_test_ratio), "pos_vert_ratio": math.nan,
+            "mag_ratio": f32(e.heading_test_ratio), "hagl_ratio": math.nan, "tas_ratio": math.nan,
+            "pos_horiz_accuracy": math.nan, "pos_vert_accuracy": math.nan}
+
+
 def mission_current(s: VehicleSnapshot) -> dict:
     return {"seq": s.mission_seq, "total": max(0, s.mission_total - 1) if s.mission_total else 0xFFFF,
             "mission_state": s.mission_state,
@@ -229,7 +260,8 @@ class Streams:
                           mv.MAVLINK_MSG_ID_GLOBAL_POSITION_INT: fast, mv.MAVLINK_MSG_ID_LOCAL_POSITION_NED: fast,
                           mv.MAVLINK_MSG_ID_ATTITUDE: fast, mv.MAVLINK_MSG_ID_VFR_HUD: fast,
                           mv.MAVLINK_MSG_ID_ESC_TELEMETRY_1_TO_4: 1.0, mv.MAVLINK_MSG_ID_MISSION_CURRENT: 1.0,
-                          mv.MAVLINK_MSG_ID_BATTERY_STATUS: 1.0,
+                          mv.MAVLINK_MSG_ID_BATTERY_STATUS: 1.0, mv.MAVLINK_MSG_ID_GPS_RAW_INT: 1.0,
+                          mv.MAVLINK_MSG_ID_ESTIMATOR_STATUS: 1.0,
                           mv.MAVLINK_MSG_ID_HOME_POSITION: 0.0}  # 0: only on request
         self.interval_s = dict(self.default_s)
         self._next_s: dict[int, float] = {}

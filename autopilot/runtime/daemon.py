@@ -530,7 +530,22 @@ class Daemon:
             home_xy=nav_.home_xy, mission_seq=nav_.mission_seq if total else 0, mission_total=total,
             mission_state=state, n_cmd_rps=tuple(float(x) for x in self._last["n_rps"]),
             n_limit_rps=min(self.cfg.plant.max_shaft_speed_rps, self.cfg.esc.full_scale_rps),
-            escs=self._esc_readings(now_s), loop_load=self._loop_load(), battery=self._battery), now_s)
+            escs=self._esc_readings(now_s), loop_load=self._loop_load(), battery=self._battery,
+            gnss=self._gnss_reading(now_s), estimator=self._estimator_reading(now_s)), now_s)
+
+    def _gnss_reading(self, now_s: float):
+        fix, received_s = self.mailboxes["position"].get()
+        if fix is None:
+            return None
+        return v.GnssReading(now_s - received_s, fix.x_n_m, fix.y_e_m, fix.fix_type, fix.satellites, fix.std_m)
+
+    def _estimator_reading(self, now_s: float):
+        if self.pipeline is None:
+            return None
+        est = self.pipeline.estimator
+        health = est.health(now_s, self.estimate_timeout_s)
+        return v.EstimatorReading(health.ok, est.position.test_ratio, est.heading.test_ratio,
+                                  health.position_glitch, health.heading_glitch)
 
     def _esc_readings(self, now_s: float):
         readings = []
