@@ -1,4 +1,5 @@
-"""Pure DroneCAN (UAVCAN v0) codec for the messages our thrusters and battery monitor use.
+"""Pure DroneCAN (UAVCAN v0) codec for the messages our thrusters, battery monitor, GNSS receiver
+and compass use.
 
 No bus, no clock: bytes and ints in, frozen dataclasses out.  Written from the UAVCAN v0 spec
 and DSDL; the `dronecan` package is used only by the tests, as an independent cross-check.
@@ -10,6 +11,9 @@ Payloads over 7 bytes go 7 bytes per frame, the first frame led by the little-en
 CRC (CRC-16/CCITT-FALSE over the 8-byte little-endian data type signature, then the payload);
 the toggle bit alternates from 0.  Fields are packed MSB-first into one bit stream, each as
 its low byte first, then the next byte, ..., then its remaining (width % 8) top bits.
+A dynamic array is led by its length (ceil(log2(max + 1)) bits), except as the last field of
+the message when its elements are 8 bits or more: then it is simply whatever follows (tail
+array optimisation), and its element's own arrays keep their length prefix.
 """
 from __future__ import annotations
 
@@ -20,8 +24,10 @@ from dataclasses import dataclass
 
 # Default data type ids, from the DSDL file names (uavcan/equipment/esc/1030.RawCommand.uavcan,
 # uavcan/equipment/esc/1034.Status.uavcan, uavcan/protocol/341.NodeStatus.uavcan,
-# uavcan/equipment/power/1092.BatteryInfo.uavcan).
-DATA_TYPE_IDS = {"RawCommand": 1030, "EscStatus": 1034, "NodeStatus": 341, "BatteryInfo": 1092}
+# uavcan/equipment/power/1092.BatteryInfo.uavcan, uavcan/equipment/gnss/1063.Fix2.uavcan,
+# uavcan/equipment/ahrs/1002.MagneticFieldStrength2.uavcan, uavcan/equipment/ahrs/1000.Solution.uavcan).
+DATA_TYPE_IDS = {"RawCommand": 1030, "EscStatus": 1034, "NodeStatus": 341, "BatteryInfo": 1092, "Fix2": 1063,
+                 "MagneticFieldStrength2": 1002, "AhrsSolution": 1000}
 # Data type signatures: CRC-64-WE of the normalised DSDL definition (UAVCAN v0 spec, "data type
 # signature"), as emitted by the DSDL compilers (e.g. libcanard's *_SIGNATURE macros). The tests
 # check them against the signature `dronecan` computes from the same DSDL files.
@@ -30,6 +36,9 @@ DATA_TYPE_SIGNATURES = {
     "EscStatus": 0xA9AF28AEA2FBB254,
     "NodeStatus": 0x0F0868D0C1A7C6F1,
     "BatteryInfo": 0x249C26548A711966,
+    "Fix2": 0xCA41E7000F37435F,
+    "MagneticFieldStrength2": 0xB6AC0C442430297E,
+    "AhrsSolution": 0x72A63A3C6F41FA9B,
 }
 MAX_CMD_LEN = 20
 RAW_FULL_SCALE = 8191          # ESCs map +8191 to full power (int14 range is -8192..8191)
@@ -88,6 +97,85 @@ class BatteryInfo:
         object.__setattr__(self, "model_name", bytes(self.model_name))
 
 
+@dataclass(frozen=True)
+class EcefPositionVelocity:
+    """uavcan.equipment.gnss.ECEFPositionVelocity, Fix2's optional high-resolution ECEF solution."""
+
+    velocity_xyz_mps: tuple[float, float, float] = (0.0, 0.0, 0.0)   # float32
+    position_xyz_mm: tuple[int, int, int] = (0, 0, 0)                # int36
+    covariance: tuple[float, ...] = ()                               # float16[<=36], ECEF frame
+
+    def __post_init__(self):
+        for name in ("velocity_xyz_mps", "position_xyz_mm", "covariance"):
+            object.__setattr__(self, name, tuple(getattr(self, name)))
+
+
+@dataclass(frozen=True)
+class Fix2:
+    """uavcan.equipment.gnss.Fix2: a GNSS receiver's solution with its uncertainty.
+
+    covariance (m^2, (m/s)^2, m^2/s) is the 6x6 position (N, E, D) and velocity matrix in the
+    UAVCAN convention by length: 0 unknown, 1 a scalar times I, 6 the diagonal, 21 the upper
+    triangle row by row, 36 the full matrix."""
+
+    latitude_deg_1e8: int                  # int37
+    longitude_deg_1e8: int                 # int37
+    status: int = 3                        # uint2: 0 no fix, 1 time only, 2 2D, 3 3D
+    mode: int = 0                          # uint4: 0 single, 1 DGPS, 2 RTK, 3 PPP
+    sub_mode: int = 0                      # uint6: DGPS 0 other / 1 SBAS; RTK 0 float / 1 fixed
+    sats_used: int = 0                     # uint6
+    height_ellipsoid_mm: int = 0           # int27
+    height_msl_mm: int = 0                 # int27
+    ned_velocity_mps: tuple[float, float, float] = (0.0, 0.0, 0.0)   # float32
+    covariance: tuple[float, ...] = ()     # float16[<=36]
+    pdop: float = math.nan                 # float16
+    timestamp_us: int = 0                  # uint56, network-synchronised time (0: none)
+    gnss_timestamp_us: int = 0             # uint56
+    gnss_time_standard: int = 0            # uint3: 0 none, 1 TAI, 2 UTC, 3 GPS
+    num_leap_seconds: int = 0              # uint8 (0: unknown)
+    ecef: EcefPositionVelocity | None = None
+
+    def __post_init__(self):
+        for name in ("ned_velocity_mps", "covariance"):
+            object.__setattr__(self, name, tuple(getattr(self, name)))
+
+
+@dataclass(frozen=True)
+class MagneticFieldStrength2:
+    """uavcan.equipment.ahrs.MagneticFieldStrength2: a magnetometer's reading in the body frame
+    (x forward, y right, z down), in gauss (float16 has no room for tesla)."""
+
+    magnetic_field_ga: tuple[float, float, float]
+    sensor_id: int = 0                     # uint8: which of a node's magnetometers
+    covariance: tuple[float, ...] = ()     # float16[<=9], ga^2
+
+    def __post_init__(self):
+        for name in ("magnetic_field_ga", "covariance"):
+            object.__setattr__(self, name, tuple(getattr(self, name)))
+
+
+@dataclass(frozen=True)
+class AhrsSolution:
+    """uavcan.equipment.ahrs.Solution: an AHRS's orientation (body to NED, normalised quaternion
+    x, y, z, w), angular velocity (rad/s) and linear acceleration (m/s^2), with covariances."""
+
+    orientation_xyzw: tuple[float, float, float, float]
+    angular_velocity_radps: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    linear_acceleration_mps2: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    orientation_covariance: tuple[float, ...] = ()          # float16[<=9] each
+    angular_velocity_covariance: tuple[float, ...] = ()
+    linear_acceleration_covariance: tuple[float, ...] = ()
+    timestamp_us: int = 0                  # uint56
+
+    def __post_init__(self):
+        for name in ("orientation_xyzw", "angular_velocity_radps", "linear_acceleration_mps2",
+                     "orientation_covariance", "angular_velocity_covariance", "linear_acceleration_covariance"):
+            object.__setattr__(self, name, tuple(getattr(self, name)))
+
+
+MAX_COVARIANCE_FIX2 = 36
+MAX_COVARIANCE_3X3 = 9
+
 _BATTERY_FLOATS = ("temperature_k", "voltage_v", "current_a", "average_power_10s_w", "remaining_capacity_wh",
                    "full_charge_capacity_wh", "hours_to_full_charge_h")
 MAX_MODEL_NAME = 31
@@ -95,7 +183,7 @@ MAX_MODEL_NAME = 31
 
 @dataclass(frozen=True)
 class Decoded:
-    message: RawCommand | EscStatus | NodeStatus | BatteryInfo
+    message: RawCommand | EscStatus | NodeStatus | BatteryInfo | Fix2 | MagneticFieldStrength2 | AhrsSolution
     source_node_id: int
     transfer_id: int
     priority: int
@@ -135,11 +223,17 @@ class _BitWriter:
         return (self.acc << pad).to_bytes((self.n + pad) // 8, "big")
 
 
+class _Truncated(ValueError):
+    """A payload shorter than its fields (or an array longer than its maximum)."""
+
+
 class _BitReader:
     def __init__(self, data: bytes):
         self.acc, self.left = int.from_bytes(data, "big"), 8 * len(data)
 
     def get(self, width: int, signed: bool = False) -> int:
+        if width > self.left:
+            raise _Truncated(f"{width} bits wanted, {self.left} left")
         value = 0
         for shift in range(0, width, 8):
             k = min(8, width - shift)
@@ -151,6 +245,19 @@ class _BitReader:
 
     def f16(self) -> float:
         return struct.unpack("<e", self.get(16).to_bytes(2, "little"))[0]
+
+    def f32(self) -> float:
+        return struct.unpack("<f", self.get(32).to_bytes(4, "little"))[0]
+
+    def f16s(self, n: int) -> tuple[float, ...]:
+        return tuple(self.f16() for _ in range(n))
+
+    def f16_array(self, max_len: int, tail: bool = False) -> tuple[float, ...]:
+        """A dynamic float16 array: length-prefixed, or (tail) whatever whole elements are left."""
+        n = self.left // 16 if tail else self.get(max_len.bit_length())
+        if n > max_len:
+            raise _Truncated(f"an array of {n} where at most {max_len} may be")
+        return self.f16s(n)
 
     def rest(self) -> bytes:           # a tail array of bytes: whatever is left
         return bytes(self.get(8) for _ in range(self.left // 8))
@@ -179,9 +286,111 @@ def _f16_bits(name: str, value) -> int:
         raise ValueError(f"{name} = {value} exceeds the float16 range") from None
 
 
+def _f32_bits(name: str, value) -> int:
+    try:
+        return int.from_bytes(struct.pack("<f", float(value)), "little")
+    except OverflowError:
+        raise ValueError(f"{name} = {value} exceeds the float32 range") from None
+
+
+def _put_f16s(w: _BitWriter, name: str, values, n: int) -> None:
+    if len(values) != n:
+        raise ValueError(f"{name} has {len(values)} values, expected {n}")
+    for i, x in enumerate(values):
+        w.put(_f16_bits(f"{name}[{i}]", x), 16)
+
+
+def _put_f16_array(w: _BitWriter, name: str, values, max_len: int, tail: bool = False) -> None:
+    if len(values) > max_len:
+        raise ValueError(f"{name} has {len(values)} values, at most {max_len}")
+    if not tail:
+        w.put(len(values), max_len.bit_length())
+    _put_f16s(w, name, values, len(values))
+
+
+def _put_fix2(w: _BitWriter, m: Fix2) -> None:
+    w.put(_int("timestamp_us", m.timestamp_us, 0, 2**56 - 1), 56)
+    w.put(_int("gnss_timestamp_us", m.gnss_timestamp_us, 0, 2**56 - 1), 56)
+    w.put(_int("gnss_time_standard", m.gnss_time_standard, 0, 7), 3)
+    w.put(0, 13)                                                          # void13
+    w.put(_int("num_leap_seconds", m.num_leap_seconds, 0, 255), 8)
+    w.put(_int("longitude_deg_1e8", m.longitude_deg_1e8, -(2**36), 2**36 - 1), 37)
+    w.put(_int("latitude_deg_1e8", m.latitude_deg_1e8, -(2**36), 2**36 - 1), 37)
+    w.put(_int("height_ellipsoid_mm", m.height_ellipsoid_mm, -(2**26), 2**26 - 1), 27)
+    w.put(_int("height_msl_mm", m.height_msl_mm, -(2**26), 2**26 - 1), 27)
+    if len(m.ned_velocity_mps) != 3:
+        raise ValueError(f"ned_velocity_mps has {len(m.ned_velocity_mps)} values, expected 3")
+    for i, x in enumerate(m.ned_velocity_mps):
+        w.put(_f32_bits(f"ned_velocity_mps[{i}]", x), 32)
+    w.put(_int("sats_used", m.sats_used, 0, 63), 6)
+    w.put(_int("status", m.status, 0, 3), 2)
+    w.put(_int("mode", m.mode, 0, 15), 4)
+    w.put(_int("sub_mode", m.sub_mode, 0, 63), 6)
+    _put_f16_array(w, "covariance", m.covariance, MAX_COVARIANCE_FIX2)
+    w.put(_f16_bits("pdop", m.pdop), 16)
+    if m.ecef is not None:             # a tail array of at most one: no length prefix
+        e = m.ecef
+        if len(e.velocity_xyz_mps) != 3 or len(e.position_xyz_mm) != 3:
+            raise ValueError("ecef: velocity_xyz_mps and position_xyz_mm need 3 values each")
+        for i, x in enumerate(e.velocity_xyz_mps):
+            w.put(_f32_bits(f"ecef.velocity_xyz_mps[{i}]", x), 32)
+        for i, x in enumerate(e.position_xyz_mm):
+            w.put(_int(f"ecef.position_xyz_mm[{i}]", x, -(2**35), 2**35 - 1), 36)
+        w.put(0, 6)                                                       # void6
+        _put_f16_array(w, "ecef.covariance", e.covariance, MAX_COVARIANCE_FIX2)
+
+
+def _get_fix2(r: _BitReader) -> Fix2:
+    timestamp_us, gnss_timestamp_us, standard = r.get(56), r.get(56), r.get(3)
+    r.get(13)
+    leap = r.get(8)
+    lon, lat = r.get(37, signed=True), r.get(37, signed=True)
+    h_ell, h_msl = r.get(27, signed=True), r.get(27, signed=True)
+    velocity = (r.f32(), r.f32(), r.f32())
+    sats, status, mode, sub_mode = r.get(6), r.get(2), r.get(4), r.get(6)
+    covariance = r.f16_array(MAX_COVARIANCE_FIX2)
+    pdop = r.f16()
+    ecef = None
+    if r.left >= 8:                    # the tail array's one element
+        ecef_velocity = (r.f32(), r.f32(), r.f32())
+        position = tuple(r.get(36, signed=True) for _ in range(3))
+        r.get(6)
+        ecef = EcefPositionVelocity(ecef_velocity, position, r.f16_array(MAX_COVARIANCE_FIX2))
+    return Fix2(latitude_deg_1e8=lat, longitude_deg_1e8=lon, status=status, mode=mode, sub_mode=sub_mode,
+                sats_used=sats, height_ellipsoid_mm=h_ell, height_msl_mm=h_msl, ned_velocity_mps=velocity,
+                covariance=covariance, pdop=pdop, timestamp_us=timestamp_us, gnss_timestamp_us=gnss_timestamp_us,
+                gnss_time_standard=standard, num_leap_seconds=leap, ecef=ecef)
+
+
+def _put_solution(w: _BitWriter, m: AhrsSolution) -> None:
+    w.put(_int("timestamp_us", m.timestamp_us, 0, 2**56 - 1), 56)
+    _put_f16s(w, "orientation_xyzw", m.orientation_xyzw, 4)
+    w.put(0, 4)                                                           # void4
+    _put_f16_array(w, "orientation_covariance", m.orientation_covariance, MAX_COVARIANCE_3X3)
+    _put_f16s(w, "angular_velocity_radps", m.angular_velocity_radps, 3)
+    w.put(0, 4)                                                           # void4
+    _put_f16_array(w, "angular_velocity_covariance", m.angular_velocity_covariance, MAX_COVARIANCE_3X3)
+    _put_f16s(w, "linear_acceleration_mps2", m.linear_acceleration_mps2, 3)
+    _put_f16_array(w, "linear_acceleration_covariance", m.linear_acceleration_covariance, MAX_COVARIANCE_3X3,
+                   tail=True)
+
+
+def _get_solution(r: _BitReader) -> AhrsSolution:
+    timestamp_us, orientation = r.get(56), r.f16s(4)
+    r.get(4)
+    orientation_cov, angular = r.f16_array(MAX_COVARIANCE_3X3), r.f16s(3)
+    r.get(4)
+    angular_cov, linear = r.f16_array(MAX_COVARIANCE_3X3), r.f16s(3)
+    return AhrsSolution(orientation, angular, linear, orientation_cov, angular_cov,
+                        r.f16_array(MAX_COVARIANCE_3X3, tail=True), timestamp_us)
+
+
+_TYPES = (RawCommand, EscStatus, NodeStatus, BatteryInfo, Fix2, MagneticFieldStrength2, AhrsSolution)
+
+
 def _serialise(msg) -> tuple[str, bytes]:
     w = _BitWriter()
-    name = next((c.__name__ for c in (RawCommand, EscStatus, NodeStatus, BatteryInfo) if isinstance(msg, c)), None)
+    name = next((c.__name__ for c in _TYPES if isinstance(msg, c)), None)
     if isinstance(msg, RawCommand):
         if len(msg.cmd) > MAX_CMD_LEN:
             raise ValueError(f"RawCommand.cmd has {len(msg.cmd)} values, at most {MAX_CMD_LEN}")
@@ -212,13 +421,26 @@ def _serialise(msg) -> tuple[str, bytes]:
             raise ValueError(f"model_name has {len(msg.model_name)} bytes, at most {MAX_MODEL_NAME}")
         for byte in msg.model_name:        # tail array optimisation: no length prefix
             w.put(byte, 8)
+    elif isinstance(msg, Fix2):
+        _put_fix2(w, msg)
+    elif isinstance(msg, MagneticFieldStrength2):
+        w.put(_int("sensor_id", msg.sensor_id, 0, 255), 8)
+        _put_f16s(w, "magnetic_field_ga", msg.magnetic_field_ga, 3)
+        _put_f16_array(w, "covariance", msg.covariance, MAX_COVARIANCE_3X3, tail=True)
+    elif isinstance(msg, AhrsSolution):
+        _put_solution(w, msg)
     else:
-        raise TypeError(f"cannot encode {type(msg).__name__}; expected RawCommand, EscStatus, NodeStatus or BatteryInfo")
+        raise TypeError(f"cannot encode {type(msg).__name__}; expected one of "
+                        f"{', '.join(c.__name__ for c in _TYPES)}")
     return name, w.to_bytes()
 
 
 _BATTERY_FIXED = 23   # bytes before BatteryInfo's model name
-_MAX_PAYLOAD = {"RawCommand": 35, "EscStatus": 14, "NodeStatus": 7, "BatteryInfo": _BATTERY_FIXED + MAX_MODEL_NAME}
+# Variable-length types (the last three) are checked by decoding: too short, an array beyond its
+# maximum, or a whole byte left over is a bad length. Their maxima: the DSDL's bits, rounded up.
+_MAX_PAYLOAD = {"RawCommand": 35, "EscStatus": 14, "NodeStatus": 7, "BatteryInfo": _BATTERY_FIXED + MAX_MODEL_NAME,
+                "Fix2": 222, "MagneticFieldStrength2": 25, "AhrsSolution": 84}
+_MIN_PAYLOAD = {"Fix2": 50, "MagneticFieldStrength2": 7, "AhrsSolution": 29}
 
 
 def _payload_ok(name: str, n: int) -> bool:
@@ -226,11 +448,25 @@ def _payload_ok(name: str, n: int) -> bool:
         return n <= 35 and (n * 8 // 14 * 14 + 7) // 8 == n
     if name == "BatteryInfo":  # TAO: the model name is whatever follows the fixed part
         return _BATTERY_FIXED <= n <= _MAX_PAYLOAD[name]
+    if name in _MIN_PAYLOAD:
+        return _MIN_PAYLOAD[name] <= n <= _MAX_PAYLOAD[name]
     return n == _MAX_PAYLOAD[name]
 
 
 def _deserialise(name: str, payload: bytes):
+    """The message; _Truncated if the payload does not hold exactly its fields (padding aside)."""
     r = _BitReader(payload)
+    if name in _MIN_PAYLOAD:
+        if name == "Fix2":
+            message = _get_fix2(r)
+        elif name == "AhrsSolution":
+            message = _get_solution(r)
+        else:
+            sensor_id = r.get(8)
+            message = MagneticFieldStrength2(r.f16s(3), sensor_id, r.f16_array(MAX_COVARIANCE_3X3, tail=True))
+        if r.left >= 8:
+            raise _Truncated(f"{r.left // 8} bytes beyond the fields")
+        return message
     if name == "RawCommand":
         return RawCommand(tuple(r.get(14, signed=True) for _ in range(len(payload) * 8 // 14)))
     if name == "EscStatus":
@@ -350,9 +586,13 @@ class TransferReassembler:
             return self._count("bad_crc")
         return self._done(name, payload, src, tid, rx.priority, rx.t0)
 
-    def _done(self, name, payload, src, tid, priority, t0) -> Decoded:
+    def _done(self, name, payload, src, tid, priority, t0) -> Decoded | None:
+        try:
+            message = _deserialise(name, payload)
+        except _Truncated:
+            return self._count("bad_length")
         self._count("decoded")
-        return Decoded(_deserialise(name, payload), src, tid, priority, t0)
+        return Decoded(message, src, tid, priority, t0)
 
 
 # ---------------------------------------------------------------- shaft speed <-> raw command
