@@ -16,8 +16,9 @@ import pytest
 from hypothesis import given, settings, strategies as st
 
 from drivers.dronecan_codec import (
-    DATA_TYPE_IDS, DATA_TYPE_SIGNATURES, BatteryInfo, Decoded, EscStatus, NodeStatus, RawCommand,
-    TransferReassembler, crc16_ccitt, encode_frames, raw_to_rps, rps_to_raw, transfer_crc,
+    DATA_TYPE_IDS, DATA_TYPE_SIGNATURES, AhrsSolution, BatteryInfo, Decoded, EcefPositionVelocity, EscStatus, Fix2,
+    MagneticFieldStrength2, NodeStatus, RawCommand, TransferReassembler, crc16_ccitt, encode_frames, raw_to_rps,
+    rps_to_raw, transfer_crc,
 )
 
 try:
@@ -28,7 +29,9 @@ except ImportError:   # test-only dependency
 needs_dronecan = pytest.mark.skipif(dronecan is None, reason="dronecan not installed")
 
 DC_NAMES = {"RawCommand": "uavcan.equipment.esc.RawCommand", "EscStatus": "uavcan.equipment.esc.Status",
-            "NodeStatus": "uavcan.protocol.NodeStatus", "BatteryInfo": "uavcan.equipment.power.BatteryInfo"}
+            "NodeStatus": "uavcan.protocol.NodeStatus", "BatteryInfo": "uavcan.equipment.power.BatteryInfo",
+            "Fix2": "uavcan.equipment.gnss.Fix2", "MagneticFieldStrength2": "uavcan.equipment.ahrs.MagneticFieldStrength2",
+            "AhrsSolution": "uavcan.equipment.ahrs.Solution"}
 
 
 # ------------------------------------------------------------------ helpers
@@ -49,6 +52,32 @@ def to_dc(msg):
             status_flags=msg.status_flags, state_of_health_pct=msg.state_of_health_pct,
             state_of_charge_pct=msg.state_of_charge_pct, state_of_charge_pct_stdev=msg.state_of_charge_pct_stdev,
             battery_id=msg.battery_id, model_instance_id=msg.model_instance_id, model_name=list(msg.model_name))
+    if isinstance(msg, Fix2):
+        p = dronecan.uavcan.equipment.gnss.Fix2(
+            gnss_time_standard=msg.gnss_time_standard, num_leap_seconds=msg.num_leap_seconds,
+            longitude_deg_1e8=msg.longitude_deg_1e8, latitude_deg_1e8=msg.latitude_deg_1e8,
+            height_ellipsoid_mm=msg.height_ellipsoid_mm, height_msl_mm=msg.height_msl_mm,
+            ned_velocity=list(msg.ned_velocity_mps), sats_used=msg.sats_used, status=msg.status, mode=msg.mode,
+            sub_mode=msg.sub_mode, covariance=list(msg.covariance), pdop=msg.pdop)
+        p.timestamp.usec, p.gnss_timestamp.usec = msg.timestamp_us, msg.gnss_timestamp_us
+        if msg.ecef is not None:
+            p.ecef_position_velocity.append(dronecan.uavcan.equipment.gnss.ECEFPositionVelocity(
+                velocity_xyz=list(msg.ecef.velocity_xyz_mps), position_xyz_mm=list(msg.ecef.position_xyz_mm),
+                covariance=list(msg.ecef.covariance)))
+        return p
+    if isinstance(msg, MagneticFieldStrength2):
+        return dronecan.uavcan.equipment.ahrs.MagneticFieldStrength2(
+            sensor_id=msg.sensor_id, magnetic_field_ga=list(msg.magnetic_field_ga),
+            magnetic_field_covariance=list(msg.covariance))
+    if isinstance(msg, AhrsSolution):
+        p = dronecan.uavcan.equipment.ahrs.Solution(
+            orientation_xyzw=list(msg.orientation_xyzw), orientation_covariance=list(msg.orientation_covariance),
+            angular_velocity=list(msg.angular_velocity_radps),
+            angular_velocity_covariance=list(msg.angular_velocity_covariance),
+            linear_acceleration=list(msg.linear_acceleration_mps2),
+            linear_acceleration_covariance=list(msg.linear_acceleration_covariance))
+        p.timestamp.usec = msg.timestamp_us
+        return p
     return dronecan.uavcan.protocol.NodeStatus(
         uptime_sec=msg.uptime_s, health=msg.health, mode=msg.mode, sub_mode=msg.sub_mode,
         vendor_specific_status_code=msg.vendor_status)
@@ -66,6 +95,19 @@ def from_dc(p):
                            p.full_charge_capacity_wh, p.hours_to_full_charge, p.status_flags, p.state_of_health_pct,
                            p.state_of_charge_pct, p.state_of_charge_pct_stdev, p.battery_id, p.model_instance_id,
                            bytes(p.model_name))
+    if name.endswith("Fix2"):
+        ecef = [EcefPositionVelocity(tuple(e.velocity_xyz), tuple(e.position_xyz_mm), tuple(e.covariance))
+                for e in p.ecef_position_velocity]
+        return Fix2(p.latitude_deg_1e8, p.longitude_deg_1e8, p.status, p.mode, p.sub_mode, p.sats_used,
+                    p.height_ellipsoid_mm, p.height_msl_mm, tuple(p.ned_velocity), tuple(p.covariance), p.pdop,
+                    p.timestamp.usec, p.gnss_timestamp.usec, p.gnss_time_standard, p.num_leap_seconds,
+                    ecef[0] if ecef else None)
+    if name.endswith("MagneticFieldStrength2"):
+        return MagneticFieldStrength2(tuple(p.magnetic_field_ga), p.sensor_id, tuple(p.magnetic_field_covariance))
+    if name.endswith("ahrs.Solution"):
+        return AhrsSolution(tuple(p.orientation_xyzw), tuple(p.angular_velocity), tuple(p.linear_acceleration),
+                            tuple(p.orientation_covariance), tuple(p.angular_velocity_covariance),
+                            tuple(p.linear_acceleration_covariance), p.timestamp.usec)
     return NodeStatus(p.uptime_sec, p.health, p.mode, p.sub_mode, p.vendor_specific_status_code)
 
 
@@ -86,12 +128,18 @@ def feed_all(r: TransferReassembler, frames, t0=0.0, dt=1e-3):
     return out[-1]
 
 
+def _same_value(x, y) -> bool:
+    if isinstance(x, tuple) and isinstance(y, tuple):
+        return len(x) == len(y) and all(_same_value(a, b) for a, b in zip(x, y))
+    if hasattr(x, "__dataclass_fields__") and type(x) is type(y):
+        return same(x, y)
+    return x == y or (isinstance(x, float) and isinstance(y, float) and math.isnan(x) and math.isnan(y))
+
+
 def same(a, b) -> bool:
-    """Dataclass equality with NaN == NaN."""
+    """Dataclass equality with NaN == NaN (also inside tuples and nested messages)."""
     fa, fb = vars(a), vars(b)
-    return fa.keys() == fb.keys() and all(
-        x == y or (isinstance(x, float) and isinstance(y, float) and math.isnan(x) and math.isnan(y))
-        for x, y in zip(fa.values(), fb.values()))
+    return fa.keys() == fb.keys() and all(_same_value(x, y) for x, y in zip(fa.values(), fb.values()))
 
 
 def counts(r: TransferReassembler) -> dict[str, int]:
@@ -115,8 +163,36 @@ def battery_infos(floats):
                      st.integers(0, 255), st.integers(0, 2**32 - 1), st.binary(max_size=31))
 
 
+f32 = st.floats(width=32, allow_infinity=False)   # dronecan saturates float32 inf too
+uint56 = st.integers(0, 2**56 - 1)
+
+
+def f16_list(floats, max_size):
+    return st.lists(floats, max_size=max_size).map(tuple)
+
+
+def fix2s(floats):
+    ecef = st.builds(EcefPositionVelocity, st.tuples(f32, f32, f32),
+                     st.tuples(*[st.integers(-(2**35), 2**35 - 1)] * 3), f16_list(floats, 36))
+    return st.builds(Fix2, st.integers(-(2**36), 2**36 - 1), st.integers(-(2**36), 2**36 - 1), st.integers(0, 3),
+                     st.integers(0, 15), st.integers(0, 63), st.integers(0, 63), st.integers(-(2**26), 2**26 - 1),
+                     st.integers(-(2**26), 2**26 - 1), st.tuples(f32, f32, f32), f16_list(floats, 36), floats,
+                     uint56, uint56, st.integers(0, 7), st.integers(0, 255), st.none() | ecef)
+
+
+def mags(floats):
+    return st.builds(MagneticFieldStrength2, st.tuples(floats, floats, floats), st.integers(0, 255),
+                     f16_list(floats, 9))
+
+
+def solutions(floats):
+    return st.builds(AhrsSolution, st.tuples(*[floats] * 4), st.tuples(*[floats] * 3), st.tuples(*[floats] * 3),
+                     f16_list(floats, 9), f16_list(floats, 9), f16_list(floats, 9), uint56)
+
+
 def messages(floats=f16):
-    return st.one_of(raw_cmds, esc_statuses(floats), node_statuses, battery_infos(floats))
+    return st.one_of(raw_cmds, esc_statuses(floats), node_statuses, battery_infos(floats), fix2s(floats),
+                     mags(floats), solutions(floats))
 
 
 ESC_EXAMPLES = [
@@ -135,11 +211,56 @@ BATTERY_EXAMPLES = [
     BatteryInfo(310.0, 11.125, 8.0, 88.75, 5.0, 50.0, 0.0, 1, 90, 10, 2, 1, 42, b"Zubax Smart Battery LiPo"),
     BatteryInfo(float("nan"), 16.75, float("nan"), float("nan"), 1.0, 2.0, 0.0, 0, 127, 50, 5),  # NaN: unknown
 ]
-ALL_EXAMPLES = [RawCommand(c) for c in RAW_EXAMPLES] + ESC_EXAMPLES + NODE_EXAMPLES + BATTERY_EXAMPLES
+def h16(*xs):
+    """The float16 nearest each x: examples must be exactly representable to compare equal."""
+    return tuple(struct.unpack("<e", struct.pack("<e", x))[0] for x in xs)
+
+
+def h32(*xs):
+    return tuple(struct.unpack("<f", struct.pack("<f", x))[0] for x in xs)
+
+
+# Trondheim's tank at 1e-8 degrees; RTK fixed with a diagonal covariance, as AP_Periph sends it.
+FIX2_EXAMPLES = [
+    Fix2(latitude_deg_1e8=6_343_890_000, longitude_deg_1e8=1_039_900_000),                 # no covariance: 50 B
+    Fix2(latitude_deg_1e8=6_343_890_123, longitude_deg_1e8=1_039_912_345, status=3, mode=2, sub_mode=1, sats_used=24,
+         height_ellipsoid_mm=41_250, height_msl_mm=1_250, ned_velocity_mps=(0.5, -0.25, 0.0),
+         covariance=h16(1.0e-4, 1.0e-4, 4.0e-4, 0.0025, 0.0025, 0.01), pdop=1.25, timestamp_us=123_456,
+         gnss_timestamp_us=1_700_000_000_000_000, gnss_time_standard=2, num_leap_seconds=18),
+    Fix2(latitude_deg_1e8=-(90 * 10**8), longitude_deg_1e8=-(180 * 10**8), status=0, mode=15, sub_mode=63,
+         sats_used=63, height_ellipsoid_mm=-(2**26), height_msl_mm=2**26 - 1, ned_velocity_mps=h32(-1e30, 3.5, 1e-30),
+         covariance=tuple(float(i) for i in range(36)), pdop=65504.0, timestamp_us=2**56 - 1,
+         gnss_timestamp_us=2**56 - 1, gnss_time_standard=7, num_leap_seconds=255),
+    Fix2(latitude_deg_1e8=2**36 - 1, longitude_deg_1e8=-(2**36), covariance=(2.0,), pdop=0.0,
+         ecef=EcefPositionVelocity((1.5, -2.25, 0.125), (2**35 - 1, -(2**35), 2_801_234_567), (0.5,) * 21)),
+    Fix2(latitude_deg_1e8=1, longitude_deg_1e8=-1, pdop=float("nan"), covariance=(float("nan"),) * 6,
+         ecef=EcefPositionVelocity()),                                                     # NaN: unknown
+]
+MAG_EXAMPLES = [
+    MagneticFieldStrength2((0.0, 0.0, 0.0)),                                               # 7 B: one frame
+    MagneticFieldStrength2(h16(0.135, -0.0234, 0.498), sensor_id=3, covariance=h16(1e-4)),
+    MagneticFieldStrength2((-16.0, 65504.0, -6.103515625e-05), sensor_id=255, covariance=(0.5,) * 9),
+    MagneticFieldStrength2((float("nan"), 0.25, 0.5), covariance=(0.125, 0.25, 0.5)),
+]
+SOLUTION_EXAMPLES = [
+    AhrsSolution((0.0, 0.0, 0.0, 1.0)),
+    AhrsSolution((0.0, 0.0, 0.70703125, 0.70703125), (0.0, 0.0, 0.125), (0.0, 0.0, -9.8125), h16(0.001),
+                 h16(0.0001, 0.0001, 0.0001), (0.25,) * 9, timestamp_us=2**56 - 1),
+    AhrsSolution((0.5, -0.5, 0.5, -0.5), (1.0, -2.0, 3.0), (4.0, -5.0, 6.0), (0.5,) * 9, (0.5,) * 6, ()),
+]
+SENSOR_EXAMPLES = FIX2_EXAMPLES + MAG_EXAMPLES + SOLUTION_EXAMPLES
+ALL_EXAMPLES = ([RawCommand(c) for c in RAW_EXAMPLES] + ESC_EXAMPLES + NODE_EXAMPLES + BATTERY_EXAMPLES
+                + SENSOR_EXAMPLES)
 
 
 def has_nan(msg) -> bool:
-    return any(isinstance(v, float) and math.isnan(v) for v in vars(msg).values())
+    def nan_in(v) -> bool:
+        if isinstance(v, tuple):
+            return any(nan_in(x) for x in v)
+        if hasattr(v, "__dataclass_fields__"):
+            return has_nan(v)
+        return isinstance(v, float) and math.isnan(v)
+    return any(nan_in(v) for v in vars(msg).values())
 
 
 # ------------------------------------------------------------------ constants and primitives
@@ -166,6 +287,16 @@ def test_four_thruster_command_fits_one_frame():
     can_id, data = frames[0]
     assert len(data) == 8 and data[-1] == 0xC0 | 3      # 4 x 14 bits = 7 bytes + tail (SOT|EOT)
     assert can_id == (16 << 24) | (1030 << 8) | 10
+
+
+def test_sensor_frame_counts_and_payload_sizes():
+    # Fix2: 50 B before the covariance, 2 B a value; a 6-value diagonal: 62 B + 2 B CRC = 10 frames.
+    assert len(encode_frames(FIX2_EXAMPLES[0], 1, 0)) == 8          # 50 B + 2 B CRC
+    assert len(encode_frames(FIX2_EXAMPLES[1], 1, 0)) == 10
+    assert len(encode_frames(FIX2_EXAMPLES[3], 1, 0)) == 18         # 52 + 27 + 42 B (the ECEF element) + CRC
+    assert len(encode_frames(MAG_EXAMPLES[0], 1, 0)) == 1           # 7 B: a compass in one frame
+    assert len(encode_frames(MAG_EXAMPLES[2], 1, 0)) == 4           # 25 B + 2 B CRC
+    assert len(encode_frames(SOLUTION_EXAMPLES[0], 1, 0)) == 5      # 29 B + 2 B CRC
 
 
 def test_frame_counts():
@@ -425,3 +556,80 @@ def test_rps_raw_round_trip(n, full):
     raw = rps_to_raw(n, full)
     assert -8191 <= raw <= 8191
     assert abs(raw_to_rps(raw, full) - max(-full, min(full, n))) <= full / 8191 / 2 + 1e-12
+
+
+# ------------------------------------------------------------------ the sensor types' bad transfers
+FIX2 = FIX2_EXAMPLES[1]
+
+
+def frames_of(name: str, payload: bytes, node: int = 40, tid: int = 0, signature_of: str | None = None):
+    """A transfer built by hand: any payload, its CRC seeded with the signature of `signature_of`."""
+    can_id = (16 << 24) | (DATA_TYPE_IDS[name] << 8) | node
+    if len(payload) <= 7:
+        return [(can_id, payload + bytes([0xC0 | tid]))]
+    stream = transfer_crc(signature_of or name, payload).to_bytes(2, "little") + payload
+    chunks = [stream[i:i + 7] for i in range(0, len(stream), 7)]
+    return [(can_id, c + bytes([(0x80 if i == 0 else 0) | (0x40 if i == len(chunks) - 1 else 0)
+                                | (0x20 if i % 2 else 0) | tid])) for i, c in enumerate(chunks)]
+
+
+def fix2_payload(msg=FIX2) -> bytes:
+    frames = encode_frames(msg, 40, 0)
+    return b"".join(data[:-1] for _, data in frames)[2:]      # the stream less its CRC
+
+
+def test_the_transfer_crc_is_seeded_with_each_sensor_types_own_signature():
+    payload = fix2_payload()
+    assert same(feed_all(TransferReassembler(), frames_of("Fix2", payload)).message, FIX2)
+    for other in ("EscStatus", "MagneticFieldStrength2", "AhrsSolution"):
+        r = TransferReassembler()
+        assert feed_all(r, frames_of("Fix2", payload, signature_of=other)) is None
+        assert counts(r) == {"bad_crc": 1}, other
+
+
+@pytest.mark.parametrize("cut", [1, 2, 13])
+def test_a_fix2_shorter_than_its_fields_is_bad_length(cut):
+    r = TransferReassembler()
+    assert feed_all(r, frames_of("Fix2", fix2_payload()[:-cut])) is None
+    assert counts(r) == {"bad_length": 1}
+
+
+def test_a_fix2_with_a_byte_beyond_its_fields_is_bad_length():
+    r = TransferReassembler()                    # one byte is neither padding nor an ECEF element
+    assert feed_all(r, frames_of("Fix2", fix2_payload() + b"\x00")) is None
+    assert counts(r) == {"bad_length": 1}
+
+
+def test_a_covariance_longer_than_its_maximum_is_bad_length():
+    payload = bytearray(fix2_payload(Fix2(latitude_deg_1e8=1, longitude_deg_1e8=1)))
+    # The 6-bit length of the covariance is the low bits of byte 47: 37 > 36, and the bytes it claims.
+    payload[47] = (payload[47] & 0xC0) | 37
+    r = TransferReassembler()
+    assert feed_all(r, frames_of("Fix2", bytes(payload[:48]) + b"\x00" * (2 * 37 + 2))) is None
+    assert counts(r) == {"bad_length": 1}
+
+
+def test_a_fix2_cut_short_on_the_bus_is_incomplete_and_the_next_one_decodes():
+    frames = encode_frames(FIX2, 40, 3)
+    r = TransferReassembler()
+    assert all(r.feed(*f, True, 0.0) is None for f in frames[:6])        # 6 of its 10 frames
+    later = encode_frames(FIX2_EXAMPLES[0], 40, 4)
+    assert same(feed_all(r, later, t0=0.1).message, FIX2_EXAMPLES[0])
+    assert counts(r) == {"incomplete": 1, "decoded": 1}
+    assert all(r.feed(*f, True, 1.0) is None for f in frames[:9])        # then silence: the timeout drops it
+    assert r.feed(*NODE, True, 2.0) is not None and counts(r)["incomplete"] == 2
+
+
+@pytest.mark.parametrize("name, n", [("MagneticFieldStrength2", 6), ("AhrsSolution", 28)])
+def test_short_compass_and_ahrs_payloads_are_bad_length(name, n):
+    r = TransferReassembler()
+    assert feed_all(r, frames_of(name, bytes(n))) is None
+    assert counts(r) == {"bad_length": 1}
+
+
+def test_a_compass_reading_with_an_odd_byte_after_its_covariance_is_bad_length():
+    payload = b"".join(d[:-1] for _, d in encode_frames(MAG_EXAMPLES[1], 41, 0))  # 9 B, one frame's worth + CRC
+    body = payload[2:] + b"\x01"                                                      # a half float16
+    r = TransferReassembler()
+    assert feed_all(r, frames_of("MagneticFieldStrength2", body)) is None
+    assert counts(r) == {"bad_length": 1}
