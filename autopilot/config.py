@@ -315,8 +315,10 @@ class GnssConfig:
 
     source: str = param("zenoh", "", "the wire: zenoh (JSON samples in local metres, from the "
                         "simulator or a custom bridge), nmea_serial or nmea_udp (NMEA 0183 GGA/RMC), "
-                        "ubx_serial (u-blox NAV-PVT)",
-                        choices=("zenoh", "nmea_serial", "nmea_udp", "ubx_serial"))
+                        "ubx_serial (u-blox NAV-PVT), dronecan (uavcan.equipment.gnss.Fix2 on the thruster bus)",
+                        choices=("zenoh", "nmea_serial", "nmea_udp", "ubx_serial", "dronecan"))
+    can_node_id: int = param(40, "", "dronecan: the GNSS receiver's DroneCAN node id; Fix2 from any other "
+                             "node is counted and ignored (the simulated receiver takes this id)", ge=1, le=127)
     device: str = param("/dev/ttyACM0", "", "serial device of the receiver (a udev symlink such as "
                         "/dev/gnss0 survives replugging); the simulator creates a pseudo-terminal there")
     baud_bps: int = param(115200, "bit/s", "serial bit rate", ge=300, le=4000000)
@@ -329,7 +331,7 @@ class GnssConfig:
     uere_m: float = param(1.0, "m", "user equivalent range error: NMEA's horizontal accuracy is "
                           "HDOP times this (about 0.01 for RTK fixed, 1-3 for a plain receiver)", gt=0, le=100)
     origin: str = param("config", "", "the local frame's origin: config (mavlink.origin_lat_deg / "
-                        "_lon_deg) or first_fix (the first good fix of an NMEA or UBX receiver, as ArduPilot "
+                        "_lon_deg) or first_fix (the first good fix of an NMEA, UBX or DroneCAN receiver, as ArduPilot "
                         "sets its EKF origin: a mission on any lake works without editing the config)",
                         choices=("config", "first_fix"))
     min_rate_hz: float = param(5.0, "Hz", "the slowest the receiver may send: no fix for two of its "
@@ -343,7 +345,29 @@ class HeadingConfig:
 
     source: str = param("zenoh", "", "the wire: zenoh (JSON), nmea (HDT or THS from a gyrocompass or "
                         "dual-antenna receiver, on the gnss wire), ubx (NAV-RELPOSNED of a moving-base "
-                        "pair, on the gnss wire)", choices=("zenoh", "nmea", "ubx"))
+                        "pair, on the gnss wire), dronecan_mag (a DroneCAN compass's MagneticFieldStrength2 on "
+                        "the thruster bus, with any gnss.source), dronecan_ahrs (a DroneCAN AHRS's "
+                        "ahrs.Solution yaw, on the thruster bus)",
+                        choices=("zenoh", "nmea", "ubx", "dronecan_mag", "dronecan_ahrs"))
+    can_node_id: int = param(41, "", "dronecan_mag / dronecan_ahrs: the compass's (or AHRS's) DroneCAN node id; "
+                             "others are counted and ignored. A GNSS/compass module in one node: set it to "
+                             "gnss.can_node_id", ge=1, le=127)
+    mag_sensor_id: int = param(0, "", "dronecan_mag: which of the node's magnetometers "
+                               "(MagneticFieldStrength2.sensor_id); the others are counted and ignored", ge=0, le=255)
+    declination_deg: float = param(0.0, "deg", "dronecan_mag: magnetic declination at the site, east positive "
+                                   "(true = magnetic + this; about +4.5 in Trondheim in 2025, from a WMM "
+                                   "calculator); the simulator's field follows it too", ge=-180, le=180)
+    hard_iron_ga: tuple[float, ...] = param((0.0, 0.0, 0.0), "G", "dronecan_mag: hard-iron offsets [x, y, z] "
+                                            "in the sensor's frame, subtracted from each reading (the centre of "
+                                            "the readings' circle when the boat turns; z does not enter the "
+                                            "level heading); the simulated compass adds them", length=3,
+                                            ge=-16, le=16)
+    mount_yaw_deg: float = param(0.0, "deg", "dronecan_mag / dronecan_ahrs: how far the sensor's x axis "
+                                 "points clockwise (to starboard) of the bow; subtracted from its heading",
+                                 ge=-180, le=180)
+    mag_std_rad: float = param(0.035, "rad", "dronecan_mag: the compass heading's 1-sigma accuracy, given to "
+                               "the estimator with each sample (a calibrated magnetometer is good to 1-3 "
+                               "degrees; 0.035 is 2)", gt=0, le=3.2)
     min_rate_hz: float = param(5.0, "Hz", "the slowest the heading may come: none for two of its "
                                "periods (and at least failsafe.sensor_timeout_s) is a stale-sensor fault",
                                gt=0, le=1000)
@@ -466,6 +490,10 @@ class SimulatorConfig:
                                    "capacity used (3.3 V a cell); must be below battery_full_v", ge=0, le=100)
     battery_resistance_ohm: float = param(0.05, "ohm", "simulator truth: internal resistance: the "
                                           "voltage sags by current x this under load", ge=0, le=10)
+    mag_horizontal_ga: float = param(0.14, "G", "simulator truth: horizontal strength of the Earth's "
+                                     "magnetic field its compass measures (Trondheim: about 0.14)", gt=0, le=1)
+    mag_vertical_ga: float = param(0.50, "G", "simulator truth: its vertical strength, down positive "
+                                   "(Trondheim: about 0.50)", ge=-1, le=1)
 
 
 @dataclass(frozen=True)
@@ -685,7 +713,7 @@ class _Layers:
                     raise ConfigError(_prefix(source, spec.key, f"[{i}]" if matrix else "")
                                       + f"expected a list of {m} numbers, got {len(row)}")
         heading, gnss = self.values["heading.source"], self.values["gnss.source"]
-        if heading != "zenoh" and not gnss.startswith(heading):  # the heading shares the gnss wire
+        if heading in ("nmea", "ubx") and not gnss.startswith(heading):  # the heading shares the gnss wire
             raise ConfigError(_prefix(self.origin.get("heading.source", "defaults"), "heading.source", "")
                               + f"{heading!r} is read from the gnss wire, but gnss.source is {gnss!r}")
         self._check_node_ids()
@@ -713,6 +741,14 @@ class _Layers:
             raise ConfigError(_prefix(source, key) + f"esc.battery_node_id {battery} is also "
                               f"{'the autopilot' if battery == own else 'an ESC'}'s node id: expected node ids "
                               "that differ")
+        for key, used in (("gnss.can_node_id", self.values["gnss.source"] == "dronecan"),
+                          ("heading.can_node_id", self.values["heading.source"].startswith("dronecan"))):
+            node = self.values[key]
+            if used and (node == own or node in escs or node == battery):
+                source, blamed = self._blame(key, "can.node_id", "esc.node_ids", "esc.battery_node_id")
+                raise ConfigError(_prefix(source, blamed) + f"{key} {node} is also the node id of "
+                                  f"{'the autopilot' if node == own else 'an ESC' if node in escs else 'the battery monitor'}"
+                                  ": expected node ids that differ")
 
     def _check_battery(self) -> None:
         full, empty = self.values["simulator.battery_full_v"], self.values["simulator.battery_empty_v"]

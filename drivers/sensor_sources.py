@@ -2,7 +2,8 @@
 
 Zenoh JSON (drivers/sensor_link.py) serves whatever no other wire does, and always the yaw rate.
 A serial or UDP wire carries the position and, where heading.source names the same protocol,
-the heading too (a gyrocompass or a dual-antenna receiver on the GNSS wire).
+the heading too (a gyrocompass or a dual-antenna receiver on the GNSS wire). A DroneCAN receiver
+or compass is on the thruster bus instead (drivers/dronecan_sensors.py, open_can_sensors).
 """
 from __future__ import annotations
 
@@ -29,9 +30,9 @@ def sensor_timeouts_s(cfg) -> dict[str, float]:
 
 
 def open_wire_source(cfg, frame, intake, clock) -> ByteSource | None:
-    """The serial or UDP backend gnss.source names (not yet started), or None for zenoh."""
+    """The serial or UDP backend gnss.source names (not yet started), or None for zenoh and dronecan."""
     g = cfg.gnss
-    if g.source == "zenoh":
+    if g.source in ("zenoh", "dronecan"):
         return None
     sensors = ("position", "heading") if g.source.startswith(cfg.heading.source) else ("position",)
     if g.source.startswith("nmea"):

@@ -6,7 +6,9 @@ Trust no frame: an esc.Status counts for a thruster only when it comes from the 
 for that thruster (`esc.node_ids`) and claims that thruster's index (`esc.indices`); another node
 claiming one of our indices is counted and logged once per node, never believed. BatteryInfo counts
 only from `esc.battery_node_id`. A message with a non-finite or implausible field
-(drivers/can_checks.py) is a bad frame, counted by kind, never stored.
+(drivers/can_checks.py) is a bad frame, counted by kind, never stored. A GNSS receiver's or
+compass's transfers on the same bus go to `on_sensor` (drivers/dronecan_sensors.py), which checks
+and counts them itself; without one they are ignored.
 """
 from __future__ import annotations
 
@@ -18,17 +20,18 @@ import can
 
 from autopilot.runtime.mailbox import Mailbox
 from drivers.can_checks import bad_field
-from drivers.dronecan_codec import (BatteryInfo, EscStatus, NodeStatus, RawCommand, TransferReassembler, encode_frames,
-                                    rps_to_raw)
+from drivers.dronecan_codec import (AhrsSolution, BatteryInfo, EscStatus, Fix2, MagneticFieldStrength2, NodeStatus,
+                                    RawCommand, TransferReassembler, encode_frames, rps_to_raw)
 
 log = logging.getLogger("autopilot.can")
 
 CONFIGURED, ACTIVE, FAULTED = "configured", "active", "faulted"
+SENSOR_MESSAGES = (Fix2, MagneticFieldStrength2, AhrsSolution)
 
 
 class ThrusterDriver:
     def __init__(self, bus: can.BusABC, node_id: int, esc_indices, full_scale_rps: float, clock, *, esc_node_ids,
-                 battery_node_id: int = 0):
+                 battery_node_id: int = 0, on_sensor=None):
         self.bus = bus
         self.node_id = int(node_id)
         self.esc_indices = tuple(int(i) for i in esc_indices)
@@ -37,6 +40,7 @@ class ThrusterDriver:
             raise ValueError(f"{len(self.esc_indices)} ESC indices but {len(self.esc_node_ids)} ESC node ids")
         self._node_by_index = dict(zip(self.esc_indices, self.esc_node_ids))
         self.battery_node_id = int(battery_node_id)  # 0: no battery monitor is expected
+        self.on_sensor = on_sensor  # called with each sensor transfer (Decoded), on the receive thread
         self.full_scale_rps = float(full_scale_rps)
         self.clock = clock
         self.state = CONFIGURED
@@ -109,6 +113,10 @@ class ThrusterDriver:
     def _take(self, decoded, now_s: float) -> None:
         """Store one decoded transfer where it belongs, if it is believable and from whom it must be."""
         message, source = decoded.message, decoded.source_node_id
+        if isinstance(message, SENSOR_MESSAGES):
+            if self.on_sensor is not None:
+                self.on_sensor(decoded)
+            return
         kind = bad_field(message)
         if kind is not None:
             if not self.bad_values[kind]:

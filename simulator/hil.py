@@ -3,11 +3,14 @@
 It listens for the daemon on two loopback endpoints: Zenoh for the sensor samples it publishes
 (drivers/sensor_link.py), and the CAN bus on which its emulated ESCs take esc.RawCommand and
 answer with esc.Status and NodeStatus (simulator/esc.py), drawing on one simulated battery
-(simulator/battery.py) whose voltage they report.
+(simulator/battery.py) whose voltage they report. With gnss.source = dronecan or heading.source =
+dronecan_mag / dronecan_ahrs, a simulated CAN GNSS/compass module sends its fixes and headings on
+that bus too (simulator/can_sensors.py).
 """
 from __future__ import annotations
 
 import logging
+import math
 import threading
 
 import can
@@ -19,6 +22,7 @@ from drivers.can_bus import open_bus
 from drivers.sensor_link import Publisher
 from drivers.zenoh_session import open_session
 from simulator.battery import Battery
+from simulator.can_sensors import open_can_sensor_nodes
 from simulator.esc import EscBank
 from simulator.plant import Plant
 from simulator.sensors import SensorSuite
@@ -43,7 +47,9 @@ class Simulator:
         self.publisher = Publisher(self.session, cfg.link.vessel_id)
         self.bus = open_bus(cfg.can, role="simulator")
         # Position (and heading) on the wire gnss.source names, through the daemon's own origin.
-        self.wire = open_sensor_wire(cfg, LocalFrame(cfg.mavlink.origin_lat_deg, cfg.mavlink.origin_lon_deg))
+        frame = LocalFrame(cfg.mavlink.origin_lat_deg, cfg.mavlink.origin_lon_deg)
+        self.wire = open_sensor_wire(cfg, frame)
+        self.can_sensors = open_can_sensor_nodes(cfg, frame)  # a GNSS/compass module on the CAN bus
         self.frames_tx = 0
         self.frames_rx = 0
         self.send_errors = 0
@@ -74,18 +80,27 @@ class Simulator:
         self.plant.command(self.escs.shaft_targets())
         self.plant.step(self.dt_s)
         fix, heading = self.sensors.sample(self.plant.t_s, self.plant.state[:3])
-        wire = self.wire
+        wire, can_sensors = self.wire, self.can_sensors
         if fix is not None:
-            if wire is None:
+            if can_sensors is not None and can_sensors.gnss:
+                self._send(can_sensors.fix_frames(fix.x_n_m, fix.y_e_m, *self._ned_velocity()))
+            elif wire is None:
                 self.publisher.put("sensors/position", {"t_s": now_s, "x_n_m": fix.x_n_m, "y_e_m": fix.y_e_m})
             else:
                 wire.fix(self.plant.t_s, fix.x_n_m, fix.y_e_m)
         if heading is not None:
-            if wire is not None and wire.with_heading:
+            if can_sensors is not None and can_sensors.heading:
+                self._send(can_sensors.heading_frames(heading.psi_rad))
+            elif wire is not None and wire.with_heading:
                 wire.heading(heading.psi_rad)
             else:
                 self.publisher.put("sensors/heading", {"t_s": now_s, "psi_rad": heading.psi_rad})
             self.publisher.put("sensors/yaw_rate", {"t_s": now_s, "r_radps": self.plant.state[5]})
+
+    def _ned_velocity(self) -> tuple[float, float]:
+        """The plant's true velocity over ground [north, east] (m/s), as a receiver reports it."""
+        psi, u, v = self.plant.state[2], self.plant.state[3], self.plant.state[4]
+        return u * math.cos(psi) - v * math.sin(psi), u * math.sin(psi) + v * math.cos(psi)
 
     def esc_status(self, now_s: float) -> None:
         thrust_n = self.plant.thrust_n()
@@ -129,6 +144,7 @@ class Simulator:
                        esc_timeouts=self.escs.timeouts, bad_frames=self.escs.reassembler.bad_frames,
                        sensor_source=self.cfg.gnss.source,
                        sensor_wire=None if self.wire is None else self.wire.report(),
+                       can_sensors=None if self.can_sensors is None else self.can_sensors.report(),
                        battery_used_ah=self.battery.used_ah, battery_v=self.battery.voltage_v)
         log.info("simulator stopped; schedule:\n%s", loop.format_table())
         return summary

@@ -109,9 +109,10 @@ class UbxSensors(NmeaSensors):
 
 
 def open_sensor_wire(cfg, frame) -> NmeaSensors | None:
-    """What gnss.source asks the daemon to read, spoken by the simulator; None for zenoh."""
+    """What gnss.source asks the daemon to read, spoken by the simulator; None for zenoh and
+    dronecan (simulator/can_sensors.py speaks that, on the CAN bus)."""
     g = cfg.gnss
-    if g.source == "zenoh":
+    if g.source in ("zenoh", "dronecan"):
         return None
     if g.source == "ubx_serial":
         return UbxSensors(PtyWire(g.device), frame, 7, with_heading=cfg.heading.source == "ubx")

@@ -1,6 +1,7 @@
 """Hardware-in-the-loop through the sensors' real wires: the simulator speaks NMEA 0183 on a
-pseudo-terminal or over UDP, or u-blox UBX on a pseudo-terminal, and the daemon parses it
-(pyserial, pynmea2, pyubx2), both as processes."""
+pseudo-terminal or over UDP, u-blox UBX on a pseudo-terminal, or DroneCAN Fix2 and
+MagneticFieldStrength2 on the thruster bus, and the daemon parses it (pyserial, pynmea2, pyubx2,
+its own DroneCAN codec), both as processes."""
 from __future__ import annotations
 
 import json
@@ -20,10 +21,17 @@ UERE = "gnss.uere_m=0.0167"
 def _wires(tmp_path):
     return {"nmea_serial": [f"gnss.device={tmp_path / 'gnss.pty'}", "heading.source=nmea", UERE],
             "nmea_udp": [f"gnss.udp_port={free_udp_port()}", "heading.source=nmea", UERE],
-            "ubx_serial": [f"gnss.device={tmp_path / 'gnss.pty'}", "heading.source=ubx"]}
+            "ubx_serial": [f"gnss.device={tmp_path / 'gnss.pty'}", "heading.source=ubx"],
+            # A compass 12 degrees to port with offsets and a 4.5 degree declination: the simulator
+            # adds what the daemon is told to remove, so a wrong sign anywhere shows as a heading error.
+            "dronecan": ["heading.source=dronecan_mag", "heading.mag_std_rad=0.005", "heading.declination_deg=4.5",
+                         "heading.mount_yaw_deg=-12", "heading.hard_iron_ga=[0.05, -0.03, 0.1]"]}
 
 
-@pytest.mark.parametrize("source", ["nmea_serial", "nmea_udp", "ubx_serial"])
+HEADING_SOURCE = {"nmea_serial": "nmea", "nmea_udp": "nmea", "ubx_serial": "ubx", "dronecan": "dronecan_mag"}
+
+
+@pytest.mark.parametrize("source", ["nmea_serial", "nmea_udp", "ubx_serial", "dronecan"])
 def test_the_circle_over_a_sensor_wire(tmp_path, source):
     report = tmp_path / "report.json"
     extra = [f"gnss.source={source}", *_wires(tmp_path)[source]]
@@ -37,13 +45,25 @@ def test_the_circle_over_a_sensor_wire(tmp_path, source):
                              s["eta"][1] - guidance.reference(s["t_s"] - t0).eta_d[1])
                   for s in bench.truth.samples if t0 + 5.0 <= s["t_s"] <= t0 + 20.0]
         assert errors and max(errors) < 1.0 and sum(errors) / len(errors) < 0.3  # as over Zenoh
+        # The daemon's heading against the truth at the nearest instant: a sign or offset wrong on
+        # the wire (a compass mounted 12 degrees off: 0.21 rad) would show here.
+        truth = [(s["t_s"], s["eta"][2]) for s in bench.truth.samples if t0 + 5.0 <= s["t_s"] <= t0 + 20.0]
+        heading_errors = sorted(abs(math.remainder(seen["eta"][2] - min(truth, key=lambda p: abs(p[0] - seen["t_s"]))[1],
+                                                   2 * math.pi))
+                                for seen in bench.telemetry.samples
+                                if seen["eta"] is not None and t0 + 5.0 <= seen["t_s"] <= t0 + 20.0)
+        assert heading_errors and heading_errors[len(heading_errors) // 2] < 0.02, heading_errors[-5:]
         seen = bench.telemetry.samples[-1]
         wire = seen["sensor_wire"]
         assert wire["connected"] and wire["positions"] > 1000 and wire["headings"] > 1000, wire
         assert not wire.get("bad_checksum") and not wire.get("unparseable"), wire
         assert stop(bench.daemon, signal.SIGINT) == 0
         summary = json.loads(report.read_text())
-        assert summary["sensor_source"] == source and summary["heading_source"] == source.split("_")[0]
+        assert summary["sensor_source"] == source and summary["heading_source"] == HEADING_SOURCE[source]
         assert not summary["faults"], summary["faults"]
+        if source == "dronecan":  # nothing counted and ignored: every Fix2 and compass reading was good
+            kinds = summary["can_sensors"]
+            assert set(kinds) == {"source", "connected", "fixes", "positions", "compass", "headings"}, kinds
+            assert summary["sensor_samples_rejected"] == {}, summary["sensor_samples_rejected"]
     finally:
         bench.close()

@@ -51,6 +51,7 @@ from autopilot.runtime.mailbox import Mailbox
 from autopilot.runtime.sdnotify import SystemdNotifier
 from autopilot.runtime.supervisor import assess
 from drivers.can_bus import open_bus
+from drivers.dronecan_sensors import open_can_sensors
 from drivers.sensor_intake import SampleIntake
 from drivers.sensor_link import Publisher, SensorSubscriber
 from drivers.sensor_sources import open_wire_source, sensor_timeouts_s, zenoh_sensors
@@ -155,17 +156,19 @@ class Daemon:
         # The ground link first: a bad endpoint or signing key fails here with a clear error,
         # before Zenoh and CAN threads exist that would keep a failed start from exiting.
         self.ground = self._open_ground_link() if cfg.mavlink.endpoints else None
-        self.session = self.subscriber = self.telemetry = self.driver = self.wire = None
+        self.session = self.subscriber = self.telemetry = self.driver = self.wire = self.can_sensors = None
         try:
             self.session = open_session(connect=[cfg.link.sensor_endpoint], listen=[cfg.link.telemetry_endpoint])
             self.subscriber = SensorSubscriber(self.session, cfg.link.vessel_id, self.intake,
                                                max_payload_bytes=cfg.link.max_payload_bytes,
                                                sensors=zenoh_sensors(cfg))
             self.wire = open_wire_source(cfg, self.frame, self.intake, self.clock)
+            self.can_sensors = open_can_sensors(cfg, self.frame, self.intake, self.clock)  # a CAN GNSS/compass
             self.telemetry = Publisher(self.session, cfg.link.vessel_id)
             self.driver = ThrusterDriver(open_bus(cfg.can, role="autopilot"), cfg.can.node_id, cfg.esc.indices,
                                          cfg.esc.full_scale_rps, self.clock, esc_node_ids=cfg.esc.node_ids,
-                                         battery_node_id=cfg.esc.battery_node_id)
+                                         battery_node_id=cfg.esc.battery_node_id,
+                                         on_sensor=None if self.can_sensors is None else self.can_sensors.take)
         except BaseException:
             # Whatever opened must close, or its threads keep a failed start from exiting.
             self.close()
@@ -616,7 +619,7 @@ class Daemon:
             "sensor_samples_rx": self.intake.samples_received,
             "sensor_samples_malformed": self.subscriber.malformed,
             "sensor_samples_rejected": self.intake.rejected_by_kind(),
-            "sensor_wire": None if self.wire is None else self.wire.counters(),
+            "sensor_wire": self._sensor_wire(), "can_sensors": self._can_sensor_counters(),
             "estimator": self._estimator_summary(now_s), "can_frames_rx": self.driver.frames_rx,
             "can_bad_frames": self.driver.bad_frames, "can_send_errors": self.driver.send_errors,
             "esc_foreign_status": sum(dict(self.driver.foreign_esc_status).values()),
@@ -624,6 +627,14 @@ class Daemon:
             "mission_items": len(self.navigator.mission), "mission_finished": self.navigator.mission_finished,
             "reached": list(self.reached)[-20:], "leg": type(leg).__name__ if leg is not None else None,
             "leg_t0_s": getattr(leg, "t0_s", None)})
+
+    def _sensor_wire(self) -> dict | None:
+        """The position's wire: a serial or UDP source, or the CAN receiver (None: Zenoh)."""
+        wire = self.wire if self.wire is not None or self.cfg.gnss.source != "dronecan" else self.can_sensors
+        return None if wire is None else wire.counters()
+
+    def _can_sensor_counters(self) -> dict | None:
+        return None if self.can_sensors is None else self.can_sensors.counters()
 
     def _current_faults(self) -> list[str]:
         return (list(self._active_faults) + ([CAN_FAULT] if self._can_fault else [])
@@ -692,7 +703,7 @@ class Daemon:
             "sensor_samples_malformed": self.subscriber.malformed,
             "sensor_samples_rejected": self.intake.rejected_by_kind(),
             "sensor_source": self.cfg.gnss.source, "heading_source": self.cfg.heading.source,
-            "sensor_wire": None if self.wire is None else self.wire.counters(),
+            "sensor_wire": self._sensor_wire(), "can_sensors": self._can_sensor_counters(),
             "estimator": self._estimator_summary(self.clock.now_s()),
             "estimator_events": list(self.estimator_events), "faults": self.faults,
             "warnings": sorted(self.warnings), "state": self.state, "guidance": self.guidance_name,
@@ -712,7 +723,7 @@ class Daemon:
 
     def close(self) -> None:
         """Close whatever is open (also a half-opened start)."""
-        for part in (self.wire, self.subscriber, self.telemetry, self.driver, self.session):
+        for part in (self.wire, self.can_sensors, self.subscriber, self.telemetry, self.driver, self.session):
             if part is not None:
                 part.close()
         if self.ground is not None:

@@ -103,6 +103,9 @@ def sensor_overrides(sensors: str, out_dir: Path) -> list[str]:
     """--set values that put the simulator's position and heading on the named wire."""
     if sensors == "zenoh":
         return []
+    if sensors == "dronecan":  # Fix2 carries its covariance (1 cm); the compass's accuracy is a setting:
+        # the Zenoh path's estimator.heading_std_rad, as the simulated compass is exact but for float16.
+        return ["gnss.source=dronecan", "heading.source=dronecan_mag", "heading.mag_std_rad=0.005"]
     if sensors == "ubx":  # NAV-PVT reports its own accuracy: no UERE to choose
         return ["gnss.source=ubx_serial", f"gnss.device={out_dir / 'state' / 'gnss.pty'}", "heading.source=ubx"]
     wire = {"nmea": ["gnss.source=nmea_serial", f"gnss.device={out_dir / 'state' / 'gnss.pty'}"],
