@@ -19,9 +19,10 @@ Position: latitude/longitude (1e-8 deg) into the daemon's LocalFrame (which gnss
 first_fix moves to the first fix), the fix type from status/mode/sub_mode, the horizontal
 accuracy from the covariance (the worse of the north and east variances; NaN when empty).
 Heading from the compass: atan2(-B_y, B_x) of the field less the hard-iron offsets, plus the
-declination, less the mounting yaw. There is no tilt compensation: a boat in a tank or on a lake
-rolls and pitches a few degrees at most, and a level compass is what a boat's fluxgate is; on a
-vessel that heels, use an AHRS (dronecan_ahrs) that fuses its own gyros. Each sample is stamped at
+declination, less the mounting yaw. There is no tilt compensation: a model boat in a calm tank
+floats level to a fraction of a degree. A tilt costs up to about tilt x tan(inclination) of
+heading (3.7x in Trondheim), so a vessel that rolls or heels wants an AHRS (dronecan_ahrs) that
+fuses its own gyros (docs/sensors.md). Each sample is stamped at
 the arrival time of its first frame less gnss.delay_s (positions; headings: none).
 """
 from __future__ import annotations

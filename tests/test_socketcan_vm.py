@@ -26,7 +26,7 @@ import pytest
 from tests.vm import socketcan_vm
 
 REPO = Path(__file__).resolve().parents[1]
-INNER_FILES = ("tests/test_zenoh_can.py", "tests/vm/test_vcan.py")
+INNER_FILES = ("tests/test_zenoh_can.py", "tests/vm/test_vcan.py", "tests/vm/test_vcan_gnss.py")
 SELECT = ("-m", "socketcan", "-p", "no:cacheprovider", *INNER_FILES)
 INNER_ARGS = ("-q", "-rfEsxXp", *SELECT)  # -r: a PASSED/SKIPPED/... line per test in the summary
 VM_TIMEOUT_S = 420.0  # the whole VM run; it takes about 100 s
