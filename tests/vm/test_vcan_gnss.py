@@ -7,6 +7,7 @@ Marked `socketcan`: skipped unless vcan0 exists; tests/test_socketcan_vm.py runs
 """
 from __future__ import annotations
 
+import json
 import math
 import os
 import socket
@@ -120,3 +121,58 @@ def test_on_vcan0_a_wrong_node_a_bad_latitude_and_a_cut_transfer_are_counted_and
     assert mailboxes["position"].get()[0] is None and sensors.kinds["positions"] == 0
     send(dronecan_frames(fix2(lat, lon), cfg.gnss.can_node_id, 4))                 # and then a good one
     assert wait_until(lambda: mailboxes["position"].get()[0] is not None), sensors.counters()
+
+
+def test_hil_circle_with_the_dronecan_gnss_and_compass_over_vcan0(tmp_path):
+    """`simulator run` plays the GNSS/compass module on vcan0 (nodes 40 and 41) beside its ESCs;
+    `autopilot run --guidance circle` steers by it. Fixes and headings at 10 Hz: the emulated CPU
+    is scarce, and a real module sends 5-10 Hz."""
+    from tests.hil_support import Watch, bench_overrides, session_for, spawn, stop, value
+    from tests.vm.test_vcan import START_TIMEOUT_S, VM_RATES, RawCanMonitor
+    from drivers.sensor_link import key
+
+    overrides = bench_overrides(("can.interface=socketcan", f"can.channel={CHANNEL}", *VM_RATES,
+                                 "gnss.source=dronecan", "heading.source=dronecan_mag", "heading.mag_std_rad=0.005",
+                                 "heading.mount_yaw_deg=30", "sensors.position_rate_hz=10",
+                                 "sensors.heading_rate_hz=10"), state_dir=tmp_path / "state")
+    report_path = tmp_path / "report.json"
+    monitor = RawCanMonitor(CHANNEL)
+    simulator = spawn("simulator.cli", ["run"], overrides, tmp_path / "simulator.log")
+    session = session_for(value(overrides, "link.sensor_endpoint"), value(overrides, "link.telemetry_endpoint"))
+    telemetry = Watch(session, key(value(overrides, "link.vessel_id"), "telemetry"))
+    daemon = spawn("autopilot.cli", ["run", "--guidance", "circle", "--report", str(report_path)], overrides,
+                   tmp_path / "autopilot.log")
+
+    def logs() -> str:
+        return f"last telemetry: {telemetry.samples[-1:]}\n" + "\n".join(
+            f"--- {p.name}\n{p.read_text()[-3000:]}" for p in sorted(tmp_path.glob("*.log")))
+    try:
+        active = telemetry.wait_for(lambda s: s["state"] == "active" and s["armed"] and not s["faults"],
+                                    START_TIMEOUT_S)
+        assert active is not None, logs()
+        # 10 s of circle and 50 more fixes and headings (an emulated plant on a loaded host runs slow).
+        first = active["sensor_wire"]
+
+        def sailed(s) -> bool:
+            w = s["sensor_wire"]
+            return (s["t_s"] >= active["t_s"] + 10.0 and w["positions"] >= first["positions"] + 50
+                    and w["headings"] >= first["headings"] + 50)
+        later = telemetry.wait_for(sailed, START_TIMEOUT_S)
+        assert later is not None and later["state"] == "active" and not later["faults"], logs()
+        wire = later["sensor_wire"]
+        assert wire["connected"], wire
+        assert wire["positions"] == wire["fixes"] and not wire.get("foreign"), wire
+        fix2_id = CAN_EFF_FLAG | 16 << 24 | 1063 << 8 | 40
+        compass_id = CAN_EFF_FLAG | 16 << 24 | 1002 << 8 | 41
+        assert monitor.count(fix2_id) >= 10 * wire["fixes"] and monitor.count(compass_id) >= wire["headings"]
+        assert stop(daemon) == 0, logs()
+        report = json.loads(report_path.read_text())
+        assert report["sensor_source"] == "dronecan" and report["heading_source"] == "dronecan_mag"
+        assert not report["faults"] and report["sensor_samples_rejected"] == {}, report["faults"]
+        assert set(report["can_sensors"]) == {"source", "connected", "fixes", "positions", "compass", "headings"}
+    finally:
+        for process in (daemon, simulator):
+            stop(process)
+        telemetry.close()
+        session.close()
+        monitor.close()
