@@ -18,23 +18,28 @@ from tests.test_hil import Bench
 UERE = "gnss.uere_m=0.0167"
 
 
-def _wires(tmp_path):
-    return {"nmea_serial": [f"gnss.device={tmp_path / 'gnss.pty'}", "heading.source=nmea", UERE],
-            "nmea_udp": [f"gnss.udp_port={free_udp_port()}", "heading.source=nmea", UERE],
-            "ubx_serial": [f"gnss.device={tmp_path / 'gnss.pty'}", "heading.source=ubx"],
-            # A compass 12 degrees to port with offsets and a 4.5 degree declination: the simulator
-            # adds what the daemon is told to remove, so a wrong sign anywhere shows as a heading error.
-            "dronecan": ["heading.source=dronecan_mag", "heading.mag_std_rad=0.005", "heading.declination_deg=4.5",
-                         "heading.mount_yaw_deg=-12", "heading.hard_iron_ga=[0.05, -0.03, 0.1]"]}
+def _cases(tmp_path):
+    """case -> (gnss.source, heading.source, the rest of its settings)."""
+    pty = f"gnss.device={tmp_path / 'gnss.pty'}"
+    # A compass 12 degrees to port with offsets and a 4.5 degree declination: the simulator adds
+    # what the daemon is told to remove, so a wrong sign anywhere shows as a heading error.
+    compass = ["heading.mag_std_rad=0.005", "heading.declination_deg=4.5", "heading.mount_yaw_deg=-12",
+               "heading.hard_iron_ga=[0.05, -0.03, 0.1]"]
+    return {"nmea_serial": ("nmea_serial", "nmea", [pty, UERE]),
+            "nmea_udp": ("nmea_udp", "nmea", [f"gnss.udp_port={free_udp_port()}", UERE]),
+            "ubx_serial": ("ubx_serial", "ubx", [pty]),
+            "dronecan": ("dronecan", "dronecan_mag", compass),
+            "dronecan_ahrs": ("dronecan", "dronecan_ahrs", ["heading.mount_yaw_deg=90"]),
+            # A CAN compass beside a serial receiver: the heading is not on the gnss wire.
+            "nmea_serial+dronecan_mag": ("nmea_serial", "dronecan_mag", [pty, UERE, *compass])}
 
 
-HEADING_SOURCE = {"nmea_serial": "nmea", "nmea_udp": "nmea", "ubx_serial": "ubx", "dronecan": "dronecan_mag"}
-
-
-@pytest.mark.parametrize("source", ["nmea_serial", "nmea_udp", "ubx_serial", "dronecan"])
-def test_the_circle_over_a_sensor_wire(tmp_path, source):
+@pytest.mark.parametrize("case", ["nmea_serial", "nmea_udp", "ubx_serial", "dronecan", "dronecan_ahrs",
+                                  "nmea_serial+dronecan_mag"])
+def test_the_circle_over_a_sensor_wire(tmp_path, case):
+    source, heading_source, settings = _cases(tmp_path)[case]
+    extra = [f"gnss.source={source}", f"heading.source={heading_source}", *settings]
     report = tmp_path / "report.json"
-    extra = [f"gnss.source={source}", *_wires(tmp_path)[source]]
     bench = Bench(tmp_path, guidance="circle", extra=extra, daemon_args=["--report", str(report)])
     try:
         start = bench.wait_active()
@@ -55,15 +60,17 @@ def test_the_circle_over_a_sensor_wire(tmp_path, source):
         assert heading_errors and heading_errors[len(heading_errors) // 2] < 0.02, heading_errors[-5:]
         seen = bench.telemetry.samples[-1]
         wire = seen["sensor_wire"]
-        assert wire["connected"] and wire["positions"] > 1000 and wire["headings"] > 1000, wire
+        heading_wire = seen["can_sensors"] if heading_source.startswith("dronecan") else wire
+        assert wire["connected"] and wire["positions"] > 1000 and heading_wire["headings"] > 1000, (wire, heading_wire)
         assert not wire.get("bad_checksum") and not wire.get("unparseable"), wire
         assert stop(bench.daemon, signal.SIGINT) == 0
         summary = json.loads(report.read_text())
-        assert summary["sensor_source"] == source and summary["heading_source"] == HEADING_SOURCE[source]
+        assert summary["sensor_source"] == source and summary["heading_source"] == heading_source
         assert not summary["faults"], summary["faults"]
-        if source == "dronecan":  # nothing counted and ignored: every Fix2 and compass reading was good
-            kinds = summary["can_sensors"]
-            assert set(kinds) == {"source", "connected", "fixes", "positions", "compass", "headings"}, kinds
+        if "dronecan" in case:  # nothing counted and ignored: every Fix2 and compass reading was good
+            kinds = set(summary["can_sensors"]) - {"source", "connected"}
+            assert kinds == ({"fixes", "positions"} if source == "dronecan" else set()) | (
+                {"compass", "headings"} if heading_source == "dronecan_mag" else {"solutions", "headings"}), kinds
             assert summary["sensor_samples_rejected"] == {}, summary["sensor_samples_rejected"]
     finally:
         bench.close()
