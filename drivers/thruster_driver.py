@@ -115,7 +115,13 @@ class ThrusterDriver:
         message, source = decoded.message, decoded.source_node_id
         if isinstance(message, SENSOR_MESSAGES):
             if self.on_sensor is not None:
-                self.on_sensor(decoded)
+                try:
+                    self.on_sensor(decoded)
+                except Exception:  # a sensor backend's bug must not silence the ESCs' receive thread
+                    if not self.bad_values["sensor_backend_error"]:
+                        log.exception("CAN: the sensor backend failed on node %d's %s (counted in "
+                                      "can_bad_frame_kinds)", source, type(message).__name__)
+                    self.bad_values["sensor_backend_error"] += 1
             return
         kind = bad_field(message)
         if kind is not None:

@@ -16,7 +16,8 @@ from autopilot.messages import FIX_2D, FIX_3D, FIX_DGPS, FIX_RTK_FIXED, FIX_RTK_
 from autopilot.mission.geo import LocalFrame
 from autopilot.runtime.clock import MonotonicClock
 from autopilot.runtime.mailbox import Mailbox
-from drivers.dronecan_codec import AhrsSolution, EcefPositionVelocity, Fix2, MagneticFieldStrength2, NodeStatus, encode_frames
+from drivers.dronecan_codec import (AhrsSolution, EcefPositionVelocity, EscStatus, Fix2, MagneticFieldStrength2, NodeStatus,
+                                    encode_frames)
 from drivers.dronecan_sensors import CanSensors, fix_type, horizontal_std_m, mag_heading, open_can_sensors, quaternion_yaw
 from drivers.sensor_intake import SampleIntake
 from drivers.thruster_driver import ThrusterDriver
@@ -298,3 +299,22 @@ def test_config_refuses_a_wire_heading_without_its_wire_and_a_node_id_twice():
     assert load_config(overrides=["gnss.can_node_id=21"]).gnss.can_node_id == 21
     assert load_config(overrides=["gnss.source=dronecan", "heading.source=dronecan_mag",
                                   "heading.can_node_id=40"]).heading.can_node_id == 40
+
+
+def test_a_failing_sensor_backend_is_counted_and_the_esc_status_still_arrives():
+    """The CAN receive thread serves the ESCs first: a sensor backend that raises must not stop it."""
+    r = Rig()
+    calls = []
+
+    def broken(decoded):
+        calls.append(decoded)
+        raise RuntimeError("a bug")
+    r.driver.on_sensor = broken
+    try:
+        r.deliver(fix(), GNSS_NODE)
+        r.deliver(fix(), GNSS_NODE)
+        assert len(calls) == 2 and r.driver.bad_frame_kinds() == {"sensor_backend_error": 2}
+        r.deliver(EscStatus(0, 12.0, 1.0, 300.0, 600, 10, 0), 20)
+        assert r.driver.esc_status[0].get()[0] is not None  # the thread lives on
+    finally:
+        r.close()
