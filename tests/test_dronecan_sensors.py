@@ -318,3 +318,11 @@ def test_a_failing_sensor_backend_is_counted_and_the_esc_status_still_arrives():
         assert r.driver.esc_status[0].get()[0] is not None  # the thread lives on
     finally:
         r.close()
+
+
+def test_the_demos_dronecan_settings_are_a_valid_config(tmp_path):
+    from autopilot.runtime.demo import sensor_overrides
+
+    cfg = load_config(overrides=sensor_overrides("dronecan", tmp_path))
+    assert (cfg.gnss.source, cfg.heading.source, cfg.heading.mag_std_rad) == ("dronecan", "dronecan_mag",
+                                                                            cfg.estimator.heading_std_rad)
