@@ -633,3 +633,19 @@ def test_a_compass_reading_with_an_odd_byte_after_its_covariance_is_bad_length()
     r = TransferReassembler()
     assert feed_all(r, frames_of("MagneticFieldStrength2", body)) is None
     assert counts(r) == {"bad_length": 1}
+
+
+@settings(max_examples=300, deadline=None)
+@given(st.sampled_from(["Fix2", "MagneticFieldStrength2", "AhrsSolution"]), st.binary(min_size=1, max_size=230))
+def test_any_payload_with_a_good_crc_decodes_or_is_bad_length_never_raises(name, payload):
+    """A module's arbitrary bytes behind a valid CRC: the variable-length decoders stop at the end."""
+    r = TransferReassembler()
+    out = None
+    for i, frame in enumerate(frames_of(name, payload)):
+        out = r.feed(*frame, True, i * 1e-3)
+    bad = {k for k in counts(r) if k != "decoded"}
+    assert (out is not None and not bad) or (out is None and "bad_length" in bad and bad <= {"bad_length", "bad_tail"})
+    if out is not None:   # what decoded (reserved bits aside) encodes to a message that decodes the same
+        assert type(out.message).__name__ == name
+        again = feed_all(TransferReassembler(), encode_frames(out.message, 40, 0)).message
+        assert same(again, out.message)
