@@ -21,8 +21,8 @@ from dataclasses import dataclass, field, fields
 from pathlib import Path
 from typing import Any, NamedTuple, get_type_hints
 
-__all__ = ["Config", "ConfigError", "ParamInfo", "get_value", "iter_params", "load_config",
-           "param", "params_markdown", "to_toml", "with_values"]
+__all__ = ["Config", "ConfigError", "MavlinkParam", "ParamInfo", "get_value", "iter_params", "load_config",
+           "mavlink_params", "param", "params_markdown", "to_toml", "with_values"]
 
 
 class ConfigError(ValueError):
@@ -32,9 +32,18 @@ class ConfigError(ValueError):
 def param(default: Any, unit: str = "", doc: str = "", *, gt: float | None = None,
           ge: float | None = None, lt: float | None = None, le: float | None = None,
           choices: tuple[str, ...] | None = None, length: int | None = None,
-          per_thruster: bool = False, unique: bool = False, inf_ok: bool = False) -> Any:
-    """A dataclass field with its metadata; bounds apply to each element of a list."""
+          per_thruster: bool = False, unique: bool = False, inf_ok: bool = False,
+          mavlink: str = "", mavlink_values: tuple[str, ...] | None = None) -> Any:
+    """A dataclass field with its metadata; bounds apply to each element of a list.
+
+    mavlink: the MAVLink parameter name (at most 16 characters) when the ground link exposes the
+    key; a choice travels as its index in mavlink_values (default: choices), so ArduPilot's
+    numbering (MIS_DONE_BEHAVE 0 hold, 1 loiter) need not be the order the choices read best in.
+    """
+    if len(mavlink) > 16:
+        raise ValueError(f"MAVLink parameter name {mavlink!r} is longer than 16 characters")
     return field(default=default, metadata={
+        "mavlink": mavlink, "mavlink_values": mavlink_values or choices,
         "unit": unit, "doc": doc, "choices": choices, "length": length,
         "min": ge if gt is None else gt, "min_exclusive": gt is not None,
         "max": le if lt is None else lt, "max_exclusive": lt is not None,
@@ -101,9 +110,9 @@ class ControllerConfig:
                       "paper-faithful), its robust variant (docs/robust_controller.md: Corollary 1 made "
                       "to survive real thrusters), or the paper's PID baseline",
                       choices=("adaptive", "robust", "pid"))
-    k: float = param(500.0, "", "gain K of the control law (eq. 64)", gt=0)
-    mu: float = param(0.1, "", "weight leakage mu (eq. 33)", ge=0)
-    gamma: float = param(1.0, "", "learning rate: Gamma = gamma * I", gt=0)
+    k: float = param(500.0, "", "gain K of the control law (eq. 64)", gt=0, le=1e4, mavlink="ANN_K")
+    mu: float = param(0.1, "", "weight leakage mu (eq. 33)", ge=0, le=10, mavlink="ANN_MU")
+    gamma: float = param(1.0, "", "learning rate: Gamma = gamma * I", gt=0, le=1000, mavlink="ANN_GAMMA")
     neurons: int = param(300, "", "number of neurons N", ge=1, le=10000)
     activation_gain: float = param(0.05, "", "amplitude of the activation function (eq. 70)", gt=0)
     update_sign: str = param("corrected", "", "sign of the weight update; the paper's printed "
@@ -124,16 +133,18 @@ class RobustConfig:
     """The robust adaptive controller (docs/robust_controller.md): Corollary 1 made practical."""
 
     lookahead_s: float = param(4.0, "s", "look-ahead T_la: position error becomes a speed demand "
-                               "error / T_la", gt=0)
-    k_v: float = param(1.0, "1/s", "speed-error gain: acceleration asked per m/s of error", gt=0)
+                               "error / T_la", ge=0.1, le=60, mavlink="RBST_LOOKAHEAD")
+    k_v: float = param(1.0, "1/s", "speed-error gain: acceleration asked per m/s of error", ge=0.01, le=20,
+                       mavlink="RBST_KV")
     heading_lookahead_s: float = param(1.5, "s", "look-ahead of the heading: heading error becomes "
                                        "a yaw-rate demand error / T_la,psi", gt=0)
     heading_k_v: float = param(2.0, "1/s", "yaw-rate error gain", gt=0)
     force_filter_s: float = param(2.0, "s", "time constant of the low-pass on the surge and sway "
-                                  "force demand", ge=0)
+                                  "force demand", ge=0, le=60, mavlink="RBST_FORCE_TC")
     moment_filter_s: float = param(0.6, "s", "time constant of the low-pass on the yaw moment "
                                    "demand", ge=0)
-    gamma: float = param(0.002, "1/N/s", "learning rate of the thruster gain corrections", ge=0)
+    gamma: float = param(0.002, "1/N/s", "learning rate of the thruster gain corrections", ge=0, le=100,
+                         mavlink="RBST_GAMMA")
     n_ref_rps: float = param(10.0, "rps", "shaft speed that normalises the learning features", gt=0)
     gain_min: float = param(0.3, "", "smallest learned gain (true n per nominal n)", gt=0)
     gain_max: float = param(3.0, "", "largest learned gain", gt=0)
@@ -166,10 +177,10 @@ class RobustConfig:
 class PidConfig:
     """Baseline nonlinear PID controller (eqs. 73-74)."""
 
-    k_p: float = param(0.8, "", "proportional gain", ge=0)
-    k_d: float = param(1.0, "", "derivative gain", ge=0)
-    k_i: float = param(0.0, "", "integral gain", ge=0)
-    k_m: float = param(4.0, "", "gain k_m of eqs. 73-74", ge=0)
+    k_p: float = param(0.8, "", "proportional gain", ge=0, le=1000, mavlink="PID_KP")
+    k_d: float = param(1.0, "", "derivative gain", ge=0, le=1000, mavlink="PID_KD")
+    k_i: float = param(0.0, "", "integral gain", ge=0, le=1000, mavlink="PID_KI")
+    k_m: float = param(4.0, "", "gain k_m of eqs. 73-74", ge=0, le=1000, mavlink="PID_KM")
     k_t_assumed: tuple[float, ...] = param((0.12, 0.12, 0.1, 0.1), "", "thrust coefficients the "
                                            "PID assumes (the paper's wrong values)",
                                            gt=0, per_thruster=True)
@@ -274,7 +285,8 @@ class EscConfig:
                                      "thruster", ge=0, le=19, per_thruster=True)
     full_scale_rps: float = param(100.0, "rps", "shaft speed commanded by RawCommand 8191", gt=0)
     status_timeout_s: float = param(0.5, "s", "an ESC whose esc.Status is older than this is "
-                                    "reported silent", gt=0)
+                                    "reported silent (at least two loop periods)", ge=0.05, le=5,
+                                    mavlink="ESC_STATUS_TMO")
     command_timeout_s: float = param(0.5, "s", "a simulated ESC stops its motor when commands "
                                      "stop for this long, as real ESCs do", gt=0)
     status_rate_hz: float = param(20.0, "Hz", "esc.Status rate of each simulated ESC", gt=0, le=100)
@@ -298,7 +310,9 @@ class FailsafeConfig:
     """What puts the daemon in its fault state (thrusters at zero)."""
 
     sensor_timeout_s: float = param(0.5, "s", "a position fix or heading older than this is "
-                                    "stale", gt=0)
+                                    "stale (at least two loop periods): beyond 5 s a dead sensor "
+                                    "would go unnoticed too long, below 50 ms no fix is ever fresh",
+                                    ge=0.05, le=5, mavlink="FS_SENSOR_TMO")
 
 
 @dataclass(frozen=True)
@@ -331,10 +345,26 @@ class MavlinkConfig:
     stream_rate_hz: float = param(4.0, "Hz", "default rate of the position, attitude and status "
                                   "streams (SET_MESSAGE_INTERVAL changes each)", gt=0, le=50)
     gcs_timeout_s: float = param(5.0, "s", "FS_GCS_TIMEOUT: no ground-station heartbeat for this long "
-                                 "while armed in AUTO or GUIDED triggers the failsafe", gt=0)
+                                 "while armed in AUTO or GUIDED triggers the failsafe", ge=0.5, le=300,
+                                 mavlink="FS_GCS_TIMEOUT")
     gcs_failsafe_action: str = param("loiter", "", "FS_GCS_ACTION: what the failsafe does: hold "
                                      "(thrusters off), loiter (station keeping where it is), rtl, continue",
-                                     choices=("hold", "loiter", "rtl", "continue"))
+                                     choices=("hold", "loiter", "rtl", "continue"), mavlink="FS_GCS_ACTION")
+    gcs_system_id: int = param(0, "", "SYSID_MYGCS: the ground station whose heartbeat feeds the GCS "
+                               "failsafe, and whose peer slot is never given away; 0: any ground station "
+                               "(with signing on, only signed heartbeats count)", ge=0, le=255,
+                               mavlink="SYSID_MYGCS")
+    telemetry_to: str = param("all", "", "who gets the telemetry streams: every peer heard, or only "
+                              "peers whose messages carried a valid signature", choices=("all", "signed"))
+    peer_rx_per_s: float = param(1000.0, "1/s", "datagrams parsed per second from one UDP source (burst: "
+                                 "one second's worth, room for a 500-item upload); the rest are dropped "
+                                 "unparsed and counted", ge=10, le=100_000)
+    rx_total_per_s: float = param(3000.0, "1/s", "datagrams parsed per second from all sources together, "
+                                  "so a flood cannot starve the control loop of the interpreter", ge=10,
+                                  le=100_000)
+    answers_per_s: float = param(10.0, "1/s", "answers a request can multiply (a refusal's STATUSTEXT, the "
+                                 "whole parameter list, the unchanged MISSION_CURRENT), of each kind, to one "
+                                 "peer per second; the rest are counted, not sent", ge=1, le=10_000)
     manual_max_force_n: tuple[float, ...] = param((2.0, 1.0, 0.5), "N, N, N m", "MANUAL mode: force "
                                                   "at full stick [surge, sway, yaw]", length=3, ge=0)
 
@@ -345,16 +375,19 @@ class MissionConfig:
 
     max_items: int = param(1000, "", "largest mission accepted (more: MAV_MISSION_NO_SPACE)", ge=2, le=65535)
     max_range_m: float = param(10_000.0, "m", "items farther from the local origin are refused", gt=0)
-    max_speed_mps: float = param(1.0, "m/s", "fastest DO_CHANGE_SPEED accepted", gt=0)
+    max_speed_mps: float = param(1.0, "m/s", "fastest DO_CHANGE_SPEED and WP_SPEED accepted", gt=0, le=5)
     cruise_speed_mps: float = param(0.2, "m/s", "WP_SPEED: speed between waypoints until a "
-                                    "DO_CHANGE_SPEED", gt=0)
+                                    "DO_CHANGE_SPEED; at most mission.max_speed_mps", ge=0.01, le=5,
+                                    mavlink="WP_SPEED")
     acceptance_radius_m: float = param(0.5, "m", "WP_RADIUS: a waypoint counts as reached within this "
-                                       "(when its item gives none)", gt=0)
-    accel_mps2: float = param(0.02, "m/s^2", "speed-up and slow-down of the reference along a leg", gt=0)
+                                       "(when its item gives none)", ge=0.05, le=100, mavlink="WP_RADIUS")
+    accel_mps2: float = param(0.02, "m/s^2", "speed-up and slow-down of the reference along a leg",
+                              ge=0.001, le=2, mavlink="WP_ACCEL")
     turn_rate_radps: float = param(0.1, "rad/s", "how fast the reference heading turns towards a new leg",
-                                   gt=0)
+                                   ge=0.005, le=2, mavlink="WP_TURN_RATE")
     done_action: str = param("loiter", "", "MIS_DONE_BEHAVE: after the last item, loiter (station keeping) "
-                             "or hold (thrusters off)", choices=("loiter", "hold"))
+                             "or hold (thrusters off)", choices=("loiter", "hold"), mavlink="MIS_DONE_BEHAVE",
+                             mavlink_values=("hold", "loiter"))
     item_timeout_s: float = param(1.5, "s", "upload: an item not received this long after its request "
                                   "is requested again", gt=0)
     item_retries: int = param(5, "", "upload: requests of one item before the upload is cancelled", ge=0)
@@ -590,8 +623,27 @@ class _Layers:
                                                                           "defaults")
                     raise ConfigError(_prefix(source, spec.key, f"[{i}]" if matrix else "")
                                       + f"expected a list of {m} numbers, got {len(row)}")
+        for key, other, why in _cross_checks(self.values):
+            source = self.origin.get(key) or self.origin.get(other, "defaults")
+            raise ConfigError(_prefix(source, key) + why)
         return Config(**{s: cls(**{sp.name: self.values[k] for k, sp in _SPECS.items()
                                    if sp.section == s}) for s, cls in _SECTIONS.items()})
+
+
+def _cross_checks(values: Mapping[str, Any]) -> Iterator[tuple[str, str, str]]:
+    """(key, the key it depends on, why) for each value its neighbours rule out: ranges alone
+    cannot say that a timeout shorter than two ticks is never met."""
+    two_ticks_s = 2.0 / values["loop.rate_hz"]
+    if values["mission.cruise_speed_mps"] > values["mission.max_speed_mps"]:
+        yield ("mission.cruise_speed_mps", "mission.max_speed_mps", f"expected at most mission.max_speed_mps "
+               f"({values['mission.max_speed_mps']:g}), got {values['mission.cruise_speed_mps']!r}")
+    for key in ("failsafe.sensor_timeout_s", "esc.status_timeout_s"):
+        if values[key] < two_ticks_s:
+            yield (key, "loop.rate_hz", f"expected at least two loop periods ({two_ticks_s:g} s at "
+                   f"loop.rate_hz {values['loop.rate_hz']:g}), got {values[key]!r}")
+    if values["robust.gain_min"] >= values["robust.gain_max"]:
+        yield ("robust.gain_min", "robust.gain_max", f"expected less than robust.gain_max "
+               f"({values['robust.gain_max']:g}), got {values['robust.gain_min']!r}")
 
 
 def _read_toml(path: str | os.PathLike) -> dict[str, Any]:
@@ -660,6 +712,19 @@ def get_value(cfg: Config, key: str) -> Any:
     return getattr(getattr(cfg, spec.section), spec.name)
 
 
+class MavlinkParam(NamedTuple):
+    name: str  # at most 16 characters
+    key: str
+    kind: str  # "float", "int" or "str" (a choice, sent as its index in `values`)
+    values: tuple[str, ...] | None
+
+
+def mavlink_params() -> tuple[MavlinkParam, ...]:
+    """The keys the ground link exposes as MAVLink parameters, in declaration order."""
+    return tuple(MavlinkParam(s.meta["mavlink"], s.key, s.kind, s.meta["mavlink_values"])
+                 for s in _SPECS.values() if s.meta["mavlink"])
+
+
 def iter_params() -> Iterator[ParamInfo]:
     for s in _SPECS.values():
         yield ParamInfo(s.key, s.kind, s.default, s.meta["unit"], _range_text(s), s.meta["doc"])
@@ -717,7 +782,8 @@ def params_markdown() -> str:
                 "|---|---|---|---|---|---|"]
         for p in iter_params():
             if p.key.startswith(section + "."):
-                cells = [f"`{p.key}`", p.type, f"`{_toml_value(p.default)}`", p.unit, p.range,
+                name = _SPECS[p.key].meta["mavlink"]
+                cells = [f"`{p.key}`" + (f" (MAVLink `{name}`)" if name else ""), p.type, f"`{_toml_value(p.default)}`", p.unit, p.range,
                          p.doc]
                 out.append("| " + " | ".join(c.replace("|", "\\|") for c in cells) + " |")
     return "\n".join(out) + "\n"

@@ -82,6 +82,12 @@ class GcsFailsafe:
     triggered: bool = False
     _last_heard_s: float | None = field(default=None, repr=False)
 
+    def update_params(self, cfg) -> None:
+        self.timeout_s, self.action = cfg.mavlink.gcs_timeout_s, cfg.mavlink.gcs_failsafe_action
+
+    def params_in_use(self) -> dict:
+        return {"mavlink.gcs_timeout_s": self.timeout_s, "mavlink.gcs_failsafe_action": self.action}
+
     def heard(self, t_s: float) -> None:
         """A ground-station heartbeat arrived at t_s (calling again with the same time is a no-op)."""
         if self._last_heard_s is None or t_s > self._last_heard_s:

@@ -41,6 +41,19 @@ class ControlPipeline:
             self.estimator.set_input(out.accel_cmd_ned)
         return out
 
+    def update_params(self, cfg) -> None:
+        """A parameter change, between ticks: each stage takes what it uses from cfg."""
+        for stage in (self.estimator, self.guidance, self.controller):
+            update = getattr(stage, "update_params", None)
+            if update is not None:
+                update(cfg)
+
+    def params_in_use(self) -> dict:
+        used = {}
+        for stage in (self.estimator, self.guidance, self.controller):
+            used.update(getattr(stage, "params_in_use", dict)())
+        return used
+
     def coast(self) -> None:
         """The thrusters are off (disarmed, HOLD, a fault): the estimator's input is zero."""
         if hasattr(self.estimator, "set_input"):

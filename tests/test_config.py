@@ -79,9 +79,9 @@ FILE_ERRORS = [
     ("section not a table", "controller = 5\n",
      "controller: expected a table [controller], got 5"),
     ("wrong type", '[controller]\nk = "fast"\n',
-     "controller.k: expected a number > 0, got 'fast'"),
+     "controller.k: expected a number > 0 and <= 10000, got 'fast'"),
     ("bool for float", "[controller]\nk = true\n",
-     "controller.k: expected a number > 0, got True"),
+     "controller.k: expected a number > 0 and <= 10000, got True"),
     ("bool for int", "[controller]\nneurons = true\n",
      "controller.neurons: expected an integer >= 1 and <= 10000, got True"),
     ("float for int", "[controller]\nneurons = 50.0\n",
@@ -89,14 +89,14 @@ FILE_ERRORS = [
     ("number for bool", "[controller]\nstate_uncertainty = 1\n",
      "controller.state_uncertainty: expected true or false, got 1"),
     ("out of range", "[controller]\nk = -5\n",
-     "controller.k: expected a number > 0, got -5"),
+     "controller.k: expected a number > 0 and <= 10000, got -5"),
     ("exclusive upper bound", "[plant]\nwake_fraction = 1.0\n",
      "plant.wake_fraction: expected a number >= 0 and < 1, got 1.0"),
     ("above maximum", "[controller]\nneurons = 10001\n",
      "controller.neurons: expected an integer >= 1 and <= 10000, got 10001"),
     ("bad choice", '[controller]\nupdate_sign = "foo"\n',
      "controller.update_sign: expected one of 'corrected', 'printed', got 'foo'"),
-    ("NaN", "[controller]\nk = nan\n", "controller.k: expected a number > 0, got nan"),
+    ("NaN", "[controller]\nk = nan\n", "controller.k: expected a number > 0 and <= 10000, got nan"),
     ("NaN where inf is fine", "[plant]\nmax_shaft_speed_rps = nan\n",
      "plant.max_shaft_speed_rps: expected a number > 0, got nan"),
     ("inf not allowed", "[vessel]\nmass_kg = inf\n",
@@ -206,8 +206,8 @@ def test_set_parses_toml_values_or_bare_strings(text, key, value):
 SET_ERRORS = [
     ("controller.k", "--set controller.k: expected key=value"),
     ("=5", "--set =5: expected key=value"),
-    ("controller.k=abc", "--set controller.k=abc: expected a number > 0, got 'abc'"),
-    ("controller.k=0", "--set controller.k=0: expected a number > 0, got 0"),
+    ("controller.k=abc", "--set controller.k=abc: expected a number > 0 and <= 10000, got 'abc'"),
+    ("controller.k=0", "--set controller.k=0: expected a number > 0 and <= 10000, got 0"),
     ("controller.kk=5", "--set controller.kk=5: unknown key (did you mean controller.k?)"),
     ("neurons=5", "--set neurons=5: unknown key (did you mean controller.neurons?)"),
     ("controller.update_sign=foo",
@@ -250,7 +250,7 @@ def test_consistency_is_checked_after_all_layers(tmp_path):
 def test_preset_errors_name_the_preset():
     with pytest.raises(ConfigError) as err:
         load_config(presets={"controller.k": -1})
-    assert str(err.value) == "preset: controller.k: expected a number > 0, got -1"
+    assert str(err.value) == "preset: controller.k: expected a number > 0 and <= 10000, got -1"
 
 
 # --- with_values, get_value, to_toml --------------------------------------------------------
@@ -262,7 +262,7 @@ def test_with_values_returns_a_new_validated_config():
     assert base.controller.k == 500.0 and sweep[1] == base
     with pytest.raises(ConfigError) as err:
         with_values(base, {"controller.k": -1.0})
-    assert str(err.value) == "override: controller.k: expected a number > 0, got -1.0"
+    assert str(err.value) == "override: controller.k: expected a number > 0 and <= 10000, got -1.0"
     with pytest.raises(ConfigError, match=r"^sweep: controller\.mu: expected a number >= 0"):
         with_values(base, {"controller.mu": -1}, source="sweep")
 
@@ -296,7 +296,7 @@ def test_to_toml_round_trips(tmp_path, cfg):
     assert load_config(path) == cfg
 
 
-@given(st.floats(min_value=0, exclude_min=True, allow_infinity=False))
+@given(st.floats(min_value=0, exclude_min=True, max_value=1e4))  # ANN_K has a range a vessel can live with
 def test_to_toml_round_trips_any_gain(k):
     cfg = with_values(Config(), {"controller.k": k})
     assert load_config(overrides=[f"controller.k={cfg.controller.k!r}"]) == cfg
@@ -312,7 +312,7 @@ def test_iter_params_describes_every_field():
     assert len(params) == n_fields
     assert all(p.doc for p in params.values())
     k = params["controller.k"]
-    assert (k.type, k.default, k.range) == ("float", 500.0, "> 0")
+    assert (k.type, k.default, k.range) == ("float", 500.0, "> 0 and <= 10000")
     assert params["plant.max_shaft_speed_rps"].range == "> 0, inf allowed"
     assert params["thrusters.k_t"].range == "one per thruster, each > 0"
     assert params["controller.update_sign"].range == "one of 'corrected', 'printed'"

@@ -34,12 +34,10 @@ def activation(z: np.ndarray, gain: float) -> np.ndarray:
 
 class AdaptiveNNController:
     def __init__(self, params, model: VesselModel, configuration: np.ndarray, limit_rps: float, dt_s: float):
-        self.k = float(params.k)
-        self.mu = float(params.mu)
-        self.gamma = float(params.gamma)
+        self.dt_s = dt_s
+        self._set_gains(params)
         self.activation_gain = float(params.activation_gain)
         self.sign = UPDATE_SIGNS[params.update_sign]
-        self.lookahead_s = float(params.lookahead_s) or dt_s
         self.model = model
         self.allocator = PseudoInverseAllocator(configuration)
         self.limit_rps = float(limit_rps)
@@ -59,6 +57,18 @@ class AdaptiveNNController:
             self.state_network = StateUncertaintyNetwork(
                 neurons, params.mu_f, params.gamma_f, self.activation_gain, self.sign, params.seed
             )
+
+    def _set_gains(self, params) -> None:
+        self.k, self.mu, self.gamma = float(params.k), float(params.mu), float(params.gamma)
+        self.lookahead_s = float(params.lookahead_s) or self.dt_s
+
+    def update_params(self, cfg) -> None:
+        """New gains between ticks (PX4's updateParams()); the weights learned so far are kept.
+        The network's shape (neurons, input gains, sign) is fixed when it is built."""
+        self._set_gains(cfg.controller)
+
+    def params_in_use(self) -> dict:
+        return {"controller.k": self.k, "controller.mu": self.mu, "controller.gamma": self.gamma}
 
     def reset(self) -> None:
         self.weights[:] = 0.0

@@ -33,3 +33,9 @@ class Controller(Protocol):
     def step(self, nav: NavState, ref: Reference, dt_s: float) -> ControlOutput: ...
 
     def reset(self) -> None: ...
+
+    def update_params(self, cfg) -> None:
+        """Take the live parameters from cfg between ticks, keeping what was learned."""
+
+    def params_in_use(self) -> dict:
+        """The configuration keys this controller reads live, and the values it is using."""

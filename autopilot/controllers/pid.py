@@ -23,11 +23,21 @@ from autopilot.model import wrap_angle
 
 class PIDController:
     def __init__(self, params, configuration: np.ndarray, diameter_m, rho_kgpm3: float, limit_rps: float):
-        self.k_p, self.k_d, self.k_i, self.k_m = (float(params.k_p), float(params.k_d), float(params.k_i), float(params.k_m))
+        self._set_gains(params)
         self.allocator = PseudoInverseAllocator(configuration)
         self.gain = np.array(params.k_t_assumed) * rho_kgpm3 * np.asarray(diameter_m, dtype=float) ** 4
         self.limit_rps = float(limit_rps)
         self.reset()
+
+    def _set_gains(self, params) -> None:
+        self.k_p, self.k_d, self.k_i, self.k_m = (float(params.k_p), float(params.k_d), float(params.k_i), float(params.k_m))
+
+    def update_params(self, cfg) -> None:
+        """New gains between ticks (PX4's updateParams()); the integral is kept."""
+        self._set_gains(cfg.pid)
+
+    def params_in_use(self) -> dict:
+        return {"pid.k_p": self.k_p, "pid.k_d": self.k_d, "pid.k_i": self.k_i, "pid.k_m": self.k_m}
 
     def reset(self) -> None:
         self.integral = np.zeros(3)

@@ -106,7 +106,6 @@ def _floats(values) -> list:
 class RobustAdaptiveController:
     def __init__(self, params, model: VesselModel, configuration: np.ndarray, diameter_m, rho_kgpm3: float,
                  limit_rps: float, allocator=None):
-        self.p = params
         self.model = model
         self.mass = model.mass_matrix()
         self.mass_inv = np.linalg.inv(self.mass)
@@ -117,9 +116,22 @@ class RobustAdaptiveController:
         self.thruster_map = KnownThrusterMap(self.gain_nominal, diameter_m, params.kt_zero_advance_ratio,
                                              params.wake_fraction)
         self.limit_rps = float(limit_rps)
+        self._set_gains(params)
+        self.reset()
+
+    def _set_gains(self, params) -> None:
+        self.p = params
         self.k_v = np.array([params.k_v, params.k_v, params.heading_k_v])
         self.filter_s = np.array([params.force_filter_s, params.force_filter_s, params.moment_filter_s])
-        self.reset()
+
+    def update_params(self, cfg) -> None:
+        """New gains between ticks (PX4's updateParams()); the learned thruster gains and the
+        filter states are kept. The thruster map and the allocator are fixed when it is built."""
+        self._set_gains(cfg.robust)
+
+    def params_in_use(self) -> dict:
+        return {"robust.lookahead_s": self.p.lookahead_s, "robust.k_v": float(self.k_v[0]),
+                "robust.force_filter_s": float(self.filter_s[0]), "robust.gamma": self.p.gamma}
 
     def reset(self) -> None:
         m = self.configuration.shape[1]

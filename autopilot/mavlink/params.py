@@ -18,7 +18,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Callable
 
-from autopilot.config import Config, ConfigError, get_value, with_values
+from autopilot.config import Config, ConfigError, get_value, mavlink_params, with_values
 from autopilot.mavlink.mission_protocol import Address, Out
 from autopilot.runtime.process import write_text_atomic
 
@@ -39,28 +39,8 @@ class ParamSpec:
         return INT32 if self.choices or self.integer else REAL32
 
 
-PARAMS = (
-    ParamSpec("ANN_K", "controller.k"),
-    ParamSpec("ANN_MU", "controller.mu"),
-    ParamSpec("ANN_GAMMA", "controller.gamma"),
-    ParamSpec("PID_KP", "pid.k_p"),
-    ParamSpec("PID_KD", "pid.k_d"),
-    ParamSpec("PID_KI", "pid.k_i"),
-    ParamSpec("PID_KM", "pid.k_m"),
-    ParamSpec("RBST_LOOKAHEAD", "robust.lookahead_s"),
-    ParamSpec("RBST_KV", "robust.k_v"),
-    ParamSpec("RBST_GAMMA", "robust.gamma"),
-    ParamSpec("RBST_FORCE_TC", "robust.force_filter_s"),
-    ParamSpec("WP_SPEED", "mission.cruise_speed_mps"),
-    ParamSpec("WP_RADIUS", "mission.acceptance_radius_m"),
-    ParamSpec("WP_ACCEL", "mission.accel_mps2"),
-    ParamSpec("WP_TURN_RATE", "mission.turn_rate_radps"),
-    ParamSpec("MIS_DONE_BEHAVE", "mission.done_action", choices=("hold", "loiter")),
-    ParamSpec("FS_GCS_TIMEOUT", "mavlink.gcs_timeout_s"),
-    ParamSpec("FS_GCS_ACTION", "mavlink.gcs_failsafe_action", choices=("hold", "loiter", "rtl", "continue")),
-    ParamSpec("FS_SENSOR_TMO", "failsafe.sensor_timeout_s"),
-    ParamSpec("ESC_STATUS_TMO", "esc.status_timeout_s"),
-)
+# Declared once, beside each configuration field (`param(..., mavlink="WP_SPEED")`).
+PARAMS = tuple(ParamSpec(p.name, p.key, choices=p.values or (), integer=p.kind == "int") for p in mavlink_params())
 BY_NAME = {p.name: p for p in PARAMS}
 
 

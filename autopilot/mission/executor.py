@@ -126,12 +126,22 @@ class MissionExecutor:
             raise RuntimeError("MissionExecutor.reference before the first observe")
         return self._leg.reference(t_s)
 
-    def set_current(self, seq: int, nav: NavState, t_s: float) -> None:
-        """Go to item seq now (MISSION_SET_CURRENT), from the vessel's estimated pose."""
+    def set_current(self, seq: int, nav: NavState, t_s: float) -> bool:
+        """Go to item seq now (MISSION_SET_CURRENT), from the vessel's estimated pose. The item
+        already being sailed is left alone (False): restarting its leg on every repeat of the
+        request would stop the vessel's progress."""
         if not 1 <= seq < len(self.items):
             raise ValueError(f"no mission item {seq} to go to (items 1..{len(self.items) - 1})")
+        if seq == self.current_seq and self._leg is not None and not self.finished and not self._stopped:
+            return False
         self._begin(seq, nav, t_s)
         self.observe(nav, t_s)  # run its DO items and empty legs now
+        return True
+
+    def update_params(self, settings: MissionSettings) -> None:
+        """New settings between ticks: the legs still to be built use them; the one being sailed
+        keeps its own (a leg's speed profile cannot change under it without a jump)."""
+        self.settings, self.cruise_speed_mps = settings, settings.cruise_speed_mps
 
     @property
     def leg(self):

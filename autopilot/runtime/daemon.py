@@ -292,8 +292,8 @@ class Daemon:
             self.navigator.set_mission(list(r.items), nav, now_s)
             log.info("mission replaced: %d items", len(r.items))
         elif isinstance(r, v.SetMissionCurrent):
-            self.navigator.set_current(r.seq, nav, now_s)
-            self._say(6, f"mission: current item {r.seq}")
+            if self.navigator.set_current(r.seq, nav, now_s):  # the running item again: nothing to do
+                self._say(6, f"mission: current item {r.seq}")
         elif isinstance(r, v.GuidedTarget):
             if self.navigator.mode == Mode.GUIDED and nav is not None:
                 self.navigator.guided_target(r.x_n_m, r.y_e_m, r.psi_rad, nav, now_s)
@@ -351,21 +351,21 @@ class Daemon:
             self._say(6, f"Mode {mode.name} ({why})")
 
     def _retune(self, cfg, key: str) -> None:
-        """A parameter set over MAVLink: live gains go into the running controller."""
-        section, name = key.split(".")
+        """A parameter set over MAVLink, between ticks: every running object takes what it uses
+        from the new configuration (PX4's updateParams()); the supervisor reads self.cfg each tick."""
         self.cfg = cfg
-        controller = self.pipeline.controller if self.pipeline else None
-        if section == "robust" and controller is not None and hasattr(controller, "p"):
-            controller.p = cfg.robust
-        elif section in ("controller", "pid") and controller is not None and hasattr(controller, name):
-            setattr(controller, name, float(getattr(getattr(cfg, section), name)))
-        elif section == "mission":
-            self.navigator.settings = mission_settings(cfg)
-        elif key.startswith("mavlink.gcs"):
-            self.gcs_failsafe.timeout_s, self.gcs_failsafe.action = (cfg.mavlink.gcs_timeout_s,
-                                                                     cfg.mavlink.gcs_failsafe_action)
-        if self.ground is not None:
-            self.ground.cfg = cfg
+        for part in (self.pipeline, self.navigator, self.gcs_failsafe, self.ground):
+            if part is not None:
+                part.update_params(cfg)
+
+    def params_in_use(self) -> dict:
+        """The live parameters as the running objects hold them (what the parameter test checks)."""
+        used = {"failsafe.sensor_timeout_s": self.cfg.failsafe.sensor_timeout_s,
+                "esc.status_timeout_s": self.cfg.esc.status_timeout_s}
+        for part in (self.pipeline, self.navigator, self.gcs_failsafe, self.ground):
+            if part is not None:
+                used.update(part.params_in_use())
+        return used
 
     def _check_gcs(self, now_s: float, nav) -> None:
         if self.ground is None:
@@ -547,6 +547,7 @@ class Daemon:
             "modes": list(self.mode_log), "reached": list(self.reached), "mission_items": len(self.navigator.mission),
             "mavlink": None if self.ground is None else self.ground.counters(), **self.latency.summary(),
             "beyond_capacity_ticks": self.beyond_capacity_ticks, "beyond_capacity_episodes": self.capacity_episodes,
+            "params_in_use": self.params_in_use(),
         }
 
     def close(self) -> None:

@@ -86,10 +86,28 @@ class Navigator:
         if self.mode == Mode.AUTO:
             self.enter(Mode.AUTO, nav, t_s) if len(items) > 1 else self.enter(Mode.LOITER, nav, t_s)
 
-    def set_current(self, seq: int, nav: NavState | None, t_s: float) -> None:
-        self.mission_seq, self.mission_finished = seq, False
+    def set_current(self, seq: int, nav: NavState | None, t_s: float) -> bool:
+        """The mission's current item; False when it already was (and is running): nothing changes."""
         if self.mode == Mode.AUTO and isinstance(self.guidance, MissionExecutor) and nav is not None:
-            self.guidance.set_current(seq, nav, t_s)
+            changed = self.guidance.set_current(seq, nav, t_s)
+        else:
+            changed = (seq, False) != (self.mission_seq, self.mission_finished)
+        self.mission_seq, self.mission_finished = seq, False
+        return changed
+
+    def update_params(self, cfg) -> None:
+        """WP_SPEED, WP_RADIUS, ... between ticks: the running mission takes them from its next leg."""
+        self.settings = mission_settings(cfg)
+        if isinstance(self.guidance, MissionExecutor):
+            self.guidance.update_params(self.settings)
+
+    def params_in_use(self) -> dict:
+        g = self.guidance
+        s = g.settings if isinstance(g, MissionExecutor) else self.settings
+        speed = g.cruise_speed_mps if isinstance(g, MissionExecutor) else s.cruise_speed_mps
+        return {"mission.cruise_speed_mps": speed, "mission.acceptance_radius_m": s.acceptance_radius_m,
+                "mission.accel_mps2": s.accel_mps2, "mission.turn_rate_radps": s.turn_rate_radps,
+                "mission.done_action": s.done_action}
 
     def change_speed(self, speed_mps: float) -> None:
         self.settings = replace(self.settings, cruise_speed_mps=speed_mps)
