@@ -53,13 +53,20 @@ def handle(cmd: Command, s: VehicleSnapshot, frame: LocalFrame, *, max_range_m: 
     if c == mv.MAV_CMD_COMPONENT_ARM_DISARM:
         return _arm(p[0], p[1] == ARM_FORCE_MAGIC, s)
     if c == mv.MAV_CMD_DO_SET_MODE:
+        if not _whole(p[0]) or not 0 <= p[0] < 256:  # MAV_MODE flags: NaN once raised here, unanswered
+            return Outcome(DENIED, text=f"set mode: base mode {p[0]:g} is not a flag byte")
         if not int(p[0]) & mv.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED:
             return Outcome(UNSUPPORTED, text="set mode: only custom modes (ArduPilot Rover's numbers)")
         return _set_mode(p[1], s)
     if c == mv.MAV_CMD_MISSION_START:
+        # param1 the first item: 0 (or NaN, "not given") resumes at the current one; any other must
+        # exist, as DO_SET_MISSION_CURRENT's must (item 7 of 3 once ended the running mission).
+        first = p[0]
+        if not (math.isnan(first) or first == 0 or (_whole(first) and 1 <= first < s.mission_total)):
+            return Outcome(DENIED, text=f"mission start: no mission item {first:g}")
         outcome = _set_mode(Mode.AUTO, s)
-        if outcome.result == ACCEPTED and math.isfinite(p[0]) and int(p[0]) >= 1:
-            outcome.requests.insert(0, SetMissionCurrent(int(p[0])))
+        if outcome.result == ACCEPTED and not math.isnan(first) and first >= 1:
+            outcome.requests.insert(0, SetMissionCurrent(int(first)))
         return outcome
     if c == mv.MAV_CMD_NAV_RETURN_TO_LAUNCH:
         return _set_mode(Mode.RTL, s)
@@ -67,7 +74,7 @@ def handle(cmd: Command, s: VehicleSnapshot, frame: LocalFrame, *, max_range_m: 
         return _set_mode(Mode.LOITER, s)
     if c == mv.MAV_CMD_DO_SET_MISSION_CURRENT:
         seq = p[0]
-        if not (math.isfinite(seq) and seq == int(seq) and 1 <= seq < s.mission_total):
+        if not (_whole(seq) and 1 <= seq < s.mission_total):
             return Outcome(DENIED, text=f"no mission item {seq:g}")
         return Outcome(ACCEPTED, [SetMissionCurrent(int(seq))])
     if c == mv.MAV_CMD_DO_CHANGE_SPEED:
@@ -88,6 +95,10 @@ def handle(cmd: Command, s: VehicleSnapshot, frame: LocalFrame, *, max_range_m: 
     return Outcome(UNSUPPORTED)
 
 
+def _whole(x: float) -> bool:
+    return math.isfinite(x) and x == int(x)
+
+
 def _arm(want: float, force: bool, s: VehicleSnapshot) -> Outcome:
     if want not in (0.0, 1.0):
         return Outcome(DENIED, text=f"arm: param1 {want:g} is neither 0 nor 1")
@@ -102,6 +113,8 @@ def _arm(want: float, force: bool, s: VehicleSnapshot) -> Outcome:
 
 def _set_mode(number: float, s: VehicleSnapshot) -> Outcome:
     try:
+        if not _whole(number):
+            raise ValueError(number)
         mode = Mode(int(number))
     except (ValueError, OverflowError):
         return Outcome(DENIED, text=f"no mode {number:g}")

@@ -25,7 +25,9 @@ from autopilot.mission.items import Limits, MissionItem
 
 log = logging.getLogger("autopilot.mavlink")
 
-Address = tuple[int, int]  # (system id, component id)
+# (system id, component id), and from the ground link also (endpoint index, UDP address): an
+# upload is keyed on where it comes from as well as on ids anyone can claim.
+Address = tuple
 
 
 class Out(NamedTuple):

@@ -80,7 +80,7 @@ class ParamStore:
             if not isinstance(values, dict):
                 raise ValueError("not a table")
             return {k: v for k, v in values.items() if any(p.key == k for p in PARAMS)}
-        except ValueError as exc:
+        except (ValueError, RecursionError, OSError) as exc:  # UnicodeDecodeError is a ValueError
             log.error("stored parameters %s unreadable (%s): using the configuration's", self.path, exc)
             return {}
 
@@ -109,18 +109,18 @@ class ParamServer:
 
     def handle(self, name: str, msg, source: Address, now_s: float) -> list[Out]:
         if name == "PARAM_REQUEST_LIST":
-            return [self._value(i) for i in range(len(PARAMS))]
+            return [self._value(i, source) for i in range(len(PARAMS))]
         if name == "PARAM_REQUEST_READ":
             index = msg.param_index if msg.param_index >= 0 else self._index(_param_id(msg))
             if index is None or not 0 <= index < len(PARAMS):
                 self.counters["unknown"] += 1
                 return []
-            return [self._value(index)]
+            return [self._value(index, source)]
         if name == "PARAM_SET":
-            return self._set(_param_id(msg), msg.param_value)
+            return self._set(_param_id(msg), msg.param_value, source)
         return []
 
-    def _set(self, param_id: str, value: float) -> list[Out]:
+    def _set(self, param_id: str, value: float, source: Address = (0, 0)) -> list[Out]:
         index = self._index(param_id)
         if index is None:
             self.counters["unknown"] += 1
@@ -135,27 +135,28 @@ class ParamServer:
             reason = str(exc).split(": ", 2)[-1]
             log.warning("PARAM_SET %s = %r refused: %s", spec.name, value, reason)
             self.statustext(4, f"{spec.name} refused: {reason}"[:50])
-            return [self._value(index)]  # the old value: the ground station shows what holds
+            return [self._value(index, source)]  # the old value: the ground station shows what holds
         stored = {**self.stored, spec.key: new_value}
         try:
             self.save(stored)
         except OSError as exc:
             self.counters["sets_refused"] += 1
             self.statustext(3, f"{spec.name}: cannot store: {exc}"[:50])
-            return [self._value(index)]
+            return [self._value(index, source)]
         self.cfg, self.stored = new_cfg, stored
         self.counters["sets_accepted"] += 1
         log.info("parameter %s (%s) = %r", spec.name, spec.key, new_value)
         self.on_change(new_cfg, spec.key)
-        return [self._value(index)]
+        return [self._value(index)]  # a change is news for every ground station
 
     def _index(self, param_id: str) -> int | None:
         spec = BY_NAME.get(param_id)
         return None if spec is None else PARAMS.index(spec)
 
-    def _value(self, index: int) -> Out:
+    def _value(self, index: int, target: Address = (0, 0)) -> Out:
+        """PARAM_VALUE for one ground station, or (target (0, 0)) for all."""
         spec = PARAMS[index]
-        return Out((0, 0), "param_value", {
+        return Out(target, "param_value", {
             "param_id": spec.name.encode(), "param_value": to_float(spec, get_value(self.cfg, spec.key)),
             "param_type": spec.param_type, "param_count": len(PARAMS), "param_index": index})
 

@@ -7,7 +7,10 @@ mission, parameters) happen here, never on the loop's thread.
 
 Messages addressed to another system are ignored; every message that cannot be parsed, fails its
 signature, or carries values that make no sense is counted (`counters`) and answered where the
-protocol has an answer, never raised.
+protocol has an answer, never raised. Answers go to the sender only (its ids *and* its UDP
+address: two uploads with the same ids from two ports are two uploads), and the answers a request
+can multiply (a refusal's STATUSTEXT, the whole parameter list, an unchanged MISSION_CURRENT) are
+rate-limited per peer and kind; the rest are counted in `ignored`.
 """
 from __future__ import annotations
 
@@ -22,6 +25,7 @@ from autopilot.mavlink import commands, telemetry
 from autopilot.mavlink.link import MavlinkLink, Received, mavlink as mv
 from autopilot.mavlink.mission_protocol import MissionServer, Out
 from autopilot.mavlink.params import ParamServer
+from autopilot.mavlink.ratelimit import KeyedBuckets
 from autopilot.mission.geo import LocalFrame
 from autopilot.runtime.mailbox import Mailbox
 from autopilot.modes import Mode
@@ -32,18 +36,32 @@ log = logging.getLogger("autopilot.mavlink")
 MISSION_MESSAGES = frozenset({"MISSION_COUNT", "MISSION_ITEM_INT", "MISSION_ITEM", "MISSION_REQUEST_LIST",
                               "MISSION_REQUEST_INT", "MISSION_REQUEST", "MISSION_CLEAR_ALL"})
 PARAM_MESSAGES = frozenset({"PARAM_REQUEST_LIST", "PARAM_REQUEST_READ", "PARAM_SET"})
+# Signed messages that change the vessel: their stream timestamps are on disk before they act,
+# so not even a crash right after one lets its replay through (signing.py).
+STATE_CHANGING = frozenset({"COMMAND_LONG", "COMMAND_INT", "PARAM_SET", "MISSION_COUNT", "MISSION_CLEAR_ALL",
+                            "SET_MODE", "MISSION_SET_CURRENT", "SET_POSITION_TARGET_LOCAL_NED",
+                            "SET_POSITION_TARGET_GLOBAL_INT"})
+PARAM_LISTS_PER_S = 1.0  # whole parameter lists one peer gets a second (burst 2): each is ~20 messages
+SIGNING_SAVE_PERIOD_S = 1.0  # the other streams' timestamps reach the disk this often
 
 
 class GroundLink:
     def __init__(self, cfg, link: MavlinkLink, frame: LocalFrame, mission: MissionServer, params: ParamServer,
-                 snapshots: Mailbox, requests: Inbox, events: Inbox, clock):
+                 snapshots: Mailbox, requests: Inbox, events: Inbox, clock, signing_store=None):
         self.cfg, self.link, self.frame = cfg, link, frame
+        self.signing_store = signing_store  # keeps the streams' timestamps across restarts
+        self._signing_saved_s = -math.inf
+        self._answers = KeyedBuckets(cfg.mavlink.answers_per_s, cfg.mavlink.answers_per_s)
+        self._param_lists = KeyedBuckets(PARAM_LISTS_PER_S, 2.0)
+        self._endpoint_index = {id(ep): i for i, ep in enumerate(link.endpoints)}
+        self._own_addresses = {ep.sock.getsockname() for ep in link.endpoints}
+        self._warned_same_id = False
+        self._current: Received | None = None  # the message being handled: refusals go to its sender
         self.mission, self.params = mission, params
         self.snapshots, self.requests, self.events, self.clock = snapshots, requests, events, clock
         self.streams = telemetry.Streams(cfg.mavlink.stream_rate_hz)
         self.gcs_last_heard_s: float | None = None  # read by the loop for the GCS failsafe
         self.ignored = Counter()  # why messages went unanswered, by reason
-        self._routes: dict[tuple[int, int], tuple] = {}  # (sys, comp) -> (endpoint, address)
         self._last_home = None
         self._builders = {  # message id -> (name, fields from a snapshot, or None)
             mv.MAVLINK_MSG_ID_HEARTBEAT: ("heartbeat", telemetry.heartbeat),
@@ -69,6 +87,17 @@ class GroundLink:
         self._stop.set()
         if self._thread.is_alive():
             self._thread.join(timeout=2.0)
+        self._save_signing(force=True)
+
+    def update_params(self, cfg) -> None:
+        """A parameter change, between ticks (SYSID_MYGCS is the link's)."""
+        self.cfg = cfg
+        self.link.gcs_system_id = cfg.mavlink.gcs_system_id
+        for ep in self.link.endpoints:
+            ep.peers.protect(cfg.mavlink.gcs_system_id)
+
+    def params_in_use(self) -> dict:
+        return {"mavlink.gcs_system_id": self.link.gcs_system_id}
 
     def _run(self) -> None:
         socks = {ep.sock: ep for ep in self.link.endpoints}
@@ -79,34 +108,51 @@ class GroundLink:
                     for received in self.link.receive(socks[sock]):
                         self._dispatch(received)
                 self._periodic(self.clock.now_s())
+                self._save_signing()
             except Exception:  # the link must outlive any one bad message: log it and go on
                 self.ignored["internal error"] += 1
                 log.exception("MAVLink link: unexpected error (counted, link continues)")
 
     # -- inbound -----------------------------------------------------------------------------
     def _dispatch(self, rec: Received) -> None:
+        self._current = rec
+        try:
+            self._handle(rec)
+        finally:
+            self._current = None
+
+    def _handle(self, rec: Received) -> None:
         msg, name = rec.msg, rec.msg.get_type()
-        source = (msg.get_srcSystem(), msg.get_srcComponent())
-        if source == (self.cfg.mavlink.system_id, self.cfg.mavlink.component_id):
-            self.ignored["own echo"] += 1
+        # The sender is its ids *and* where it sends from: ids alone are anyone's to claim.
+        source = (msg.get_srcSystem(), msg.get_srcComponent(), self._endpoint_index[id(rec.endpoint)], rec.address)
+        if msg.get_srcSystem() == self.cfg.mavlink.system_id:
+            if rec.address not in self._own_addresses and not self._warned_same_id:
+                self._warned_same_id = True
+                log.warning("another system uses our MAVLink system id %d (from %s)", msg.get_srcSystem(), rec.address)
+                self.statustext(mv.MAV_SEVERITY_WARNING, f"Another system uses system id {msg.get_srcSystem()}")
+            self.ignored["own system id"] += 1
             return
         if not self._for_us(msg):
             self.ignored["for another system"] += 1
             return
-        self._routes[source] = (rec.endpoint, rec.address)
         now_s = self.clock.now_s()
         if name == "HEARTBEAT":
-            if msg.type == mv.MAV_TYPE_GCS:
+            if self._counts_as_gcs(rec):
                 self.gcs_last_heard_s = now_s
             return
+        if rec.signed and name in STATE_CHANGING:
+            self._save_signing(force=True)
         if name in MISSION_MESSAGES:
             self._send_outs(self.mission.handle(name, msg, source, now_s))
         elif name in PARAM_MESSAGES:
+            if name == "PARAM_REQUEST_LIST" and not self._param_lists.take(rec.address, now_s):
+                self.ignored["rate limited: PARAM_REQUEST_LIST"] += 1
+                return
             self._send_outs(self.params.handle(name, msg, source, now_s))
         elif name in ("COMMAND_LONG", "COMMAND_INT"):
             self._command(msg, name, rec)
         elif name == "MISSION_SET_CURRENT":
-            self._set_current(msg)
+            self._set_current(msg, rec)
         elif name == "SET_MODE":  # legacy (MAVProxy's `mode`): no ACK in the protocol
             snapshot = self._snapshot()
             if snapshot is not None and msg.base_mode & mv.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED:
@@ -121,6 +167,36 @@ class GroundLink:
             pass  # the end of a download: nothing to do
         else:
             self.ignored[f"unhandled {name}"] += 1
+
+    def _counts_as_gcs(self, rec: Received) -> bool:
+        """Whose heartbeat feeds the GCS failsafe: a ground station's, SYSID_MYGCS's if set, and
+        with signing on only a signed one (unsigned heartbeats from anyone once kept it quiet)."""
+        msg = rec.msg
+        if msg.type != mv.MAV_TYPE_GCS:
+            return False
+        wanted = self.cfg.mavlink.gcs_system_id
+        if wanted and msg.get_srcSystem() != wanted:
+            self.ignored["heartbeat of another ground station"] += 1
+            return False
+        if self.link.signing_key is not None and not rec.signed:
+            self.ignored["unsigned heartbeat (signing on)"] += 1
+            return False
+        return True
+
+    def _save_signing(self, force: bool = False) -> None:
+        streams = self.link.signing_streams
+        if self.signing_store is None or not streams.dirty:
+            return
+        now_s = self.clock.now_s()
+        if not force and now_s - self._signing_saved_s < SIGNING_SAVE_PERIOD_S:
+            return
+        streams.own_timestamp = self.link.own_signing_timestamp()
+        try:
+            self.signing_store.save(streams)
+            self._signing_saved_s = now_s
+        except OSError as exc:
+            self.ignored["signing state not saved"] += 1
+            log.error("cannot save the signing state: %s", exc)
 
     def _for_us(self, msg) -> bool:
         target = getattr(msg, "target_system", getattr(msg, "target", 0))  # MANUAL_CONTROL says `target`
@@ -143,6 +219,22 @@ class GroundLink:
         snapshot = self._snapshot()
         cmd = commands.Command.from_long(msg) if name == "COMMAND_LONG" else commands.Command.from_int(msg)
         after = []  # replies that follow the ACK
+        try:
+            outcome = self._outcome(cmd, snapshot, after)
+        except Exception:  # every command gets its ACK, even one that finds a bug here
+            log.exception("command %d: unexpected error", cmd.command)
+            self.ignored["command error"] += 1
+            outcome, after = commands.Outcome(commands.FAILED, text=f"command {cmd.command}: internal error"), []
+        self._reply(rec, "command_ack", {"command": cmd.command, "result": outcome.result, "progress": 0,
+                                         "result_param2": 0, "target_system": msg.get_srcSystem(),
+                                         "target_component": msg.get_srcComponent()})
+        self._apply(outcome)
+        for reply in after:
+            self._reply(rec, *reply)
+        for msg_id in outcome.messages:
+            self._send_message_id(msg_id, snapshot, rec)
+
+    def _outcome(self, cmd: commands.Command, snapshot, after: list) -> commands.Outcome:
         if snapshot is None:
             outcome = commands.Outcome(commands.FAILED, text="autopilot starting")
         elif cmd.command == mv.MAV_CMD_SET_MESSAGE_INTERVAL:
@@ -155,14 +247,7 @@ class GroundLink:
                 after.append(("message_interval", {"message_id": msg_id, "interval_us": self.streams.interval_us(msg_id)}))
         else:
             outcome = commands.handle(cmd, snapshot, self.frame, **self._limits(), supports_stream=self.streams.supports)
-        self._reply(rec, "command_ack", {"command": cmd.command, "result": outcome.result, "progress": 0,
-                                         "result_param2": 0, "target_system": msg.get_srcSystem(),
-                                         "target_component": msg.get_srcComponent()})
-        self._apply(outcome)
-        for reply in after:
-            self._reply(rec, *reply)
-        for msg_id in outcome.messages:
-            self._send_message_id(msg_id, snapshot, rec)
+        return outcome
 
     def _apply(self, outcome: commands.Outcome) -> None:
         for request in outcome.requests:
@@ -170,15 +255,19 @@ class GroundLink:
         if outcome.text:
             self.statustext(mv.MAV_SEVERITY_WARNING if outcome.result else mv.MAV_SEVERITY_INFO, outcome.text)
 
-    def _set_current(self, msg) -> None:
+    def _set_current(self, msg, rec: Received) -> None:
         snapshot = self._snapshot()
         total = 0 if snapshot is None else snapshot.mission_total
-        if 1 <= msg.seq < total:
+        if 1 <= msg.seq < total and msg.seq != snapshot.mission_seq:
             self.requests.put(SetMissionCurrent(msg.seq))
+            return
+        if 1 <= msg.seq < total:
+            self.ignored["set current: already the current item"] += 1  # the loop checks again too
         else:
             self.statustext(mv.MAV_SEVERITY_WARNING, f"no mission item {msg.seq}")
-            if snapshot is not None:  # the protocol's answer to a bad seq: the unchanged current item
-                self.link.send("mission_current", telemetry.mission_current(snapshot))
+        # The protocol's answer to a bad or unchanged seq: the current item, to the sender.
+        if snapshot is not None and self._answers.take((rec.address, "mission_current"), self.clock.now_s()):
+            self._reply(rec, "mission_current", telemetry.mission_current(snapshot))
 
     def _position_target(self, msg, name: str) -> None:
         snapshot = self._snapshot()
@@ -194,22 +283,36 @@ class GroundLink:
 
     # -- outbound ----------------------------------------------------------------------------
     def statustext(self, severity: int, text: str) -> None:
-        self.link.send("statustext", {"severity": severity, "text": text.encode("utf-8", "replace")[:50],
-                                      "id": 0, "chunk_seq": 0})
+        """A STATUSTEXT: while a message is being handled, an answer to its sender alone (rate-
+        limited: a flood of refused requests must not become a flood to every ground station);
+        otherwise news of the vessel, to everyone."""
+        fields = {"severity": severity, "text": text.encode("utf-8", "replace")[:50], "id": 0, "chunk_seq": 0}
+        rec = self._current
+        if rec is None:
+            self._broadcast("statustext", fields)
+        elif self._answers.take((rec.address, "statustext"), self.clock.now_s()):
+            self._reply(rec, "statustext", fields)
+        else:
+            self.ignored["rate limited: STATUSTEXT"] += 1
 
     def _reply(self, rec: Received, name: str, fields: dict) -> None:
         self.link.send(name, fields, rec.endpoint, rec.address)
+
+    def _broadcast(self, name: str, fields: dict) -> None:
+        # telemetry_to = signed: HEARTBEAT still to all, or no ground station could find the
+        # vessel to speak to it first; everything else only to peers that signed.
+        signed_only = self.cfg.mavlink.telemetry_to == "signed" and name != "heartbeat"
+        self.link.send(name, fields, signed_only=signed_only)
 
     def _send_outs(self, outs: list[Out]) -> None:
         for out in outs:
             fields = dict(out.fields)
             if out.name.startswith("mission_"):
                 fields.update(target_system=out.target[0], target_component=out.target[1])
-            route = self._routes.get(out.target)
-            if route is None or out.target == (0, 0):
-                self.link.send(out.name, fields)
+            if len(out.target) == 4:  # (sys, comp, endpoint index, address): to that sender
+                self.link.send(out.name, fields, self.link.endpoints[out.target[2]], out.target[3])
             else:
-                self.link.send(out.name, fields, *route)
+                self._broadcast(out.name, fields)
 
     def _periodic(self, now_s: float) -> None:
         self._send_outs(self.mission.poll(now_s))
@@ -217,7 +320,7 @@ class GroundLink:
             if isinstance(event, StatusText):
                 self.statustext(event.severity, event.text)
             elif isinstance(event, ItemReached):
-                self.link.send("mission_item_reached", {"seq": event.seq})
+                self._broadcast("mission_item_reached", {"seq": event.seq})
         snapshot = self._snapshot()
         if snapshot is None:
             return
@@ -232,7 +335,7 @@ class GroundLink:
         if built is None:
             return
         if rec is None:
-            self.link.send(*built)
+            self._broadcast(*built)
         else:
             self._reply(rec, *built)
 
@@ -250,5 +353,6 @@ class GroundLink:
         c = self.link.counters
         return {"mavlink_rx": c.messages_rx, "mavlink_tx": c.messages_tx, "mavlink_bad_frames": c.bad_frames,
                 "mavlink_bad_signatures": c.bad_signatures, "mavlink_send_errors": c.send_errors,
+                "mavlink_rx_over_budget": c.rx_over_budget, "mavlink_peers_refused": c.peers_refused,
                 "mavlink_ignored": dict(self.ignored), "mission": dict(self.mission.counters),
                 "params": dict(self.params.counters)}

@@ -92,10 +92,26 @@ class MissionItem:
 
     @classmethod
     def from_dict(cls, d: dict) -> "MissionItem":
+        """From to_dict's form, every field of its own type (ValueError naming the field): a
+        string coordinate once made the control task raise with no word said."""
+        if not isinstance(d, dict):
+            raise ValueError(f"item is not a table: {str(d)[:40]}")
+        unknown = set(d) - set(_FIELD_KINDS)
+        if unknown:
+            raise ValueError(f"unknown item fields {sorted(unknown)[:3]}")
+        for name, value in d.items():
+            if isinstance(value, bool) or not isinstance(value, _FIELD_KINDS[name]):
+                raise ValueError(f"item field {name}: expected {_FIELD_KINDS[name][0].__name__}, got {value!r:.40}")
         return cls(**d)
 
     def describe(self) -> str:
         return f"#{self.seq} {COMMAND_NAMES.get(self.command, self.command)}"
+
+
+_INT, _NUMBER = (int,), (float, int)
+_FIELD_KINDS = {"seq": _INT, "frame": _INT, "command": _INT, "param1": _NUMBER, "param2": _NUMBER,
+                "param3": _NUMBER, "param4": _NUMBER, "x": _INT, "y": _INT, "z": _NUMBER, "current": _INT,
+                "autocontinue": _INT, "mission_type": _INT}
 
 
 def _scale(frame: int) -> float:
@@ -196,3 +212,20 @@ def check_mission(items: list[MissionItem]) -> tuple[int, int | None]:
         if item.command == DO_JUMP and int(item.param1) == item.seq:
             return INVALID_PARAM1, item.seq
     return ACCEPTED, None
+
+
+def check_whole_mission(items: list[MissionItem], limits: Limits, distance_m=None) -> tuple[int, str] | None:
+    """The checks an upload makes, over a mission that arrives whole (one loaded from disk):
+    None if it passes, else (MAV_MISSION_RESULT, which item or why)."""
+    if len(items) > limits.max_items:
+        return NO_SPACE, f"{len(items)} items, at most {limits.max_items}"
+    for seq, item in enumerate(items):
+        if item.seq != seq:
+            return INVALID_SEQUENCE, f"item {seq} has seq {item.seq}"
+        if item.mission_type != MISSION:
+            return INVALID, f"item {seq}: mission_type {item.mission_type}"
+        result = check_item(item, limits, distance_m)
+        if result != ACCEPTED:
+            return result, f"item {item.describe()}"
+    result, seq = check_mission(items)
+    return None if result == ACCEPTED else (result, f"item {items[seq].describe()}")

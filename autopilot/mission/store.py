@@ -6,9 +6,10 @@ from __future__ import annotations
 
 import json
 import logging
+import os
 from pathlib import Path
 
-from autopilot.mission.items import MissionItem
+from autopilot.mission.items import RESULT_NAMES, Limits, MissionItem, check_whole_mission
 from autopilot.runtime.process import write_text_atomic
 
 log = logging.getLogger("autopilot.mission")
@@ -25,17 +26,47 @@ class MissionStore:
                                                 indent=1))
 
     def load(self) -> list[MissionItem]:
-        """The stored mission; empty (and a logged error, the file kept) if it cannot be read."""
+        """The stored mission, unchecked; empty (and a logged error, the file kept) if it cannot be read."""
+        items, problem = self._read()
+        if problem:
+            log.error("stored mission %s unreadable (%s): starting with none", self.path, problem)
+        return items
+
+    def load_checked(self, limits: Limits, distance_m=None) -> tuple[list[MissionItem], str | None]:
+        """The stored mission, through the checks an upload makes: (items, None); or ([], why) when
+        it cannot be read (file kept) or fails them (set aside as mission.json.rejected), so the
+        daemon starts with no mission rather than sail one an upload would have refused."""
+        items, problem = self._read()
+        if problem:
+            log.error("stored mission %s unreadable (%s): starting with none", self.path, problem)
+            return [], f"Stored mission unreadable: {problem}"
+        refusal = check_whole_mission(items, limits, distance_m)
+        if refusal is None:
+            return items, None
+        result, why = refusal
+        rejected = self.path.with_name(self.path.name + ".rejected")
+        try:
+            os.replace(self.path, rejected)
+        except OSError as exc:
+            log.error("cannot set %s aside: %s", self.path, exc)
+        log.error("stored mission %s refused, %s: %s; set aside as %s, starting with none", self.path,
+                  RESULT_NAMES.get(result, result), why, rejected.name)
+        return [], f"Stored mission refused: {RESULT_NAMES.get(result, result)} {why}"
+
+    def _read(self) -> tuple[list[MissionItem], str | None]:
         if not self.path.exists():
-            return []
+            return [], None
         try:
             payload = json.loads(self.path.read_text())
+            if not isinstance(payload, dict):  # `null` or `[]` once raised AttributeError at start
+                raise ValueError(f"expected a table, got {type(payload).__name__}")
             if payload.get("format") != FORMAT:
-                raise ValueError(f"format {payload.get('format')!r}, expected {FORMAT}")
+                raise ValueError(f"format {str(payload.get('format'))[:20]}, expected {FORMAT}")
+            if not isinstance(payload.get("items"), list):
+                raise ValueError("no list of items")
             items = [MissionItem.from_dict(d) for d in payload["items"]]
             if [i.seq for i in items] != list(range(len(items))):
                 raise ValueError("items out of sequence")
-            return items
-        except (ValueError, KeyError, TypeError) as exc:
-            log.error("stored mission %s unreadable (%s): starting with none", self.path, exc)
-            return []
+            return items, None
+        except (ValueError, KeyError, TypeError, RecursionError, OSError) as exc:  # deep nesting: RecursionError
+            return [], str(exc)[:80] or type(exc).__name__

@@ -61,7 +61,11 @@ def format_plan(items: list[MissionItem]) -> str:
 
 
 def read(path: Path) -> list[MissionItem]:
-    return parse(Path(path).read_text(), str(path))
+    try:
+        text = Path(path).read_bytes().decode("utf-8")
+    except UnicodeDecodeError as exc:  # a binary file: name it, not only the codec
+        raise PlanError(f"{path}: not a text plan (byte {exc.start} is not UTF-8)") from None
+    return parse(text, str(path))
 
 
 def write(path: Path, items: list[MissionItem]) -> None:

@@ -43,6 +43,7 @@ from autopilot.runtime.clock import MonotonicClock
 from autopilot.runtime.latency import SensorToCommandLatency
 from autopilot.runtime.loop import FixedRateLoop, Task, divisor_rate
 from autopilot.runtime.mailbox import Mailbox
+from autopilot.runtime.process import remove_orphaned_temporaries
 from autopilot.runtime.sdnotify import SystemdNotifier
 from autopilot.runtime.supervisor import assess
 from drivers.can_bus import open_bus
@@ -58,6 +59,7 @@ SENSORS = ("position", "heading")
 CAN_FAULT = "can: send failed"
 
 
+STATE_FILES = ("mission.json", "params.json", "signing.json")
 START_MODES = {"hold": None, "station_keeping": Mode.LOITER, "circle": Mode.CIRCLE}
 MANUAL_TIMEOUT_S = 1.0  # sticks older than this count as released
 CAPACITY_CLEAR_S = 1.0  # a beyond-capacity episode ends after this long within capacity
@@ -87,6 +89,8 @@ def state_dir(cfg) -> Path:
 
 class Daemon:
     def __init__(self, cfg, clock=None, guidance: str | None = None):
+        for name in STATE_FILES:  # a kill during a save leaves its temporary file behind
+            remove_orphaned_temporaries(state_dir(cfg) / name)
         self.params_store = ParamStore(state_dir(cfg))
         cfg = apply_stored(cfg, self.params_store.load())  # values set over MAVLink survive restarts
         self.cfg = cfg
@@ -118,7 +122,8 @@ class Daemon:
         self.frame = LocalFrame(cfg.mavlink.origin_lat_deg, cfg.mavlink.origin_lon_deg)
         self.mission_store = MissionStore(state_dir(cfg))
         self.navigator = Navigator(self.frame, mission_settings(cfg))
-        self.navigator.mission = self.mission_store.load()
+        # Loaded through the upload's checks: a mission an upload would refuse is set aside.
+        self.navigator.mission, mission_problem = self.mission_store.load_checked(self._limits(), self.frame.distance_m)
         self.armed = False
         self.mode_log: deque[dict] = deque(maxlen=1000)  # {"t_s", "mode", "armed", "why"}
         self.reached: deque[int] = deque(maxlen=1000)  # mission items reached, in order (the latest 1000)
@@ -129,6 +134,8 @@ class Daemon:
         self._manual = _ManualMap(cfg)
         self.snapshots: Mailbox = Mailbox()
         self.requests, self.events = v.Inbox(), v.Inbox()
+        if mission_problem:
+            self._say(4, mission_problem)
         # The ground link first: a bad endpoint or signing key fails here with a clear error,
         # before Zenoh and CAN threads exist that would keep a failed start from exiting.
         self.ground = self._open_ground_link() if cfg.mavlink.endpoints else None
@@ -146,17 +153,25 @@ class Daemon:
         if self.navigator.mission:
             log.info("stored mission: %d items (%s)", len(self.navigator.mission), self.mission_store.path)
 
+    def _limits(self) -> Limits:
+        mc = self.cfg.mission
+        return Limits(mc.max_items, mc.max_range_m, mc.max_speed_mps)
+
     def _open_ground_link(self):
-        from autopilot.mavlink.link import MavlinkLink, load_signing_key
+        from autopilot.mavlink.link import MavlinkLink, RxBudget, load_signing_key
         from autopilot.mavlink.mission_protocol import MissionServer
         from autopilot.mavlink.params import ParamServer
         from autopilot.mavlink.server import GroundLink
+        from autopilot.mavlink.signing import SigningStore
 
         m = self.cfg.mavlink
         key = load_signing_key(os.path.expanduser(m.signing_key_file)) if m.signing_key_file else None
-        link = MavlinkLink(list(m.endpoints), m.system_id, m.component_id, signing_key=key)
+        signing_store = SigningStore(state_dir(self.cfg)) if key else None
+        link = MavlinkLink(list(m.endpoints), m.system_id, m.component_id, signing_key=key,
+                           signing_streams=signing_store.load() if signing_store else None,
+                           rx_budget=RxBudget(m.peer_rx_per_s, m.rx_total_per_s), gcs_system_id=m.gcs_system_id)
         mc = self.cfg.mission
-        mission = MissionServer(self.navigator.mission, Limits(mc.max_items, mc.max_range_m, mc.max_speed_mps),
+        mission = MissionServer(self.navigator.mission, self._limits(),
                                 save=self.mission_store.save, distance_m=self.frame.distance_m,
                                 home_item=self._home_item, on_change=lambda items: self.requests.put(v.NewMission(tuple(items))),
                                 item_timeout_s=mc.item_timeout_s, retries=mc.item_retries)
@@ -165,7 +180,7 @@ class Daemon:
         log.info("MAVLink: system %d component %d, %s%s", m.system_id, m.component_id, ", ".join(m.endpoints),
                  ", signing on" if key else "")
         return GroundLink(self.cfg, link, self.frame, mission, params, self.snapshots, self.requests,
-                          self.events, self.clock)
+                          self.events, self.clock, signing_store=signing_store)
 
     def _home_item(self):
         home = self.navigator.home_xy

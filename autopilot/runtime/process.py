@@ -46,6 +46,19 @@ def write_json(path: Path, payload: dict) -> None:
     write_text_atomic(Path(path), json.dumps(_json_safe(payload), indent=2) + "\n")
 
 
+def remove_orphaned_temporaries(path: Path) -> int:
+    """Delete the temporary files write_text_atomic(path) left behind when killed mid-save (the
+    file itself is whole: old or new). Run at start, before anything writes; returns how many."""
+    removed = 0
+    for tmp in Path(path).parent.glob(f".{Path(path).name}.*.tmp"):
+        try:
+            tmp.unlink()
+            removed += 1
+        except OSError:
+            pass
+    return removed
+
+
 def write_text_atomic(path: Path, text: str) -> None:
     """Write to a temporary file in the same folder, flush it to the disk, rename it over path and
     flush the folder: a crash or power cut leaves the old file or the new one, never half."""
