@@ -42,6 +42,14 @@ MAX_PEERS_PER_ENDPOINT = MAX_PEERS  # udpin: the ground stations we answer on on
 _UNSIGNED_OK = frozenset({mavlink.MAVLINK_MSG_ID_HEARTBEAT})
 
 
+def _reset_parser(mav) -> None:
+    """A UDP datagram holds whole frames: forget any partial one the last datagram left. On a
+    shared port that may be another sender's junk, and it swallowed the next real frame."""
+    mav.buf, mav.buf_index = bytearray(), 0
+    mav.expected_length = mavlink.HEADER_LEN_V1 + 2
+    mav.have_prefix_error = False
+
+
 class _VerifyingMAVLink(mavlink.MAVLink):
     """pymavlink's parser with the signature checked before the stream's timestamp is recorded."""
 
@@ -184,6 +192,7 @@ class MavlinkLink:
             self.counters.rx_over_budget += 1
             return
         badsig_before = endpoint.mav.signing.badsig_count + endpoint.mav.signing.reject_count
+        _reset_parser(endpoint.mav)
         try:
             messages = endpoint.mav.parse_buffer(data) or []
         except Exception as exc:  # pymavlink raises a few non-MAVError types on hostile bytes
@@ -194,7 +203,8 @@ class MavlinkLink:
                                          - badsig_before)
         valid = []
         for msg in messages:
-            if msg.get_type() in ("BAD_DATA", "UNKNOWN"):
+            # UNKNOWN_<id>: an id this dialect lacks, so its CRC could not be checked: not a valid frame
+            if msg.get_type() == "BAD_DATA" or msg.get_type().startswith("UNKNOWN"):
                 self.counters.bad_frames += 1
             else:
                 valid.append(msg)

@@ -129,7 +129,7 @@ class GroundLink:
             if rec.address not in self._own_addresses and not self._warned_same_id:
                 self._warned_same_id = True
                 log.warning("another system uses our MAVLink system id %d (from %s)", msg.get_srcSystem(), rec.address)
-                self.statustext(mv.MAV_SEVERITY_WARNING, f"Another system uses system id {msg.get_srcSystem()}")
+                self.announce(mv.MAV_SEVERITY_WARNING, f"Another system uses system id {msg.get_srcSystem()}")
             self.ignored["own system id"] += 1
             return
         if not self._for_us(msg):
@@ -286,14 +286,20 @@ class GroundLink:
         """A STATUSTEXT: while a message is being handled, an answer to its sender alone (rate-
         limited: a flood of refused requests must not become a flood to every ground station);
         otherwise news of the vessel, to everyone."""
-        fields = {"severity": severity, "text": text.encode("utf-8", "replace")[:50], "id": 0, "chunk_seq": 0}
         rec = self._current
         if rec is None:
-            self._broadcast("statustext", fields)
-        elif self._answers.take((rec.address, "statustext"), self.clock.now_s()):
+            self.announce(severity, text)
+            return
+        fields = {"severity": severity, "text": text.encode("utf-8", "replace")[:50], "id": 0, "chunk_seq": 0}
+        if self._answers.take((rec.address, "statustext"), self.clock.now_s()):
             self._reply(rec, "statustext", fields)
         else:
             self.ignored["rate limited: STATUSTEXT"] += 1
+
+    def announce(self, severity: int, text: str) -> None:
+        """A STATUSTEXT for every ground station: news of the vessel."""
+        self._broadcast("statustext", {"severity": severity, "text": text.encode("utf-8", "replace")[:50], "id": 0,
+                                       "chunk_seq": 0})
 
     def _reply(self, rec: Received, name: str, fields: dict) -> None:
         self.link.send(name, fields, rec.endpoint, rec.address)
