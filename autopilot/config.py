@@ -356,11 +356,12 @@ class MavlinkConfig:
                                mavlink="SYSID_MYGCS")
     telemetry_to: str = param("all", "", "who gets the telemetry streams: every peer heard, or only "
                               "peers whose messages carried a valid signature", choices=("all", "signed"))
-    peer_rx_per_s: float = param(1000.0, "1/s", "datagrams parsed per second from one UDP source (burst: "
-                                 "one second's worth, room for a 500-item upload); the rest are dropped "
-                                 "unparsed and counted", ge=10, le=100_000)
-    rx_total_per_s: float = param(3000.0, "1/s", "datagrams parsed per second from all sources together, "
-                                  "so a flood cannot starve the control loop of the interpreter", ge=10,
+    peer_rx_per_s: float = param(200.0, "1/s", "datagrams parsed per second from one UDP source that is "
+                                 "neither the configured ground station (a udpout address, SYSID_MYGCS) nor "
+                                 "signed (burst: two seconds' worth); the rest are dropped unparsed and counted",
+                                 ge=10, le=100_000)
+    rx_total_per_s: float = param(1000.0, "1/s", "datagrams parsed per second from all such sources together, "
+                                  "so a flood cannot take the interpreter from the control loop", ge=10,
                                   le=100_000)
     answers_per_s: float = param(10.0, "1/s", "answers a request can multiply (a refusal's STATUSTEXT, the "
                                  "whole parameter list, the unchanged MISSION_CURRENT), of each kind, to one "

@@ -105,8 +105,8 @@ class Counters:
 class RxBudget:
     """Datagrams parsed per second: from one source, and from all untrusted sources together."""
 
-    peer_per_s: float = 1000.0
-    total_per_s: float = 3000.0
+    peer_per_s: float = 200.0
+    total_per_s: float = 1000.0
 
 
 @dataclass
@@ -152,7 +152,8 @@ class MavlinkLink:
         self.endpoints = [self._open(text) for text in endpoints]
 
     def set_rx_budget(self, budget: RxBudget) -> None:
-        self._rx_per_source = KeyedBuckets(budget.peer_per_s, budget.peer_per_s, max_keys=1024)
+        # A burst of two seconds' worth: an upload from a ground station not yet trusted fits.
+        self._rx_per_source = KeyedBuckets(budget.peer_per_s, 2.0 * budget.peer_per_s, max_keys=1024)
         self._rx_total = TokenBucket(budget.total_per_s, budget.total_per_s, self.clock())
 
     def _open(self, text: str) -> Endpoint:
@@ -187,6 +188,22 @@ class MavlinkLink:
         except OSError as exc:  # e.g. ECONNREFUSED from an earlier send to a closed port
             log.debug("%s: %s", endpoint.text, exc)
             return
+        yield from self._messages(endpoint, data, address)
+
+    def receive_ready(self, endpoint: Endpoint, max_datagrams: int = 256) -> Iterator[Received]:
+        """Messages from the datagrams already queued on `endpoint` (at most max_datagrams, never
+        blocking): one select() for a burst, not one per datagram, keeps up with a flood."""
+        for _ in range(max_datagrams):
+            try:
+                data, address = endpoint.sock.recvfrom(65535, socket.MSG_DONTWAIT)
+            except BlockingIOError:
+                return
+            except OSError as exc:
+                log.debug("%s: %s", endpoint.text, exc)
+                return
+            yield from self._messages(endpoint, data, address)
+
+    def _messages(self, endpoint: Endpoint, data: bytes, address: tuple) -> Iterator[Received]:
         now_s = self.clock()
         if not self._within_budget(endpoint, address, now_s):
             self.counters.rx_over_budget += 1
@@ -215,12 +232,10 @@ class MavlinkLink:
             yield Received(msg, endpoint, address)
 
     def _within_budget(self, endpoint: Endpoint, address: tuple, now_s: float) -> bool:
-        if not self._rx_per_source.take(address, now_s):
-            return False
         peer = endpoint.peers.get(address)
         if address == endpoint.default_peer or (peer is not None and (peer.signed or peer.protected)):
-            return True  # the configured or a verified ground station does not share the flood's budget
-        return self._rx_total.take(now_s)
+            return True  # the configured or a verified ground station: no flood's budget applies
+        return self._rx_per_source.take(address, now_s) and self._rx_total.take(now_s)
 
     def _admit(self, endpoint: Endpoint, address: tuple, valid: list, now_s: float) -> None:
         """A peer earns its slot with a valid frame, and where signing is on a verified one."""

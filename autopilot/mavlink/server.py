@@ -105,7 +105,7 @@ class GroundLink:
             try:
                 ready, _, _ = select.select(list(socks), [], [], 0.02)  # streams are <= 50 Hz
                 for sock in ready:
-                    for received in self.link.receive(socks[sock]):
+                    for received in self.link.receive_ready(socks[sock]):
                         self._dispatch(received)
                 self._periodic(self.clock.now_s())
                 self._save_signing()

@@ -21,6 +21,7 @@ from __future__ import annotations
 import logging
 import math
 import os
+import sys
 import threading
 from collections import deque
 from dataclasses import replace
@@ -60,6 +61,7 @@ CAN_FAULT = "can: send failed"
 
 
 STATE_FILES = ("mission.json", "params.json", "signing.json")
+LINK_SWITCH_INTERVAL_S = 0.0005
 START_MODES = {"hold": None, "station_keeping": Mode.LOITER, "circle": Mode.CIRCLE}
 MANUAL_TIMEOUT_S = 1.0  # sticks older than this count as released
 CAPACITY_CLEAR_S = 1.0  # a beyond-capacity episode ends after this long within capacity
@@ -165,6 +167,9 @@ class Daemon:
         from autopilot.mavlink.signing import SigningStore
 
         m = self.cfg.mavlink
+        # A busy link thread keeps the interpreter until the switch interval (5 ms by default) when
+        # the loop wakes: under a flood that was the loop's lateness. 0.5 ms bounds that wait.
+        sys.setswitchinterval(LINK_SWITCH_INTERVAL_S)
         key = load_signing_key(os.path.expanduser(m.signing_key_file)) if m.signing_key_file else None
         signing_store = SigningStore(state_dir(self.cfg)) if key else None
         link = MavlinkLink(list(m.endpoints), m.system_id, m.component_id, signing_key=key,
