@@ -41,8 +41,8 @@ class PeerTable:
             peer.protected |= protected
             return True
         newcomer = Peer(address, now_s, system_id, signed, protected)
-        same_host = [p for p in self.peers.values() if p.address[0] == address[0]]
-        for group, bound in ((same_host, self.max_per_host), (list(self.peers.values()), self.max_peers)):
+        for same_host_only, bound in ((True, self.max_per_host), (False, self.max_peers)):
+            group = [p for p in self.peers.values() if not same_host_only or p.address[0] == address[0]]
             if len(group) >= bound and not self._evict_one(group, newcomer):
                 self.refused += 1
                 return False
