@@ -216,29 +216,42 @@ def test_only_sysid_mygcs_heartbeat_feeds_the_failsafe(gcs, attacker):
 
 
 # -- peer slots on a udpin port ------------------------------------------------------------------
-def test_junk_from_many_ports_does_not_evict_the_ground_station(tmp_path):
-    """The daemon listens (udpin); junk datagrams from 16 source ports at about 200 a second."""
+@pytest.mark.parametrize("kind", ["junk", "valid heartbeats"])
+def test_a_flood_from_many_ports_does_not_evict_the_ground_station(tmp_path, kind):
+    """The daemon listens (udpin); 16 source ports at about 200 datagrams a second: junk (which
+    must earn no slot), or valid heartbeats of system 77 (which do, but never the configured
+    ground station's: SYSID_MYGCS = 255)."""
     port = free_udp_port()
-    overrides = bench_overrides([f'mavlink.endpoints=["udpin:127.0.0.1:{port}"]'], state_dir=tmp_path / "state")
-    daemon = spawn("autopilot.cli", ["run"], overrides, tmp_path / "autopilot.log")
+    overrides = bench_overrides([f'mavlink.endpoints=["udpin:127.0.0.1:{port}"]', "mavlink.gcs_system_id=255"],
+                                state_dir=tmp_path / "state")
+    daemon = spawn("autopilot.cli", ["run", "--report", str(tmp_path / "report.json")], overrides,
+                   tmp_path / "autopilot.log")
     gcs = GroundClient(f"udpout:127.0.0.1:{port}")
-    junk = [Attacker(("127.0.0.1", port)) for _ in range(16)]
+    flood = [Attacker(("127.0.0.1", port), system_id=77) for _ in range(16)]
+    beat = flood[0].mav.heartbeat_encode(mv.MAV_TYPE_GCS, 8, 0, 0, 4, 3).pack(flood[0].mav)
     try:
         gcs.wait_vehicle(START_TIMEOUT_S)
         state = {"i": 0}
 
         def spray():
             for _ in range(4):
-                junk[state["i"] % 16].send_raw(bytes([0xFD, 9]) + bytes(range(state["i"] % 50, state["i"] % 50 + 20)))
+                i = state["i"]
+                junk = bytes([0xFD, 9]) + bytes(range(i % 50, i % 50 + 20))
+                flood[i % 16].send_raw(junk if kind == "junk" else beat)
                 state["i"] += 1
-        junk[0].in_background(spray, 0.02)
+        flood[0].in_background(spray, 0.02)
         # Heartbeats keep coming at 1 Hz, with the other streams between them.
         for _ in range(5):
             assert gcs.recv({"HEARTBEAT"}, TIMEOUT_S, lambda m: m.type != mv.MAV_TYPE_GCS) is not None
-        assert gcs.recv({"ATTITUDE", "SYS_STATUS"}, TIMEOUT_S) is not None
+        assert gcs.recv({"SYS_STATUS"}, TIMEOUT_S) is not None
         assert state["i"] > 100
     finally:
-        for a in junk:
+        for a in flood:
             a.close()
         gcs.close()
-        stop(daemon)
+        assert stop(daemon) == 0
+    if kind == "valid heartbeats":  # they took the free slots and turned over, never the GCS's
+        import json
+
+        link = json.loads((tmp_path / "report.json").read_text())["mavlink"]
+        assert link["mavlink_rx"] > 100

@@ -133,3 +133,18 @@ def test_a_binary_plan_file_is_named_in_the_error(tmp_path):
                            f"udpin://127.0.0.1:{free_udp_port()}", "--timeout", "1"],
                           cwd=ROOT, capture_output=True, text=True, timeout=120)
     assert done.returncode == 2 and str(plan) in done.stderr and "codec" not in done.stderr, done.stderr[-2000:]
+
+
+def test_a_stored_parameter_the_ranges_now_refuse_is_dropped_at_start(tmp_path):
+    """FS_SENSOR_TMO = 1e-45, stored by a version without ranges, left the daemon waiting for ever."""
+    state = tmp_path / "state"
+    state.mkdir()
+    (state / "params.json").write_text(json.dumps({"failsafe.sensor_timeout_s": 1e-45,
+                                                   "mission.cruise_speed_mps": 0.3}))
+    with Started(tmp_path, state) as s:
+        for name, want in (("FS_SENSOR_TMO", 0.5), ("WP_SPEED", 0.3)):
+            s.gcs.link.send("param_request_read", {"target_system": 1, "target_component": 1,
+                                                   "param_id": name.encode(), "param_index": -1})
+            got = s.gcs.recv({"PARAM_VALUE"}, TIMEOUT_S, lambda m: m.param_id == name)
+            assert got is not None and abs(got.param_value - want) < 1e-6, name
+    assert "failsafe.sensor_timeout_s" in s.log.read_text()

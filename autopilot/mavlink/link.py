@@ -243,7 +243,8 @@ class MavlinkLink:
         if self.signing_key is not None and not signed and not self.admit_unverified:
             return
         system_id = valid[-1].get_srcSystem()
-        protected = self.gcs_system_id != 0 and system_id == self.gcs_system_id
+        # The configured ground station: SYSID_MYGCS, or the address a udpout endpoint sends to.
+        protected = (self.gcs_system_id != 0 and system_id == self.gcs_system_id) or address == endpoint.default_peer
         if not endpoint.peers.admit(address, now_s, system_id, signed, protected):
             self.counters.peers_refused += 1
 

@@ -63,7 +63,7 @@ class PeerTable:
 
     def protect(self, system_id: int) -> None:
         """SYSID_MYGCS changed: its peers are protected from now on, no others."""
-        for peer in self.peers.values():
+        for peer in list(self.peers.values()):  # list(): the link thread may add one meanwhile
             peer.protected = system_id != 0 and peer.system_id == system_id
 
     def destinations(self, signed_only: bool = False) -> list[tuple]:

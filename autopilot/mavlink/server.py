@@ -94,7 +94,8 @@ class GroundLink:
         self.cfg = cfg
         self.link.gcs_system_id = cfg.mavlink.gcs_system_id
         for ep in self.link.endpoints:
-            ep.peers.protect(cfg.mavlink.gcs_system_id)
+            if ep.default_peer is None:  # a udpout destination stays protected whatever the id
+                ep.peers.protect(cfg.mavlink.gcs_system_id)
 
     def params_in_use(self) -> dict:
         return {"mavlink.gcs_system_id": self.link.gcs_system_id}
