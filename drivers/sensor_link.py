@@ -9,8 +9,11 @@ Key expressions, all under `vessel/<vessel_id>/`:
     telemetry          {"t_s", "state", "eta", "eta_d", "n_cmd_rps", "faults"}   (daemon)
 Payloads are UTF-8 JSON objects; `t_s` is the sample time on CLOCK_MONOTONIC of the host (the
 sensor bridge runs on the vessel's computer, beside the daemon). NaN is a legal value meaning
-"no measurement" (JSON's NaN token): the daemon treats it as a sensor fault. Anything else that
-does not parse is counted and dropped.
+"no measurement" (JSON's NaN token). Anything that does not parse is counted and dropped.
+
+The subscriber drops a payload larger than link.max_payload_bytes before decoding it (a padded
+10 MB sample must not cost the loop its ticks); every decoded sample then passes the sensor
+front end's checks (drivers/sensor_intake.py) on its way to the mailbox.
 """
 from __future__ import annotations
 
@@ -20,6 +23,7 @@ import threading
 from dataclasses import dataclass
 
 from autopilot.messages import HeadingSample, PositionFix
+from drivers.sensor_intake import OVERSIZE, SampleIntake
 
 SENSOR_TOPICS = {"position": ("x_n_m", "y_e_m"), "heading": ("psi_rad",), "yaw_rate": ("r_radps",)}
 
@@ -28,6 +32,8 @@ SENSOR_TOPICS = {"position": ("x_n_m", "y_e_m"), "heading": ("psi_rad",), "yaw_r
 class YawRateSample:
     t_s: float
     r_radps: float
+
+    VALUES = ("t_s", "r_radps")
 
 
 class SampleError(ValueError):
@@ -70,38 +76,38 @@ def decode_sample(sensor: str, payload: bytes):
 
 
 class SensorSubscriber:
-    """Declares one subscriber per sensor; each valid sample goes into its mailbox."""
+    """The Zenoh JSON backend: one subscriber per sensor, each decoded sample offered to the
+    intake (drivers/sensor_intake.py), which checks it and fills the mailbox. `malformed` counts
+    payloads that are not samples at all."""
 
-    def __init__(self, session, vessel_id: str, mailboxes: dict, clock):
-        self.mailboxes = mailboxes
-        self.clock = clock
-        self.received = {sensor: 0 for sensor in mailboxes}
+    def __init__(self, session, vessel_id: str, intake: SampleIntake, *, max_payload_bytes: int = 4096,
+                 sensors: tuple[str, ...] | None = None):
+        self.intake = intake
+        self.max_payload_bytes = int(max_payload_bytes)
         self.malformed = 0
         self.last_error = ""
         self._lock = threading.Lock()
         self._subscribers = [
             session.declare_subscriber(sensor_key(vessel_id, sensor), self._callback(sensor))
-            for sensor in mailboxes
+            for sensor in (intake.mailboxes if sensors is None else sensors)
         ]
 
     def _callback(self, sensor: str):
         def on_sample(sample) -> None:
+            payload = sample.payload
+            if len(payload) > self.max_payload_bytes:  # before any copy or parse
+                self.intake.reject(sensor, OVERSIZE)
+                return
             try:
-                message = decode_sample(sensor, sample.payload.to_bytes())
+                message = decode_sample(sensor, payload.to_bytes())
             except SampleError as exc:  # never raise into zenoh's thread
                 with self._lock:
                     self.malformed += 1
                     self.last_error = str(exc)
                 return
-            self.mailboxes[sensor].put(message, self.clock.now_s())
-            with self._lock:
-                self.received[sensor] += 1
+            self.intake.offer(sensor, message)
 
         return on_sample
-
-    @property
-    def samples_received(self) -> int:
-        return sum(self.received.values())
 
     def close(self) -> None:
         for subscriber in self._subscribers:
