@@ -4,6 +4,7 @@ edges (NaN modes, MISSION_START's item, repeated set-current, interleaved upload
 bounds and whose heartbeat counts."""
 from __future__ import annotations
 
+import json
 import math
 import time
 
@@ -11,6 +12,7 @@ import pytest
 
 from autopilot.mavlink.client import GroundClient
 from autopilot.mavlink.link import mavlink as mv
+from autopilot.mavlink.params import PARAMS
 from autopilot.mission import items as mi
 from autopilot.mission.items import MissionItem
 from autopilot.modes import Mode
@@ -153,8 +155,6 @@ def test_a_flood_of_parameter_list_requests_is_not_amplified(gcs, attacker):
         attacker.send("param_request_list", target_system=1, target_component=1)
     got = attacker.count_until_quiet({"PARAM_VALUE"}, 1.5)
     elapsed_s = time.monotonic() - start
-    from autopilot.mavlink.params import PARAMS
-
     assert len(PARAMS) <= got <= (2 + elapsed_s) * len(PARAMS), (got, elapsed_s)  # was 500 lists
     assert gcs.recv({"PARAM_VALUE"}, 1.0) is None  # nor does the ground station get them
 
@@ -251,7 +251,5 @@ def test_a_flood_from_many_ports_does_not_evict_the_ground_station(tmp_path, kin
         gcs.close()
         assert stop(daemon) == 0
     if kind == "valid heartbeats":  # they took the free slots and turned over, never the GCS's
-        import json
-
         link = json.loads((tmp_path / "report.json").read_text())["mavlink"]
         assert link["mavlink_rx"] > 100

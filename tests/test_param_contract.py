@@ -12,7 +12,6 @@ import pytest
 
 from autopilot.config import Config, ConfigError, get_value, iter_params, load_config, with_values
 from autopilot.controllers import make_controller
-from autopilot.mavlink.link import mavlink as mv
 from autopilot.mavlink.params import PARAMS, to_float
 from autopilot.messages import NavState, Reference
 from autopilot.mission import items as mi
