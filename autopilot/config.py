@@ -419,7 +419,7 @@ class MavlinkConfig:
                                  "neither the configured ground station (a udpout address, SYSID_MYGCS) nor "
                                  "signed (burst: two seconds' worth); the rest are dropped unparsed and counted",
                                  ge=10, le=100_000)
-    rx_total_per_s: float = param(1000.0, "1/s", "datagrams parsed per second from all such sources together, "
+    rx_total_per_s: float = param(300.0, "1/s", "datagrams parsed per second from all such sources together, "
                                   "so a flood cannot take the interpreter from the control loop", ge=10,
                                   le=100_000)
     answers_per_s: float = param(10.0, "1/s", "answers a request can multiply (a refusal's STATUSTEXT, the "

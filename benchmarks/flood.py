@@ -26,6 +26,7 @@ from pymavlink.dialects.v20 import ardupilotmega as mv  # noqa: E402
 
 SECONDS = {"full": 20.0, "quick": 10.0, "smoke": 3.0}
 FLOOD_PER_S = 10_000
+FLOOD_PORTS = int(os.environ.get("FLOOD_PORTS", "1"))  # source ports of the flood (1: the figures' set-up)
 REQUEST_PERIOD_S = 0.05
 REPLY_TIMEOUT_S = 1.0
 EXIT_GRACE_S = 90.0
@@ -80,7 +81,7 @@ def _run(ctx: Context, flood: bool, seconds: float) -> tuple[dict, list[float], 
         vehicle = gcs.wait_vehicle(START_TIMEOUT_S)
         if flood:
             flooder = subprocess.Popen([sys.executable, "-m", "benchmarks.flood_sender", f"{vehicle[0]}:{vehicle[1]}",
-                                        str(FLOOD_PER_S), f"{seconds:g}"], cwd=ROOT, stdout=subprocess.PIPE, text=True)
+                                        str(FLOOD_PER_S), f"{seconds:g}", str(FLOOD_PORTS)], cwd=ROOT, stdout=subprocess.PIPE, text=True)
         deadline = time.monotonic() + seconds + EXIT_GRACE_S
         index = 0
         while daemon.poll() is None and time.monotonic() < deadline:
@@ -109,7 +110,8 @@ def run(ctx: Context) -> list[Figure]:
         prefix = "flood" if flood else "noflood"
         load = open("/proc/loadavg").read().split()[0] if os.path.exists("/proc/loadavg") else "?"
         how = (f"`autopilot run --guidance circle` {seconds:g} s against `simulator run`"
-               + (f", {FLOOD_PER_S} datagrams/s from benchmarks/flood_sender.py" if flood else ", no flood"))
+               + (f", {FLOOD_PER_S} datagrams/s from benchmarks/flood_sender.py on {FLOOD_PORTS} port(s)"
+                  if flood else ", no flood"))
         note = f"load average {load} after the run" + (f"; {sent}" if sent else "")
         link = report.get("mavlink") or {}
         ctx.log(f"  {prefix}: lateness p99 {report['tick_lateness_p99_ms']:.3f} ms, overruns {report['overruns']}, "

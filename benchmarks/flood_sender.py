@@ -1,9 +1,9 @@
-"""`python -m benchmarks.flood_sender HOST:PORT RATE SECONDS`: the flood of the ground-link issue,
+"""`python -m benchmarks.flood_sender HOST:PORT RATE SECONDS [PORTS]`: the flood of the ground-link issue,
 from a process of its own (so it does not share the measuring process's interpreter lock).
 
 A third random bytes, a third random valid messages (commands with random parameters, parameter
 requests and sets, set-current), a third mission abuse (counts, items out of order, clears),
-from one UDP port, paced in batches every 10 ms. Loopback only: the target must be 127.x.
+from one UDP port (or PORTS of them, in turn), paced in batches every 10 ms. Loopback only: the target must be 127.x.
 """
 from __future__ import annotations
 
@@ -52,15 +52,20 @@ def _pool(rng: random.Random) -> list[bytes]:
 
 
 def main(argv=None) -> int:
-    target, rate, seconds = (argv or sys.argv[1:])[:3]
+    args = list(argv or sys.argv[1:])
+    target, rate, seconds = args[:3]
+    ports = int(args[3]) if len(args) > 3 else 1
     host, port = target.rsplit(":", 1)
     if not host.startswith("127."):
         print("flood_sender: loopback targets only", file=sys.stderr)
         return 2
     rate, seconds = float(rate), float(seconds)
     pool = _pool(random.Random(1))
-    sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
-    sock.bind(("127.0.0.1", 0))
+    socks = []
+    for _ in range(ports):
+        sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        sock.bind(("127.0.0.1", 0))
+        socks.append(sock)
     address = (host, int(port))
     per_batch = max(1, round(rate * 0.01))
     sent, i = 0, 0
@@ -69,7 +74,7 @@ def main(argv=None) -> int:
     while (now := time.monotonic()) - start < seconds:
         for _ in range(per_batch):
             try:
-                sock.sendto(pool[i], address)
+                socks[i % ports].sendto(pool[i], address)
                 sent += 1
             except OSError:
                 pass

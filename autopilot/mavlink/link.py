@@ -106,7 +106,7 @@ class RxBudget:
     """Datagrams parsed per second: from one source, and from all untrusted sources together."""
 
     peer_per_s: float = 200.0
-    total_per_s: float = 1000.0
+    total_per_s: float = 300.0
 
 
 @dataclass
