@@ -24,6 +24,7 @@ from __future__ import annotations
 import logging
 import math
 import os
+import sys
 import threading
 from collections import deque
 from dataclasses import replace
@@ -48,6 +49,7 @@ from autopilot.runtime.clock import MonotonicClock
 from autopilot.runtime.latency import SensorToCommandLatency
 from autopilot.runtime.loop import FixedRateLoop, Task, divisor_rate
 from autopilot.runtime.mailbox import Mailbox
+from autopilot.runtime.process import remove_orphaned_temporaries
 from autopilot.runtime.sdnotify import SystemdNotifier
 from autopilot.runtime.supervisor import assess
 from drivers.can_bus import open_bus
@@ -66,6 +68,8 @@ CAN_FAULT = "can: send failed"
 CONTROL_FAULT = "control: non-finite demand"
 
 
+STATE_FILES = ("mission.json", "params.json", "signing.json")
+LINK_SWITCH_INTERVAL_S = 0.0005
 START_MODES = {"hold": None, "station_keeping": Mode.LOITER, "circle": Mode.CIRCLE}
 MANUAL_TIMEOUT_S = 1.0  # sticks older than this count as released
 CAPACITY_CLEAR_S = 1.0  # a beyond-capacity episode ends after this long within capacity
@@ -95,6 +99,8 @@ def state_dir(cfg) -> Path:
 
 class Daemon:
     def __init__(self, cfg, clock=None, guidance: str | None = None):
+        for name in STATE_FILES:  # a kill during a save leaves its temporary file behind
+            remove_orphaned_temporaries(state_dir(cfg) / name)
         self.params_store = ParamStore(state_dir(cfg))
         cfg = apply_stored(cfg, self.params_store.load())  # values set over MAVLink survive restarts
         self.cfg = cfg
@@ -138,7 +144,8 @@ class Daemon:
                                 first_fix=cfg.gnss.origin == "first_fix" and cfg.gnss.source != "zenoh")
         self.mission_store = MissionStore(state_dir(cfg))
         self.navigator = Navigator(self.frame, mission_settings(cfg))
-        self.navigator.mission = self.mission_store.load()
+        # Loaded through the upload's checks: a mission an upload would refuse is set aside.
+        self.navigator.mission, mission_problem = self.mission_store.load_checked(self._limits(), self.frame.distance_m)
         self.armed = False
         self.mode_log: deque[dict] = deque(maxlen=1000)  # {"t_s", "mode", "armed", "why"}
         self.reached: deque[int] = deque(maxlen=1000)  # mission items reached, in order (the latest 1000)
@@ -152,6 +159,8 @@ class Daemon:
         self._manual = _ManualMap(cfg)
         self.snapshots: Mailbox = Mailbox()
         self.requests, self.events = v.Inbox(), v.Inbox()
+        if mission_problem:
+            self._say(4, mission_problem)
         # The ground link first: a bad endpoint or signing key fails here with a clear error,
         # before Zenoh and CAN threads exist that would keep a failed start from exiting.
         self.ground = self._open_ground_link() if cfg.mavlink.endpoints else None
@@ -173,17 +182,28 @@ class Daemon:
         if self.navigator.mission:
             log.info("stored mission: %d items (%s)", len(self.navigator.mission), self.mission_store.path)
 
+    def _limits(self) -> Limits:
+        mc = self.cfg.mission
+        return Limits(mc.max_items, mc.max_range_m, mc.max_speed_mps)
+
     def _open_ground_link(self):
-        from autopilot.mavlink.link import MavlinkLink, load_signing_key
+        from autopilot.mavlink.link import MavlinkLink, RxBudget, load_signing_key
         from autopilot.mavlink.mission_protocol import MissionServer
         from autopilot.mavlink.params import ParamServer
         from autopilot.mavlink.server import GroundLink
+        from autopilot.mavlink.signing import SigningStore
 
         m = self.cfg.mavlink
+        # A busy link thread keeps the interpreter until the switch interval (5 ms by default) when
+        # the loop wakes: under a flood that was the loop's lateness. 0.5 ms bounds that wait.
+        sys.setswitchinterval(LINK_SWITCH_INTERVAL_S)
         key = load_signing_key(os.path.expanduser(m.signing_key_file)) if m.signing_key_file else None
-        link = MavlinkLink(list(m.endpoints), m.system_id, m.component_id, signing_key=key)
+        signing_store = SigningStore(state_dir(self.cfg)) if key else None
+        link = MavlinkLink(list(m.endpoints), m.system_id, m.component_id, signing_key=key,
+                           signing_streams=signing_store.load() if signing_store else None,
+                           rx_budget=RxBudget(m.peer_rx_per_s, m.rx_total_per_s), gcs_system_id=m.gcs_system_id)
         mc = self.cfg.mission
-        mission = MissionServer(self.navigator.mission, Limits(mc.max_items, mc.max_range_m, mc.max_speed_mps),
+        mission = MissionServer(self.navigator.mission, self._limits(),
                                 save=self.mission_store.save, distance_m=self.frame.distance_m,
                                 home_item=self._home_item, on_change=lambda items: self.requests.put(v.NewMission(tuple(items))),
                                 item_timeout_s=mc.item_timeout_s, retries=mc.item_retries)
@@ -192,7 +212,7 @@ class Daemon:
         log.info("MAVLink: system %d component %d, %s%s", m.system_id, m.component_id, ", ".join(m.endpoints),
                  ", signing on" if key else "")
         return GroundLink(self.cfg, link, self.frame, mission, params, self.snapshots, self.requests,
-                          self.events, self.clock)
+                          self.events, self.clock, signing_store=signing_store)
 
     def _home_item(self):
         home = self.navigator.home_xy
@@ -382,8 +402,8 @@ class Daemon:
             self.navigator.set_mission(list(r.items), nav, now_s)
             log.info("mission replaced: %d items", len(r.items))
         elif isinstance(r, v.SetMissionCurrent):
-            self.navigator.set_current(r.seq, nav, now_s)
-            self._say(6, f"mission: current item {r.seq}")
+            if self.navigator.set_current(r.seq, nav, now_s):  # the running item again: nothing to do
+                self._say(6, f"mission: current item {r.seq}")
         elif isinstance(r, v.GuidedTarget):
             if self.navigator.mode == Mode.GUIDED and nav is not None:
                 self.navigator.guided_target(r.x_n_m, r.y_e_m, r.psi_rad, nav, now_s)
@@ -441,25 +461,21 @@ class Daemon:
             self._say(6, f"Mode {mode.name} ({why})")
 
     def _retune(self, cfg, key: str) -> None:
-        """A parameter set over MAVLink: live gains go into the running controller."""
-        section, name = key.split(".")
+        """A parameter set over MAVLink, between ticks: every running object takes what it uses
+        from the new configuration (PX4's updateParams()); the supervisor reads self.cfg each tick."""
         self.cfg = cfg
-        controller = self.pipeline.controller if self.pipeline else None
-        if section == "robust" and controller is not None and hasattr(controller, "p"):
-            controller.p = cfg.robust
-        elif section in ("controller", "pid") and controller is not None and hasattr(controller, name):
-            setattr(controller, name, float(getattr(getattr(cfg, section), name)))
-        elif section == "mission":
-            self.navigator.settings = mission_settings(cfg)
-        elif key.startswith("mavlink.gcs"):
-            self.gcs_failsafe.timeout_s, self.gcs_failsafe.action = (cfg.mavlink.gcs_timeout_s,
-                                                                     cfg.mavlink.gcs_failsafe_action)
-        elif key.startswith("failsafe.batt"):
-            f = cfg.failsafe
-            self.battery_failsafe.threshold_v, self.battery_failsafe.timer_s = f.batt_voltage_v, f.batt_timer_s
-            self.battery_failsafe.action = f.batt_action
-        if self.ground is not None:
-            self.ground.cfg = cfg
+        for part in (self.pipeline, self.navigator, self.gcs_failsafe, self.battery_failsafe, self.ground):
+            if part is not None:
+                part.update_params(cfg)
+
+    def params_in_use(self) -> dict:
+        """The live parameters as the running objects hold them (what the parameter test checks)."""
+        used = {"failsafe.sensor_timeout_s": self.cfg.failsafe.sensor_timeout_s,
+                "esc.status_timeout_s": self.cfg.esc.status_timeout_s}
+        for part in (self.pipeline, self.navigator, self.gcs_failsafe, self.battery_failsafe, self.ground):
+            if part is not None:
+                used.update(part.params_in_use())
+        return used
 
     def _check_gcs(self, now_s: float, nav) -> None:
         if self.ground is None:
@@ -702,6 +718,7 @@ class Daemon:
             "mavlink": None if self.ground is None else self.ground.counters(), **self.latency.summary(),
             "beyond_capacity_ticks": self.beyond_capacity_ticks, "beyond_capacity_episodes": self.capacity_episodes,
             **self._battery_fields(),
+            "params_in_use": self.params_in_use(),
         }
 
     def _battery_fields(self) -> dict:
