@@ -205,9 +205,10 @@ def build_parser() -> argparse.ArgumentParser:
                                "separate processes run Experiment I's circle")
     demo.add_argument("--duration", type=float, default=120.0, help="seconds of circle (default 120)")
     demo.add_argument("--out", type=Path, default=Path("out/demo"), help="where report.json and the plot go")
-    demo.add_argument("--sensors", choices=("zenoh", "nmea", "nmea_udp", "ubx"), default="zenoh",
+    demo.add_argument("--sensors", choices=("zenoh", "nmea", "nmea_udp", "ubx", "mavlink"), default="zenoh",
                       help="the wire of the simulator's position and heading: Zenoh JSON (default), NMEA 0183 "
-                           "on a pseudo-terminal, NMEA over UDP, or u-blox UBX on a pseudo-terminal")
+                           "on a pseudo-terminal, NMEA over UDP, u-blox UBX on a pseudo-terminal, or MAVLink "
+                           "ODOMETRY as from motion capture")
     _add_config_arguments(demo)
     demo.set_defaults(handler=_run_demo)
 

@@ -327,8 +327,9 @@ class GnssConfig:
 
     source: str = param("zenoh", "", "the wire: zenoh (JSON samples in local metres, from the "
                         "simulator or a custom bridge), nmea_serial or nmea_udp (NMEA 0183 GGA/RMC), "
-                        "ubx_serial (u-blox NAV-PVT)",
-                        choices=("zenoh", "nmea_serial", "nmea_udp", "ubx_serial"))
+                        "ubx_serial (u-blox NAV-PVT), mavlink (ODOMETRY, VISION_POSITION_ESTIMATE, "
+                        "ATT_POS_MOCAP or GPS_INPUT on the ground link: motion capture, a companion computer)",
+                        choices=("zenoh", "nmea_serial", "nmea_udp", "ubx_serial", "mavlink"))
     device: str = param("/dev/ttyACM0", "", "serial device of the receiver (a udev symlink such as "
                         "/dev/gnss0 survives replugging); the simulator creates a pseudo-terminal there")
     baud_bps: int = param(115200, "bit/s", "serial bit rate", ge=300, le=4000000)
@@ -340,6 +341,9 @@ class GnssConfig:
                            "sample is stamped at its arrival time less this", ge=0, le=1)
     uere_m: float = param(1.0, "m", "user equivalent range error: NMEA's horizontal accuracy is "
                           "HDOP times this (about 0.01 for RTK fixed, 1-3 for a plain receiver)", gt=0, le=100)
+    mavlink_system_id: int = param(0, "", "mavlink: the system whose position messages count (0: any "
+                                   "other than this vessel; with signing on, only signed ones count)",
+                                   ge=0, le=255)
     origin: str = param("config", "", "the local frame's origin: config (mavlink.origin_lat_deg / "
                         "_lon_deg) or first_fix (the first good fix of an NMEA or UBX receiver, as ArduPilot "
                         "sets its EKF origin: a mission on any lake works without editing the config)",
@@ -355,7 +359,8 @@ class HeadingConfig:
 
     source: str = param("zenoh", "", "the wire: zenoh (JSON), nmea (HDT or THS from a gyrocompass or "
                         "dual-antenna receiver, on the gnss wire), ubx (NAV-RELPOSNED of a moving-base "
-                        "pair, on the gnss wire)", choices=("zenoh", "nmea", "ubx"))
+                        "pair, on the gnss wire), mavlink (the yaw of ODOMETRY, VISION_POSITION_ESTIMATE, "
+                        "ATT_POS_MOCAP or GPS_INPUT)", choices=("zenoh", "nmea", "ubx", "mavlink"))
     min_rate_hz: float = param(5.0, "Hz", "the slowest the heading may come: none for two of its "
                                "periods (and at least failsafe.sensor_timeout_s) is a stale-sensor fault",
                                gt=0, le=1000)
@@ -491,6 +496,9 @@ class SimulatorConfig:
     rate_hz: float = param(200.0, "Hz", "real-time plant loop rate", gt=0, le=1000)
     truth_rate_hz: float = param(50.0, "Hz", "rate of the ground-truth samples it publishes",
                                  gt=0, le=1000)
+    odometry_to: str = param("127.0.0.1:14560", "", "gnss.source = mavlink: where it sends its pose as "
+                             "MAVLink ODOMETRY, as a motion-capture system would (HOST:PORT; the daemon "
+                             "listens there with a udpin endpoint in mavlink.endpoints)")
     nmea_decimals: int = param(7, "", "decimals of minutes in the NMEA positions it sends: 4, a common "
                                "default, is 0.19 m; 7 (u-blox high precision) is 0.2 mm", ge=1, le=8)
     battery_capacity_ah: float = param(5.0, "Ah", "simulator truth: capacity of the battery the "
@@ -719,10 +727,6 @@ class _Layers:
                                                                           "defaults")
                     raise ConfigError(_prefix(source, spec.key, f"[{i}]" if matrix else "")
                                       + f"expected a list of {m} numbers, got {len(row)}")
-        heading, gnss = self.values["heading.source"], self.values["gnss.source"]
-        if heading != "zenoh" and not gnss.startswith(heading):  # the heading shares the gnss wire
-            raise ConfigError(_prefix(self.origin.get("heading.source", "defaults"), "heading.source", "")
-                              + f"{heading!r} is read from the gnss wire, but gnss.source is {gnss!r}")
         self._check_node_ids()
         self._check_state_dir()
         self._check_battery()
@@ -771,6 +775,12 @@ def _cross_checks(values: Mapping[str, Any]) -> Iterator[tuple[str, str, str]]:
     """(key, the key it depends on, why) for each value its neighbours rule out: ranges alone
     cannot say that a timeout shorter than two ticks is never met."""
     two_ticks_s = 2.0 / values["loop.rate_hz"]
+    heading, gnss = values["heading.source"], values["gnss.source"]
+    if heading in ("nmea", "ubx") and not gnss.startswith(heading):  # it shares the gnss wire
+        yield ("heading.source", "gnss.source", f"{heading!r} is read from the gnss wire, but gnss.source is {gnss!r}")
+    if "mavlink" in (heading, gnss) and not values["mavlink.endpoints"]:
+        key = "gnss.source" if gnss == "mavlink" else "heading.source"
+        yield (key, "mavlink.endpoints", "'mavlink' is read on the ground link, but mavlink.endpoints is empty")
     if values["mission.cruise_speed_mps"] > values["mission.max_speed_mps"]:
         yield ("mission.cruise_speed_mps", "mission.max_speed_mps", f"expected at most mission.max_speed_mps "
                f"({values['mission.max_speed_mps']:g}), got {values['mission.cruise_speed_mps']!r}")

@@ -31,7 +31,7 @@ def sensor_timeouts_s(cfg) -> dict[str, float]:
 def open_wire_source(cfg, frame, intake, clock) -> ByteSource | None:
     """The serial or UDP backend gnss.source names (not yet started), or None for zenoh."""
     g = cfg.gnss
-    if g.source == "zenoh":
+    if g.source in ("zenoh", "mavlink"):  # (mavlink: the ground link feeds the intake)
         return None
     sensors = ("position", "heading") if g.source.startswith(cfg.heading.source) else ("position",)
     if g.source.startswith("nmea"):

@@ -135,7 +135,7 @@ class Simulator:
 
     def close(self) -> None:
         if self.wire is not None:
-            self.wire.wire.close()
+            self.wire.close()
         self.publisher.close()
         self.bus.shutdown()
         self.session.close()

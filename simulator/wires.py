@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import errno
 import logging
+import math
 import os
 import socket
 from pathlib import Path
@@ -91,6 +92,9 @@ class NmeaSensors:
     def report(self) -> dict:
         return {**self.wire.describe(), "bytes_tx": self.wire.bytes_tx, "bytes_dropped": self.wire.bytes_dropped}
 
+    def close(self) -> None:
+        self.wire.close()
+
 
 class UbxSensors(NmeaSensors):
     """NAV-PVT (1e-7 deg, the wire's precision; hAcc 10 mm, RTK fixed) and NAV-RELPOSNED."""
@@ -108,11 +112,57 @@ class UbxSensors(NmeaSensors):
             self.wire.write(encode_nav_relposned(psi_rad))
 
 
+class MocapSensors:
+    """A motion-capture system: the true pose as MAVLink ODOMETRY (local NED, which is the daemon's
+    local frame), with the configured noise and its 1 cm / 0.3 degree accuracy in the covariance."""
+
+    with_heading = True
+
+    def __init__(self, address: str, system_id: int):
+        from autopilot.mavlink.link import mavlink  # MAVLink 2, the dialect the daemon speaks (ODOMETRY is v2)
+
+        host, port = address.rsplit(":", 1)
+        self.address, self._to = address, (host, int(port))
+        self._sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        self.mav = mavlink.MAVLink(None, srcSystem=system_id or 42, srcComponent=197)  # VISUAL_INERTIAL_ODOMETRY
+        self.sent = self.send_errors = 0
+        self._fix: tuple[float, float] | None = None
+        log.info("sensors as MAVLink ODOMETRY to %s", address)
+
+    def fix(self, utc_s: float, x_n_m: float, y_e_m: float) -> None:
+        self._fix = (x_n_m, y_e_m)  # sent with the next heading: one pose message, as a mocap sends
+
+    def heading(self, psi_rad: float) -> None:
+        if self._fix is None:
+            return
+        x, y = self._fix
+        cov = [0.0] * 21
+        cov[0] = cov[6] = 0.01 ** 2
+        cov[20] = math.radians(0.3) ** 2
+        q = [math.cos(psi_rad / 2), 0.0, 0.0, math.sin(psi_rad / 2)]
+        nan21 = [math.nan] + [0.0] * 20
+        msg = self.mav.odometry_encode(0, 1, 12, x, y, 0.0, q, math.nan, math.nan, math.nan, math.nan, math.nan,
+                                       math.nan, cov, nan21, 0, 0, 100)  # frame LOCAL_NED, child BODY_FRD
+        try:
+            self._sock.sendto(msg.pack(self.mav), self._to)
+            self.sent += 1
+        except OSError:  # nobody listening yet
+            self.send_errors += 1
+
+    def report(self) -> dict:
+        return {"kind": "mavlink", "to": self.address, "odometry_sent": self.sent, "send_errors": self.send_errors}
+
+    def close(self) -> None:
+        self._sock.close()
+
+
 def open_sensor_wire(cfg, frame) -> NmeaSensors | None:
     """What gnss.source asks the daemon to read, spoken by the simulator; None for zenoh."""
     g = cfg.gnss
     if g.source == "zenoh":
         return None
+    if g.source == "mavlink":
+        return MocapSensors(cfg.simulator.odometry_to, g.mavlink_system_id)
     if g.source == "ubx_serial":
         return UbxSensors(PtyWire(g.device), frame, 7, with_heading=cfg.heading.source == "ubx")
     wire = PtyWire(g.device) if g.source == "nmea_serial" else UdpWire(g.udp_host, g.udp_port)

@@ -1,6 +1,7 @@
 """Hardware-in-the-loop through the sensors' real wires: the simulator speaks NMEA 0183 on a
-pseudo-terminal or over UDP, or u-blox UBX on a pseudo-terminal, and the daemon parses it
-(pyserial, pynmea2, pyubx2), both as processes."""
+pseudo-terminal or over UDP, u-blox UBX on a pseudo-terminal, or MAVLink ODOMETRY as a
+motion-capture system does, and the daemon parses it (pyserial, pynmea2, pyubx2, pymavlink), both
+as processes."""
 from __future__ import annotations
 
 import json
@@ -18,12 +19,15 @@ UERE = "gnss.uere_m=0.0167"
 
 
 def _wires(tmp_path):
-    return {"nmea_serial": [f"gnss.device={tmp_path / 'gnss.pty'}", "heading.source=nmea", UERE],
+    mocap_port = free_udp_port()
+    return {"mavlink": ["heading.source=mavlink", f"simulator.odometry_to=127.0.0.1:{mocap_port}",
+                        f'mavlink.endpoints=["udpin:127.0.0.1:{mocap_port}", "udpout:127.0.0.1:{free_udp_port()}"]'],
+            "nmea_serial": [f"gnss.device={tmp_path / 'gnss.pty'}", "heading.source=nmea", UERE],
             "nmea_udp": [f"gnss.udp_port={free_udp_port()}", "heading.source=nmea", UERE],
             "ubx_serial": [f"gnss.device={tmp_path / 'gnss.pty'}", "heading.source=ubx"]}
 
 
-@pytest.mark.parametrize("source", ["nmea_serial", "nmea_udp", "ubx_serial"])
+@pytest.mark.parametrize("source", ["nmea_serial", "nmea_udp", "ubx_serial", "mavlink"])
 def test_the_circle_over_a_sensor_wire(tmp_path, source):
     report = tmp_path / "report.json"
     extra = [f"gnss.source={source}", *_wires(tmp_path)[source]]
@@ -39,7 +43,7 @@ def test_the_circle_over_a_sensor_wire(tmp_path, source):
         assert errors and max(errors) < 1.0 and sum(errors) / len(errors) < 0.3  # as over Zenoh
         seen = bench.telemetry.samples[-1]
         wire = seen["sensor_wire"]
-        assert wire["connected"] and wire["positions"] > 1000 and wire["headings"] > 1000, wire
+        assert wire.get("connected", True) and wire["positions"] > 1000 and wire["headings"] > 1000, wire
         assert not wire.get("bad_checksum") and not wire.get("unparseable"), wire
         assert stop(bench.daemon, signal.SIGINT) == 0
         summary = json.loads(report.read_text())

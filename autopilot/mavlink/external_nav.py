@@ -116,3 +116,30 @@ class ExternalNavDecoder:
         return out
 
 
+
+
+class ExternalNavSource:
+    """The ground link's side: which sender counts, and the decoded samples into the sensor front
+    end (drivers/sensor_intake.py). With signing on, only signed messages count: a position is as
+    much a command to the vessel as a waypoint is."""
+
+    def __init__(self, decoder: ExternalNavDecoder, intake, sensors: tuple[str, ...], *, system_id: int = 0,
+                 signing: bool = False):
+        self.decoder, self.intake, self.sensors = decoder, intake, tuple(sensors)
+        self.system_id, self.signing = int(system_id), bool(signing)
+        self.refused = Counter()
+
+    def on_message(self, msg, signed: bool, now_s: float) -> None:
+        if self.signing and not signed:
+            self.refused["unsigned (signing on)"] += 1
+            return
+        if self.system_id and msg.get_srcSystem() != self.system_id:
+            self.refused["another system"] += 1
+            return
+        for sensor, sample in self.decoder.decode(msg, now_s):
+            if sensor in self.sensors:
+                self.intake.offer(sensor, sample)
+
+    def counters(self) -> dict:
+        return {"source": "mavlink", **{k: v for k, v in self.decoder.counters.items() if v},
+                **{f"refused: {k}": v for k, v in self.refused.items()}}

@@ -23,6 +23,7 @@ from dataclasses import replace
 
 from autopilot.mavlink import commands, telemetry
 from autopilot.mavlink.failures import FailureCounter
+from autopilot.mavlink.external_nav import MESSAGES as EXTERNAL_NAV_MESSAGES
 from autopilot.mavlink.link import MavlinkLink, Received, mavlink as mv
 from autopilot.mavlink.mission_protocol import MissionServer, Out
 from autopilot.mavlink.params import ParamServer
@@ -52,6 +53,7 @@ class GroundLink:
                  snapshots: Mailbox, requests: Inbox, events: Inbox, clock, signing_store=None):
         self.cfg, self.link, self.frame = cfg, link, frame
         self.signing_store = signing_store  # keeps the streams' timestamps across restarts
+        self.external_nav = None  # an ExternalNavSource where position or heading come over MAVLink
         self._signing_saved_s = -math.inf
         self._answers = KeyedBuckets(cfg.mavlink.answers_per_s, cfg.mavlink.answers_per_s)
         self._param_lists = KeyedBuckets(PARAM_LISTS_PER_S, 2.0)
@@ -173,6 +175,8 @@ class GroundLink:
             self.requests.put(ManualSticks(now_s, *(max(-1.0, min(1.0, v / 1000.0)) for v in values)))
         elif name == "MISSION_ACK":
             pass  # the end of a download: nothing to do
+        elif name in EXTERNAL_NAV_MESSAGES and self.external_nav is not None:
+            self.external_nav.on_message(msg, rec.signed, now_s)
         else:
             self.ignored[f"unhandled {name}"] += 1
 

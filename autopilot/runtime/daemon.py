@@ -211,8 +211,22 @@ class Daemon:
                              on_change=lambda cfg, key: self.requests.put(v.NewConfig(cfg, key)))
         log.info("MAVLink: system %d component %d, %s%s", m.system_id, m.component_id, ", ".join(m.endpoints),
                  ", signing on" if key else "")
-        return GroundLink(self.cfg, link, self.frame, mission, params, self.snapshots, self.requests,
-                          self.events, self.clock, signing_store=signing_store)
+        ground = GroundLink(self.cfg, link, self.frame, mission, params, self.snapshots, self.requests,
+                            self.events, self.clock, signing_store=signing_store)
+        ground.external_nav = self._external_nav(key is not None)
+        return ground
+
+    def _external_nav(self, signing: bool):
+        """Position and heading from MAVLink (motion capture, a companion computer), where configured."""
+        sensors = tuple(s for s, source in (("position", self.cfg.gnss.source), ("heading", self.cfg.heading.source))
+                        if source == "mavlink")
+        if not sensors:
+            return None
+        from autopilot.mavlink.external_nav import ExternalNavDecoder, ExternalNavSource
+
+        decoder = ExternalNavDecoder(self.frame, delay_s=self.cfg.gnss.delay_s)
+        return ExternalNavSource(decoder, self.intake, sensors, system_id=self.cfg.gnss.mavlink_system_id,
+                                 signing=signing)
 
     def _home_item(self):
         home = self.navigator.home_xy
@@ -632,7 +646,7 @@ class Daemon:
             "sensor_samples_rx": self.intake.samples_received,
             "sensor_samples_malformed": self.subscriber.malformed,
             "sensor_samples_rejected": self.intake.rejected_by_kind(),
-            "sensor_wire": None if self.wire is None else self.wire.counters(),
+            "sensor_wire": self._wire_counters(),
             "estimator": self._estimator_summary(now_s), "can_frames_rx": self.driver.frames_rx,
             "can_bad_frames": self.driver.bad_frames, "can_send_errors": self.driver.send_errors,
             "esc_foreign_status": sum(dict(self.driver.foreign_esc_status).values()),
@@ -644,6 +658,12 @@ class Daemon:
     def _current_faults(self) -> list[str]:
         return (list(self._active_faults) + ([CAN_FAULT] if self._can_fault else [])
                 + ([CONTROL_FAULT] if self._control_fault else []))
+
+    def _wire_counters(self) -> dict | None:
+        if self.wire is not None:
+            return self.wire.counters()
+        nav = self.ground.external_nav if self.ground is not None else None
+        return None if nav is None else nav.counters()
 
     def _estimator_summary(self, now_s: float) -> dict | None:
         """Innovations, test ratios, ages of the last accepted samples, rejections and resets."""
@@ -708,7 +728,7 @@ class Daemon:
             "sensor_samples_malformed": self.subscriber.malformed,
             "sensor_samples_rejected": self.intake.rejected_by_kind(),
             "sensor_source": self.cfg.gnss.source, "heading_source": self.cfg.heading.source,
-            "sensor_wire": None if self.wire is None else self.wire.counters(),
+            "sensor_wire": self._wire_counters(),
             "estimator": self._estimator_summary(self.clock.now_s()),
             "estimator_events": list(self.estimator_events), "faults": self.faults,
             "warnings": sorted(self.warnings), "state": self.state, "guidance": self.guidance_name,

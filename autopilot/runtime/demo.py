@@ -99,15 +99,21 @@ def demo_mission(duration_s: float) -> list[MissionItem]:
 NMEA_UERE_M = 0.0167
 
 
-def sensor_overrides(sensors: str, out_dir: Path) -> list[str]:
-    """--set values that put the simulator's position and heading on the named wire."""
+def sensor_setup(sensors: str, out_dir: Path) -> tuple[list[str], list[str]]:
+    """(--set values, extra daemon MAVLink endpoints) that put the simulator's position and
+    heading on the named wire."""
+    state = out_dir / "state"
     if sensors == "zenoh":
-        return []
+        return [], []
+    if sensors == "mavlink":  # a motion-capture system: ODOMETRY into a udpin endpoint of the daemon's
+        port = _free_udp_port()
+        return (["gnss.source=mavlink", "heading.source=mavlink", f"simulator.odometry_to=127.0.0.1:{port}"],
+                [f"udpin:127.0.0.1:{port}"])
     if sensors == "ubx":  # NAV-PVT reports its own accuracy: no UERE to choose
-        return ["gnss.source=ubx_serial", f"gnss.device={out_dir / 'state' / 'gnss.pty'}", "heading.source=ubx"]
-    wire = {"nmea": ["gnss.source=nmea_serial", f"gnss.device={out_dir / 'state' / 'gnss.pty'}"],
+        return ["gnss.source=ubx_serial", f"gnss.device={state / 'gnss.pty'}", "heading.source=ubx"], []
+    wire = {"nmea": ["gnss.source=nmea_serial", f"gnss.device={state / 'gnss.pty'}"],
             "nmea_udp": ["gnss.source=nmea_udp", f"gnss.udp_port={_free_udp_port()}"]}[sensors]
-    return [*wire, "heading.source=nmea", f"gnss.uere_m={NMEA_UERE_M}"]
+    return [*wire, "heading.source=nmea", f"gnss.uere_m={NMEA_UERE_M}"], []
 
 
 def run_demo(duration_s: float, out_dir: Path, config: Path | None, overrides: list[str],
@@ -115,9 +121,11 @@ def run_demo(duration_s: float, out_dir: Path, config: Path | None, overrides: l
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
     gcs_port = _free_udp_port()
-    overrides = [*sensor_overrides(sensors, out_dir), *overrides]  # the user's own --set win
+    sensor_sets, sensor_endpoints = sensor_setup(sensors, out_dir)
+    overrides = [*sensor_sets, *overrides]  # the user's own --set win
     cfg = load_config(config, overrides=overrides)
-    endpoints = [*cfg.mavlink.endpoints, f"udpout:127.0.0.1:{gcs_port}"]  # QGroundControl's, and the demo's own
+    # QGroundControl's, a motion-capture input where --sensors mavlink, and the demo's own.
+    endpoints = [*cfg.mavlink.endpoints, *sensor_endpoints, f"udpout:127.0.0.1:{gcs_port}"]
     demo_sets = [f"mavlink.endpoints={json.dumps(endpoints)}", f"storage.state_dir={out_dir / 'state'}"]
     common = (["--config", str(config)] if config else []) + [a for o in [*overrides, *demo_sets] for a in ("--set", o)]
     session = open_session(connect=[cfg.link.sensor_endpoint, cfg.link.telemetry_endpoint])
