@@ -210,6 +210,11 @@ class EstimatorConfig:
     gate_sigma: float = param(5.0, "", "innovation gate in standard deviations: a position or heading "
                               "sample further from the estimate than this is rejected (EKF2's default)",
                               ge=1, le=100)
+    gate_floor_m: float = param(0.5, "m", "a position sample closer than this to the estimate is never "
+                                "a glitch, however sure the filter is (its covariance is only as honest as "
+                                "its tuning)", ge=0, le=100)
+    gate_floor_rad: float = param(0.35, "rad", "a heading closer than this to the estimate is never a "
+                                  "glitch", ge=0, le=3.2)
     glitch_reset_s: float = param(5.0, "s", "samples that have disagreed with the estimate for this "
                                   "long, with none accepted, are believed: the estimate is reset to them",
                                   gt=0, le=600)

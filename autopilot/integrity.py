@@ -5,8 +5,13 @@ the experiments and the daemon drive it unchanged) and does what PX4 EKF2's inno
 ArduPilot's GPS glitch handling do:
 
 - Each position and heading sample is gated on its normalised innovation. The test ratio is
-  innovation^2 / (gate_sigma^2 (P + R)) on the worse axis, P the predicted variance and R the
-  measurement's; above 1 the sample is rejected, counted and never fused.
+  innovation^2 / max(gate_sigma^2 (P + R), floor^2) on the worse axis, P the predicted variance
+  and R the measurement's; above 1 the sample is rejected, counted and never fused. The floor
+  (gate_floor_m, gate_floor_rad) is there because the filters' covariances are only as honest
+  as their tuning: a filter tuned with little process noise (configs/realistic.toml) is
+  overconfident while its model is wrong (thrust x0.7 before the gains are learned), and a bare
+  5-sigma gate then rejected good fixes, dead-reckoned on the wrong model, rejected more and
+  reset 30 times in 400 s (1.2 m instead of 0.035 m).
 - A run of rejections is a glitch episode, with an event when it starts and when it ends.
 - When a channel's samples have disagreed for `glitch_reset_s` with none accepted, they are
   believed: the estimate is reset to them, with an event (a real jump, such as an RTK fix that
@@ -34,6 +39,8 @@ class GateSettings:
     position_std_m: float  # measurement noise the gate assumes (the filter's own R)
     heading_std_rad: float
     gate_sigma: float = 5.0  # EKF2's default position gate
+    gate_floor_m: float = 0.5  # never a glitch closer than this to the prediction
+    gate_floor_rad: float = 0.35
     glitch_reset_s: float = 5.0
     max_speed_mps: float = 5.0
     max_yaw_rate_radps: float = 3.0
@@ -42,7 +49,8 @@ class GateSettings:
 def gate_settings(estimator_cfg) -> GateSettings:
     c = estimator_cfg
     return GateSettings(position_std_m=c.position_std_m, heading_std_rad=c.heading_std_rad,
-                        gate_sigma=c.gate_sigma, glitch_reset_s=c.glitch_reset_s,
+                        gate_sigma=c.gate_sigma, gate_floor_m=c.gate_floor_m, gate_floor_rad=c.gate_floor_rad,
+                        glitch_reset_s=c.glitch_reset_s,
                         max_speed_mps=c.max_speed_mps, max_yaw_rate_radps=c.max_yaw_rate_radps)
 
 
@@ -148,6 +156,8 @@ class CheckedEstimator:
         self.inner = inner
         self.settings = settings
         self._gate2 = settings.gate_sigma ** 2
+        self._floor_m2 = settings.gate_floor_m ** 2
+        self._floor_rad2 = settings.gate_floor_rad ** 2
         self._r_pos_m2 = settings.position_std_m ** 2
         self._r_psi_rad2 = settings.heading_std_rad ** 2
         self._takes_input = hasattr(inner, "set_input")
@@ -186,7 +196,8 @@ class CheckedEstimator:
         vx, vy, _ = self.inner.pose_variances()
         ix, iy = x_n_m - px, y_e_m - py
         r = std_m * std_m if std_m > 0.0 and std_m < math.inf else self._r_pos_m2
-        ratio = max(ix * ix / (vx + r), iy * iy / (vy + r)) / self._gate2
+        g2, floor2 = self._gate2, self._floor_m2
+        ratio = max(ix * ix / max(g2 * (vx + r), floor2), iy * iy / max(g2 * (vy + r), floor2))
         ch.innovation, ch.test_ratio = (ix, iy), ratio
         if ratio <= 1.0:  # NaN (a broken covariance) fails this too
             self.inner.update_position(t_s, x_n_m, y_e_m, std_m)
@@ -210,7 +221,7 @@ class CheckedEstimator:
         x, y, psi_state = self.inner.pose()
         innovation = wrap_angle_rad(psi_rad - psi_state)
         r = std_rad * std_rad if std_rad > 0.0 and std_rad < math.inf else self._r_psi_rad2
-        ratio = innovation * innovation / (self.inner.pose_variances()[2] + r) / self._gate2
+        ratio = innovation * innovation / max(self._gate2 * (self.inner.pose_variances()[2] + r), self._floor_rad2)
         ch.innovation, ch.test_ratio = (innovation,), ratio
         if ratio <= 1.0:
             self.inner.update_heading(t_s, psi_rad, std_rad)

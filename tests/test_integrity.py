@@ -181,11 +181,20 @@ def test_an_inconsistent_state_is_reset_and_never_returned(corrupt):
 def test_the_reported_accuracy_is_the_measurement_noise(kind):
     """A fix 0.3 m off is a glitch for a receiver claiming 1 cm, and fine for one claiming 10 cm."""
     for std_m, accepted in ((0.01, False), (0.1, True), (math.nan, False)):
-        est = _checked(kind)
+        est = _checked(kind, gate_floor_m=0.0)  # the sigma gate alone
         _run(est, 0.0, 2.0)
         x, y, _ = _track(2.0)
         assert est.update_position(2.0, x + 0.3, y, std_m) is accepted
         assert (est.position.test_ratio <= 1.0) is accepted
+
+
+@pytest.mark.parametrize("offset_m, accepted", [(0.45, True), (0.6, False)])
+def test_the_floor_keeps_an_overconfident_filter_from_rejecting_plausible_fixes(offset_m, accepted):
+    """However small P + R, a fix within gate_floor_m (0.5 m) of the prediction is believed."""
+    est = _checked("kalman")
+    _run(est, 0.0, 2.0)
+    x, y, _ = _track(2.0)
+    assert est.update_position(2.0, x + offset_m, y, 0.001) is accepted
 
 
 def test_health_names_what_is_missing():
