@@ -384,13 +384,15 @@ class FailsafeConfig:
                                 "rejected (stamps are the host's CLOCK_MONOTONIC)", ge=0, le=10)
     estimate_timeout_s: float = param(1.0, "s", "FS_EKF_TIMEOUT: no position or heading accepted by "
                                       "the estimator's gates for this long makes the estimate unhealthy "
-                                      "(a fault)", gt=0, le=60)
+                                      "(a fault); never shorter than a sensor's own timeout", gt=0, le=60,
+                                      mavlink="FS_EKF_TIMEOUT")
     estimate_action: str = param("dead_reckon", "", "FS_EKF_ACTION: what an unhealthy estimate does "
                                  "while armed: stop (thrusters at zero) or dead_reckon (station keeping "
                                  "where the estimate went bad, on the prediction, for "
-                                 "failsafe.dead_reckon_s, then stop)", choices=("stop", "dead_reckon"))
+                                 "failsafe.dead_reckon_s, then stop)", choices=("stop", "dead_reckon"),
+                                 mavlink="FS_EKF_ACTION")
     dead_reckon_s: float = param(5.0, "s", "FS_EKF_DR_TIME: longest station keeping on dead reckoning "
-                                 "before the thrusters stop", ge=0, le=60)
+                                 "before the thrusters stop", ge=0, le=60, mavlink="FS_EKF_DR_TIME")
     batt_voltage_v: float = param(0.0, "V", "FS_BATT_VOLTAGE: the battery failsafe triggers when "
                                   "the battery's voltage stays below this for batt_timer_s; it latches "
                                   "until restart and refuses arming. 0: off, the default, since the "

@@ -59,6 +59,12 @@ class SampleIntake:
         self._last_t_s: dict[str, float | None] = dict.fromkeys(mailboxes)
         self._lock = threading.Lock()
 
+    def set_max_age(self, max_age_s: float | dict) -> None:
+        """New sensor timeouts (a parameter set between ticks)."""
+        ages = {s: float(max_age_s[s] if isinstance(max_age_s, dict) else max_age_s) for s in self.mailboxes}
+        with self._lock:
+            self.max_age_s = ages
+
     def offer(self, sensor: str, sample) -> str | None:
         """Check a sample and, if it passes, put it in its mailbox; the rejection reason or None."""
         now_s = self.clock.now_s()

@@ -112,12 +112,8 @@ class Daemon:
         self.faults: list[dict] = []  # episodes: {"t_s", "reason"}
         self.warnings: set[str] = set()
         self.mailboxes = {name: Mailbox() for name in (*SENSORS, "yaw_rate")}
-        self.sensor_timeout_s = sensor_timeouts_s(cfg)
-        self.intake = SampleIntake(self.mailboxes, self.clock, max_age_s=self.sensor_timeout_s,
-                                   max_future_s=cfg.failsafe.max_future_s)
-        # No accepted sample for this long is an unhealthy estimate (never shorter than a sensor's period).
-        self.estimate_timeout_s = max(cfg.failsafe.estimate_timeout_s, self.sensor_timeout_s["position"],
-                                      self.sensor_timeout_s["heading"])
+        self.intake = SampleIntake(self.mailboxes, self.clock, max_future_s=cfg.failsafe.max_future_s)
+        self._set_timeouts(cfg)
         self.notifier = SystemdNotifier()
         self.pipeline: ControlPipeline | None = None
         self.guidance_t0_s: float | None = None  # when the start mode (or the last mode) began
@@ -474,18 +470,30 @@ class Daemon:
         if mode != previous:
             self._say(6, f"Mode {mode.name} ({why})")
 
+    def _set_timeouts(self, cfg) -> None:
+        """Per sensor, how old is stale (and too old to fuse); and how long without an accepted
+        sample the estimate is unhealthy: never shorter than a sensor's own period."""
+        self.sensor_timeout_s = sensor_timeouts_s(cfg)
+        self.intake.set_max_age(self.sensor_timeout_s)
+        self.estimate_timeout_s = max(cfg.failsafe.estimate_timeout_s, self.sensor_timeout_s["position"],
+                                      self.sensor_timeout_s["heading"])
+
     def _retune(self, cfg, key: str) -> None:
         """A parameter set over MAVLink, between ticks: every running object takes what it uses
         from the new configuration (PX4's updateParams()); the supervisor reads self.cfg each tick."""
         self.cfg = cfg
+        self._set_timeouts(cfg)
         for part in (self.pipeline, self.navigator, self.gcs_failsafe, self.battery_failsafe, self.ground):
             if part is not None:
                 part.update_params(cfg)
 
     def params_in_use(self) -> dict:
         """The live parameters as the running objects hold them (what the parameter test checks)."""
-        used = {"failsafe.sensor_timeout_s": self.cfg.failsafe.sensor_timeout_s,
-                "esc.status_timeout_s": self.cfg.esc.status_timeout_s}
+        f = self.cfg.failsafe
+        used = {"failsafe.sensor_timeout_s": min(self.sensor_timeout_s.values()),
+                "esc.status_timeout_s": self.cfg.esc.status_timeout_s,
+                "failsafe.estimate_timeout_s": f.estimate_timeout_s,  # (the floor of self.estimate_timeout_s)
+                "failsafe.estimate_action": f.estimate_action, "failsafe.dead_reckon_s": f.dead_reckon_s}
         for part in (self.pipeline, self.navigator, self.gcs_failsafe, self.battery_failsafe, self.ground):
             if part is not None:
                 used.update(part.params_in_use())
