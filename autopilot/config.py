@@ -292,7 +292,7 @@ class EscConfig:
     """DroneCAN ESCs: shaft speed to esc.RawCommand, and when an ESC counts as silent."""
 
     indices: tuple[int, ...] = param((0, 1, 2, 3), "", "esc.RawCommand array index of each "
-                                     "thruster", ge=0, le=19, per_thruster=True)
+                                     "thruster", ge=0, le=19, per_thruster=True, unique=True)
     full_scale_rps: float = param(100.0, "rps", "shaft speed commanded by RawCommand 8191", gt=0)
     status_timeout_s: float = param(0.5, "s", "an ESC whose esc.Status is older than this is "
                                     "reported silent (at least two loop periods)", ge=0.05, le=5,
@@ -300,8 +300,12 @@ class EscConfig:
     command_timeout_s: float = param(0.5, "s", "a simulated ESC stops its motor when commands "
                                      "stop for this long, as real ESCs do", gt=0)
     status_rate_hz: float = param(20.0, "Hz", "esc.Status rate of each simulated ESC", gt=0, le=100)
-    node_ids: tuple[int, ...] = param((20, 21, 22, 23), "", "DroneCAN node ids of the simulated "
-                                      "ESCs", ge=1, le=127, per_thruster=True)
+    node_ids: tuple[int, ...] = param((20, 21, 22, 23), "", "DroneCAN node id of each thruster's ESC: "
+                                      "esc.Status counts for a thruster only from its node (the simulated "
+                                      "ESCs take these ids)", ge=1, le=127, per_thruster=True, unique=True)
+    battery_node_id: int = param(0, "", "DroneCAN node id of the battery monitor whose "
+                                 "uavcan.equipment.power.BatteryInfo is read; 0: none (the battery is "
+                                 "known from the ESCs' esc.Status only)", ge=0, le=127)
 
 
 @dataclass(frozen=True)
@@ -336,6 +340,10 @@ class GnssConfig:
                            "sample is stamped at its arrival time less this", ge=0, le=1)
     uere_m: float = param(1.0, "m", "user equivalent range error: NMEA's horizontal accuracy is "
                           "HDOP times this (about 0.01 for RTK fixed, 1-3 for a plain receiver)", gt=0, le=100)
+    origin: str = param("config", "", "the local frame's origin: config (mavlink.origin_lat_deg / "
+                        "_lon_deg) or first_fix (the first good fix of an NMEA or UBX receiver, as ArduPilot "
+                        "sets its EKF origin: a mission on any lake works without editing the config)",
+                        choices=("config", "first_fix"))
     min_rate_hz: float = param(5.0, "Hz", "the slowest the receiver may send: no fix for two of its "
                                "periods (and at least failsafe.sensor_timeout_s) is a stale-sensor fault",
                                gt=0, le=1000)
@@ -355,7 +363,8 @@ class HeadingConfig:
 
 @dataclass(frozen=True)
 class FailsafeConfig:
-    """What puts the daemon in its fault state: stale or implausible sensors, an unhealthy estimate."""
+    """What puts the daemon in its fault state: stale or implausible sensors, an unhealthy estimate;
+    and the battery failsafe."""
 
     sensor_timeout_s: float = param(0.5, "s", "a position fix or heading older than this is "
                                     "stale (at least two loop periods): beyond 5 s a dead sensor "
@@ -372,6 +381,18 @@ class FailsafeConfig:
                                  "failsafe.dead_reckon_s, then stop)", choices=("stop", "dead_reckon"))
     dead_reckon_s: float = param(5.0, "s", "FS_EKF_DR_TIME: longest station keeping on dead reckoning "
                                  "before the thrusters stop", ge=0, le=60)
+    batt_voltage_v: float = param(0.0, "V", "FS_BATT_VOLTAGE: the battery failsafe triggers when "
+                                  "the battery's voltage stays below this for batt_timer_s; it latches "
+                                  "until restart and refuses arming. 0: off, the default, since the "
+                                  "threshold belongs to the battery (10.5 V suits the simulator's and a "
+                                  "3S LiPo: 3.5 V a cell)", ge=0, le=100, mavlink="FS_BATT_VOLTAGE")
+    batt_timer_s: float = param(10.0, "s", "FS_BATT_TIMER: how long the voltage must stay below "
+                                "batt_voltage_v, so that a sag under load does not trigger", gt=0, le=600,
+                                mavlink="FS_BATT_TIMER")
+    batt_action: str = param("rtl", "", "FS_BATT_ACTION: what the battery failsafe does while armed: "
+                             "none (warn only), hold (thrusters off), loiter (station keeping where it "
+                             "is), rtl (home, then station keeping)",
+                             choices=("none", "hold", "loiter", "rtl"), mavlink="FS_BATT_ACTION")
 
 
 @dataclass(frozen=True)
@@ -472,6 +493,14 @@ class SimulatorConfig:
                                  gt=0, le=1000)
     nmea_decimals: int = param(7, "", "decimals of minutes in the NMEA positions it sends: 4, a common "
                                "default, is 0.19 m; 7 (u-blox high precision) is 0.2 mm", ge=1, le=8)
+    battery_capacity_ah: float = param(5.0, "Ah", "simulator truth: capacity of the battery the "
+                                       "simulated ESCs draw from (each 2 A per newton of its thrust)", gt=0)
+    battery_full_v: float = param(12.6, "V", "simulator truth: the battery's open-circuit voltage when "
+                                  "full (a 3S LiPo); it falls linearly with the charge used", gt=0, le=100)
+    battery_empty_v: float = param(9.9, "V", "simulator truth: open-circuit voltage with the whole "
+                                   "capacity used (3.3 V a cell); must be below battery_full_v", ge=0, le=100)
+    battery_resistance_ohm: float = param(0.05, "ohm", "simulator truth: internal resistance: the "
+                                          "voltage sags by current x this under load", ge=0, le=10)
 
 
 @dataclass(frozen=True)
@@ -552,7 +581,7 @@ def _range_text(spec: _Spec) -> str:
                                f"each {b}" if b else ""],
              "list of int": [f"length {m['length']}" if m["length"] else "",
                                "one per thruster" if m["per_thruster"] else "",
-                               f"each {b}" if b else ""],
+                               f"each {b}" if b else "", "unique" if m["unique"] else ""],
              "matrix of float": [f"{m['length']} rows" if m["length"] else "",
                                  "one column per thruster" if m["per_thruster"] else ""],
              "list of str": ["non-empty, unique" if m["unique"] else ""]}[spec.kind]
@@ -620,7 +649,10 @@ def _convert(spec: _Spec, v: Any) -> Any:
         n = m["length"]
         if not isinstance(v, (list, tuple)) or (n is not None and len(v) != n):
             raise _Invalid(f"expected a list of {n or ''} integers, got {v!r}".replace("  ", " "))
-        return _each(v, lambda x: _scalar("int", m, x))
+        out = _each(v, lambda x: _scalar("int", m, x))
+        if m["unique"] and len(set(out)) != len(out):
+            raise _Invalid(f"expected a list of unique integers, got {list(out)!r}")
+        return out
     if spec.kind == "matrix of float":
         n = m["length"]
         if not isinstance(v, (list, tuple)) or (n is not None and len(v) != n):
@@ -691,11 +723,48 @@ class _Layers:
         if heading != "zenoh" and not gnss.startswith(heading):  # the heading shares the gnss wire
             raise ConfigError(_prefix(self.origin.get("heading.source", "defaults"), "heading.source", "")
                               + f"{heading!r} is read from the gnss wire, but gnss.source is {gnss!r}")
+        self._check_node_ids()
+        self._check_state_dir()
+        self._check_battery()
         for key, other, why in _cross_checks(self.values):
             source = self.origin.get(key) or self.origin.get(other, "defaults")
             raise ConfigError(_prefix(source, key) + why)
         return Config(**{s: cls(**{sp.name: self.values[k] for k, sp in _SPECS.items()
                                    if sp.section == s}) for s, cls in _SECTIONS.items()})
+
+    def _blame(self, *keys: str) -> tuple[str, str]:
+        """(source, key) of whichever key was set last: the layer that made them clash."""
+        set_keys = [k for k in self.origin if k in keys]
+        key = set_keys[-1] if set_keys else keys[0]
+        return self.origin.get(key, "defaults"), key
+
+    def _check_node_ids(self) -> None:
+        """One node id, one node: the autopilot, each ESC and the battery monitor differ."""
+        own, escs = self.values["can.node_id"], self.values["esc.node_ids"]
+        if own in escs:
+            source, key = self._blame("can.node_id", "esc.node_ids")
+            raise ConfigError(_prefix(source, key) + f"the autopilot's can.node_id {own} is also an ESC's "
+                              f"(esc.node_ids = {list(escs)}): expected node ids that differ")
+        battery = self.values["esc.battery_node_id"]
+        if battery and (battery == own or battery in escs):
+            source, key = self._blame("esc.battery_node_id", "can.node_id", "esc.node_ids")
+            raise ConfigError(_prefix(source, key) + f"esc.battery_node_id {battery} is also "
+                              f"{'the autopilot' if battery == own else 'an ESC'}'s node id: expected node ids "
+                              "that differ")
+
+    def _check_battery(self) -> None:
+        full, empty = self.values["simulator.battery_full_v"], self.values["simulator.battery_empty_v"]
+        if empty >= full:
+            source, key = self._blame("simulator.battery_empty_v", "simulator.battery_full_v")
+            raise ConfigError(_prefix(source, key) + f"expected simulator.battery_empty_v below "
+                              f"simulator.battery_full_v, got {empty:g} V and {full:g} V")
+
+    def _check_state_dir(self) -> None:
+        path = Path(self.values["storage.state_dir"]).expanduser()
+        if path.exists() and not path.is_dir():
+            source = self.origin.get("storage.state_dir", "defaults")
+            raise ConfigError(_prefix(source, "storage.state_dir") + f"expected a folder (or a path to create "
+                              f"one at), but {path} exists and is not a folder")
 
 
 def _cross_checks(values: Mapping[str, Any]) -> Iterator[tuple[str, str, str]]:

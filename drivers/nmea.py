@@ -15,12 +15,13 @@ garbage without a line end), `unparseable`, `unknown` (other talkers' sentences)
 negative HDOP) and `superseded` (an older sentence of a kind that the same read carries again: a
 flood must cost one parse per kind per read, not one per sentence).
 
-The horizontal accuracy is HDOP times the receiver's UERE (gnss.uere_m): NMEA has no better
-figure. A sample is stamped at its arrival time less the receiver's latency (gnss.delay_s).
+The horizontal accuracy is HDOP times the receiver's UERE (gnss.uere_m), NMEA having no better
+figure, combined with the rounding of the sentence's own decimals of minutes. A sample is stamped at its arrival time less the receiver's latency (gnss.delay_s).
 Pure: bytes, arrival times and a LocalFrame in; samples and counters out.
 """
 from __future__ import annotations
 
+import logging
 import math
 from collections import Counter
 from functools import reduce
@@ -35,9 +36,18 @@ MAX_SENTENCE_CHARS = 82  # NMEA 0183: '$' to <LF> inclusive
 # GGA quality indicator -> GPS_FIX_TYPE. 6 (dead reckoning), 7 (manual) and 8 (simulation) are
 # not fixes to steer by; 8 is what a receiver's own simulator mode sends, not ours.
 GGA_FIX = {1: FIX_3D, 2: FIX_DGPS, 3: FIX_3D, 4: FIX_RTK_FIXED, 5: FIX_RTK_FLOAT}
+log = logging.getLogger("autopilot.sensors")
 KINDS = ("sentences", "bad_checksum", "no_checksum", "overlong", "unparseable", "unknown", "no_fix",
          "out_of_range", "superseded", "positions", "headings", "courses")
 RMC_AFTER_GGA_S = 2.0  # RMC gives the position only when no GGA has come for this long
+
+
+def quantisation_std_m(ddmm: str) -> float:
+    """The wire's own rounding as a standard deviation: the last decimal of minutes is 1852 m x
+    10^-decimals (4 decimals: 0.19 m), uniform over one step (step / sqrt 12). A receiver's HDOP
+    knows nothing of it, and on a 1:70 model it can be most of the error."""
+    decimals = len(ddmm) - ddmm.index(".") - 1 if "." in ddmm else 0
+    return 1852.0 * 10.0 ** -decimals / math.sqrt(12.0)
 
 
 def checksum_ok(line: bytes) -> bool | None:
@@ -126,6 +136,8 @@ class NmeaDecoder:
         if not (abs(lat) <= 90.0 and abs(lon) <= 180.0 and msg.lat and msg.lon):
             self.counters["out_of_range"] += 1
             return None
+        if self.frame.first_fix(lat, lon):
+            log.info("local origin set at the first fix: %.7f, %.7f", lat, lon)
         x_n_m, y_e_m = self.frame.to_local(lat, lon)
         self.counters["positions"] += 1
         return "position", PositionFix(t_s, x_n_m, y_e_m, std_m=std_m, fix_type=fix_type, satellites=satellites)
@@ -142,7 +154,8 @@ class NmeaDecoder:
             return None
         self.satellites = int(msg.num_sats) if msg.num_sats else -1
         self.hdop = hdop
-        return self._position(msg, t_s, GGA_FIX[quality], self.satellites, hdop * self.uere_m)
+        return self._position(msg, t_s, GGA_FIX[quality], self.satellites,
+                              math.hypot(hdop * self.uere_m, quantisation_std_m(msg.lat)))
 
     def _rmc(self, msg, t_s: float):
         if msg.status != "A":

@@ -22,9 +22,11 @@ from collections import Counter
 from dataclasses import replace
 
 from autopilot.mavlink import commands, telemetry
+from autopilot.mavlink.failures import FailureCounter
 from autopilot.mavlink.link import MavlinkLink, Received, mavlink as mv
 from autopilot.mavlink.mission_protocol import MissionServer, Out
 from autopilot.mavlink.params import ParamServer
+from autopilot.mavlink.prearm import PrearmTexts
 from autopilot.mavlink.ratelimit import KeyedBuckets
 from autopilot.mission.geo import LocalFrame
 from autopilot.runtime.mailbox import Mailbox
@@ -62,6 +64,8 @@ class GroundLink:
         self.streams = telemetry.Streams(cfg.mavlink.stream_rate_hz)
         self.gcs_last_heard_s: float | None = None  # read by the loop for the GCS failsafe
         self.ignored = Counter()  # why messages went unanswered, by reason
+        self.failures = FailureCounter(log)  # messages that could not be built or sent, by kind
+        self.prearm = PrearmTexts()  # "PreArm: ..." while disarmed and failing, from the snapshot
         self._last_home = None
         self._builders = {  # message id -> (name, fields from a snapshot, or None)
             mv.MAVLINK_MSG_ID_HEARTBEAT: ("heartbeat", telemetry.heartbeat),
@@ -69,6 +73,9 @@ class GroundLink:
             mv.MAVLINK_MSG_ID_MISSION_CURRENT: ("mission_current", telemetry.mission_current),
             mv.MAVLINK_MSG_ID_HOME_POSITION: ("home_position", lambda s: telemetry.home_position(s, self.frame)),
             mv.MAVLINK_MSG_ID_ESC_TELEMETRY_1_TO_4: ("esc_telemetry_1_to_4", telemetry.esc_telemetry),
+            mv.MAVLINK_MSG_ID_BATTERY_STATUS: ("battery_status", telemetry.battery_status),
+            mv.MAVLINK_MSG_ID_GPS_RAW_INT: ("gps_raw_int", lambda s: telemetry.gps_raw_int(s, self.frame)),
+            mv.MAVLINK_MSG_ID_ESTIMATOR_STATUS: ("estimator_status", telemetry.estimator_status),
             mv.MAVLINK_MSG_ID_GLOBAL_POSITION_INT: ("global_position_int",
                                                     lambda s: telemetry.global_position_int(s, self.frame)),
             mv.MAVLINK_MSG_ID_LOCAL_POSITION_NED: ("local_position_ned", telemetry.local_position_ned),
@@ -336,8 +343,18 @@ class GroundLink:
             self._send_message_id(mv.MAVLINK_MSG_ID_HOME_POSITION, snapshot)
         for msg_id in self.streams.due(now_s):
             self._send_message_id(msg_id, snapshot)
+        self.failures.run("prearm_statustext", self._prearm_texts, now_s, snapshot)
+
+    def _prearm_texts(self, now_s: float, snapshot) -> None:
+        for text in self.prearm.due(now_s, snapshot, self.gcs_last_heard_s is not None):
+            self.statustext(mv.MAV_SEVERITY_WARNING, text)
 
     def _send_message_id(self, msg_id: int, s, rec: Received | None = None) -> None:
+        """Build and send one message; a failure is this message's alone (counted, logged once)."""
+        kind = self._builders.get(msg_id, (f"message {msg_id}",))[0]
+        self.failures.run(kind, self._build_and_send, msg_id, s, rec)
+
+    def _build_and_send(self, msg_id: int, s, rec: Received | None) -> None:
         built = self._build(msg_id, s)
         if built is None:
             return
@@ -361,5 +378,6 @@ class GroundLink:
         return {"mavlink_rx": c.messages_rx, "mavlink_tx": c.messages_tx, "mavlink_bad_frames": c.bad_frames,
                 "mavlink_bad_signatures": c.bad_signatures, "mavlink_send_errors": c.send_errors,
                 "mavlink_rx_over_budget": c.rx_over_budget, "mavlink_peers_refused": c.peers_refused,
-                "mavlink_ignored": dict(self.ignored), "mission": dict(self.mission.counters),
+                "mavlink_ignored": dict(self.ignored), "mavlink_stream_errors": dict(self.failures.counts),
+                "mission": dict(self.mission.counters),
                 "params": dict(self.params.counters)}

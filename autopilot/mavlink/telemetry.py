@@ -1,16 +1,22 @@
 """Telemetry messages from a VehicleSnapshot, and the streams that send them at their intervals.
 
 What a ground station needs to draw the vessel: HEARTBEAT (1 Hz), SYS_STATUS, GLOBAL_POSITION_INT,
-LOCAL_POSITION_NED, ATTITUDE, VFR_HUD, ESC_TELEMETRY_1_TO_4, MISSION_CURRENT; HOME_POSITION and
+LOCAL_POSITION_NED, ATTITUDE, VFR_HUD, ESC_TELEMETRY_1_TO_4, MISSION_CURRENT, BATTERY_STATUS, GPS_RAW_INT,
+ESTIMATOR_STATUS; HOME_POSITION and
 AUTOPILOT_VERSION on request. Intervals change with MAV_CMD_SET_MESSAGE_INTERVAL. Pure.
+
+Every builder turns whatever the snapshot holds into encodable fields: a non-finite number goes out
+as its field's "unknown" (autopilot/mavlink/fields.py), never as an exception.
 """
 from __future__ import annotations
 
 import math
 
+from autopilot.mavlink.fields import (INT16_MAX, INT16_MIN, INT32_MAX, INT32_MIN, UINT8_MAX, UINT16_MAX, f32, finite,
+                                      scaled)
 from autopilot.mavlink.link import mavlink as mv
 from autopilot.mission.geo import LocalFrame
-from autopilot.modes import Mode
+from autopilot.modes import Mode, prearm_failures
 from autopilot.vehicle import MISSION_STATE_ACTIVE, VehicleSnapshot
 
 VERSION = (0, 1, 0)
@@ -18,9 +24,12 @@ CAPABILITIES = (mv.MAV_PROTOCOL_CAPABILITY_MISSION_FLOAT | mv.MAV_PROTOCOL_CAPAB
                 | mv.MAV_PROTOCOL_CAPABILITY_COMMAND_INT | mv.MAV_PROTOCOL_CAPABILITY_PARAM_FLOAT
                 | mv.MAV_PROTOCOL_CAPABILITY_MAVLINK2 | mv.MAV_PROTOCOL_CAPABILITY_SET_POSITION_TARGET_LOCAL_NED
                 | mv.MAV_PROTOCOL_CAPABILITY_SET_POSITION_TARGET_GLOBAL_INT)
-# onboard_control_sensors bits: what the vessel has and reports the health of.
+# onboard_control_sensors bits: what the vessel has and reports the health of. PREARM_CHECK is
+# what MAVSDK's health.is_armable and QGroundControl's "Ready to arm" read.
 SENSOR_BITS = {"position": mv.MAV_SYS_STATUS_SENSOR_GPS, "heading": mv.MAV_SYS_STATUS_SENSOR_3D_MAG,
-               "escs": mv.MAV_SYS_STATUS_SENSOR_MOTOR_OUTPUTS, "ahrs": mv.MAV_SYS_STATUS_AHRS}
+               "escs": mv.MAV_SYS_STATUS_SENSOR_MOTOR_OUTPUTS, "ahrs": mv.MAV_SYS_STATUS_AHRS,
+               "prearm": mv.MAV_SYS_STATUS_PREARM_CHECK}
+BATTERY_BIT = mv.MAV_SYS_STATUS_SENSOR_BATTERY  # present only while the battery's voltage is known
 
 
 def _time_boot_ms(s: VehicleSnapshot) -> int:
@@ -45,18 +54,53 @@ def heartbeat(s: VehicleSnapshot) -> dict:
             "custom_mode": int(s.mode), "system_status": status, "mavlink_version": 3}
 
 
-def sys_status(s: VehicleSnapshot, errors_comm: int) -> dict:
-    present = sum(SENSOR_BITS.values())
+def sensor_health(s: VehicleSnapshot) -> int:
+    """The healthy bits of SYS_STATUS. PREARM_CHECK is healthy exactly when an ARM now would be
+    accepted: the same prearm_failures the daemon asks (and always while armed, as MAVLink says)."""
+    h = s.health
     healthy = 0
-    if s.health.sensors_fresh:
-        healthy |= SENSOR_BITS["position"] | SENSOR_BITS["heading"] | SENSOR_BITS["ahrs"]
-    if s.health.escs_alive:
-        healthy |= SENSOR_BITS["escs"]
+    for ok, bit in ((h.position_ok, "position"), (h.heading_ok, "heading"), (h.estimate_ok, "ahrs"),
+                    (h.escs_alive, "escs")):
+        if ok:
+            healthy |= SENSOR_BITS[bit]
+    if s.armed or not prearm_failures(h, s.mode):
+        healthy |= SENSOR_BITS["prearm"]
+    if s.battery is not None and h.battery_ok:
+        healthy |= BATTERY_BIT
+    return healthy
+
+
+def _battery_mv(b) -> int:
+    return UINT16_MAX if b is None else scaled(b.voltage_v, 1000, 0, UINT16_MAX - 1, UINT16_MAX)
+
+
+def _battery_ca(b) -> int:  # -1: not measured (also the value for -0.01 A, as MAVLink has it)
+    return -1 if b is None else scaled(b.current_a, 100, INT16_MIN, INT16_MAX, -1)
+
+
+def _battery_remaining(b) -> int:
+    return -1 if b is None or b.remaining_pct is None else scaled(b.remaining_pct, 1, 0, 100, -1)
+
+
+def sys_status(s: VehicleSnapshot, errors_comm: int) -> dict:
+    present = sum(SENSOR_BITS.values()) | (BATTERY_BIT if s.battery is not None else 0)
+    healthy = sensor_health(s)
     return {"onboard_control_sensors_present": present, "onboard_control_sensors_enabled": present,
-            "onboard_control_sensors_health": healthy, "load": min(1000, int(s.loop_load * 1000)),
-            "voltage_battery": 65535, "current_battery": -1, "battery_remaining": -1, "drop_rate_comm": 0,
+            "onboard_control_sensors_health": healthy, "load": scaled(s.loop_load, 1000, 0, 1000, UINT16_MAX),
+            "voltage_battery": _battery_mv(s.battery), "current_battery": _battery_ca(s.battery),
+            "battery_remaining": _battery_remaining(s.battery), "drop_rate_comm": 0,
             "errors_comm": min(errors_comm, 65535), "errors_count1": 0, "errors_count2": 0, "errors_count3": 0,
             "errors_count4": 0}
+
+
+MAX_LOCAL_M = 2.0e7  # half the Earth's circumference: a local position beyond it is no place
+
+
+def _lat_lon_e7(frame: LocalFrame, x, y) -> tuple[int, int]:
+    if not finite(x, y) or max(abs(x), abs(y)) > MAX_LOCAL_M:
+        return INT32_MAX, INT32_MAX  # unknown, as the messages that define an unknown latitude have it
+    lat, lon = frame.to_global(x, y)
+    return scaled(lat, 1e7, INT32_MIN, INT32_MAX, INT32_MAX), scaled(lon, 1e7, INT32_MIN, INT32_MAX, INT32_MAX)
 
 
 def global_position_int(s: VehicleSnapshot, frame: LocalFrame) -> dict | None:
@@ -65,10 +109,11 @@ def global_position_int(s: VehicleSnapshot, frame: LocalFrame) -> dict | None:
         return None
     x, y, psi = s.eta
     vx, vy, _ = s.eta_dot or (0.0, 0.0, 0.0)
-    lat, lon = frame.to_global(x, y)
-    return {"time_boot_ms": _time_boot_ms(s), "lat": round(lat * 1e7), "lon": round(lon * 1e7), "alt": 0,
-            "relative_alt": 0, "vx": _cm(vx), "vy": _cm(vy), "vz": 0,
-            "hdg": int(round(_heading_deg(psi) * 100)) % 36000}
+    lat, lon = _lat_lon_e7(frame, x, y)
+    hdg = scaled(_heading_deg(psi), 100, 0, 36000, UINT16_MAX)  # UINT16_MAX: unknown, per its definition
+    hdg = 0 if hdg == 36000 else hdg  # 359.996 deg rounds to north
+    return {"time_boot_ms": _time_boot_ms(s), "lat": lat, "lon": lon, "alt": 0,
+            "relative_alt": 0, "vx": _cm(vx), "vy": _cm(vy), "vz": 0, "hdg": hdg}
 
 
 def local_position_ned(s: VehicleSnapshot) -> dict | None:
@@ -76,15 +121,16 @@ def local_position_ned(s: VehicleSnapshot) -> dict | None:
         return None
     x, y, _ = s.eta
     vx, vy, _ = s.eta_dot or (0.0, 0.0, 0.0)
-    return {"time_boot_ms": _time_boot_ms(s), "x": x, "y": y, "z": 0.0, "vx": vx, "vy": vy, "vz": 0.0}
+    return {"time_boot_ms": _time_boot_ms(s), "x": f32(x), "y": f32(y), "z": 0.0, "vx": f32(vx), "vy": f32(vy),
+            "vz": 0.0}
 
 
 def attitude(s: VehicleSnapshot) -> dict | None:
     if s.eta is None:
         return None
     r = (s.eta_dot or (0.0, 0.0, 0.0))[2]
-    return {"time_boot_ms": _time_boot_ms(s), "roll": 0.0, "pitch": 0.0, "yaw": s.eta[2], "rollspeed": 0.0,
-            "pitchspeed": 0.0, "yawspeed": r}
+    return {"time_boot_ms": _time_boot_ms(s), "roll": 0.0, "pitch": 0.0, "yaw": f32(s.eta[2]), "rollspeed": 0.0,
+            "pitchspeed": 0.0, "yawspeed": f32(r)}
 
 
 def vfr_hud(s: VehicleSnapshot) -> dict | None:
@@ -93,31 +139,93 @@ def vfr_hud(s: VehicleSnapshot) -> dict | None:
         return None
     vx, vy, _ = s.eta_dot or (0.0, 0.0, 0.0)
     throttle = 0
-    if s.n_cmd_rps and s.n_limit_rps > 0 and math.isfinite(s.n_limit_rps):
-        throttle = int(min(100.0, 100.0 * max(abs(n) for n in s.n_cmd_rps) / s.n_limit_rps))
-    return {"airspeed": 0.0, "groundspeed": math.hypot(vx, vy), "heading": int(_heading_deg(s.eta[2])) % 360,
-            "throttle": throttle, "alt": 0.0, "climb": 0.0}
+    if s.n_cmd_rps and finite(s.n_limit_rps) and s.n_limit_rps > 0:
+        largest = max(abs(n) if finite(n) else math.nan for n in s.n_cmd_rps)
+        throttle = scaled(100.0 * largest / s.n_limit_rps, 1, 0, 100, UINT16_MAX)
+    heading = math.floor(_heading_deg(s.eta[2])) if finite(_heading_deg(s.eta[2])) else math.nan
+    return {"airspeed": 0.0, "groundspeed": f32(math.hypot(vx, vy) if finite(vx, vy) else math.nan),
+            "heading": scaled(heading, 1, 0, 359, INT16_MAX), "throttle": throttle, "alt": 0.0, "climb": 0.0}
 
 
-def _heading_deg(psi_rad: float) -> float:
-    return math.degrees(psi_rad) % 360.0
+def _heading_deg(psi_rad) -> float:
+    return math.degrees(psi_rad) % 360.0 if finite(psi_rad) else math.nan
 
 
-def _cm(v_mps: float) -> int:
-    return max(-32768, min(32767, round(v_mps * 100)))
+def _cm(v_mps) -> int:  # int16 cm/s; INT16_MAX for unknown (the field defines none)
+    return scaled(v_mps, 100, INT16_MIN, INT16_MAX, INT16_MAX)
+
+
+_NO_ESC = object()  # a slot beyond the vessel's thrusters: zeros, as ArduPilot sends
 
 
 def esc_telemetry(s: VehicleSnapshot) -> dict | None:
-    """ESC_TELEMETRY_1_TO_4 for the first four ESCs (ArduPilot's message for DroneCAN ESCs)."""
+    """ESC_TELEMETRY_1_TO_4 for the first four ESCs (ArduPilot's message for DroneCAN ESCs). An ESC
+    never heard, or a value not finite, is unknown: the field type's largest value (the message
+    defines none)."""
     if not s.escs:
         return None
-    four = (list(s.escs) + [None] * 4)[:4]
-    return {"temperature": [0 if e is None else max(0, min(255, round(e.temperature_k - 273.15))) for e in four],
-            "voltage": [0 if e is None else max(0, min(65535, round(e.voltage_v * 100))) for e in four],
-            "current": [0 if e is None else max(0, min(65535, round(abs(e.current_a) * 100))) for e in four],
+    four = (list(s.escs) + [_NO_ESC] * 4)[:4]
+
+    def each(get, scale, high):
+        return [0 if e is _NO_ESC else high if e is None else scaled(get(e), scale, 0, high, high) for e in four]
+
+    return {"temperature": each(lambda e: e.temperature_k - 273.15, 1, UINT8_MAX),
+            "voltage": each(lambda e: e.voltage_v, 100, UINT16_MAX),
+            "current": each(lambda e: abs(e.current_a), 100, UINT16_MAX),
             "totalcurrent": [0, 0, 0, 0],
-            "rpm": [0 if e is None else max(0, min(65535, abs(e.rpm))) for e in four],
+            "rpm": each(lambda e: abs(e.rpm), 1, UINT16_MAX),
             "count": [0, 0, 0, 0]}
+
+
+def battery_status(s: VehicleSnapshot) -> dict | None:
+    """BATTERY_STATUS of the one battery the ESCs share; None while nothing says what it is. No cell
+    voltages are measured: the whole battery's voltage goes in cell 0, the rest are UINT16_MAX."""
+    b = s.battery
+    if b is None:
+        return None
+    total_mv = _battery_mv(b)
+    cells = [total_mv] + [UINT16_MAX] * 9
+    if total_mv == UINT16_MAX - 1:  # beyond 65.534 V: the rest in cell 1, as the field's definition says
+        cells[1] = scaled(b.voltage_v * 1000 - (UINT16_MAX - 1), 1, 0, UINT16_MAX - 1, UINT16_MAX)
+    if not s.health.battery_ok:
+        charge_state = mv.MAV_BATTERY_CHARGE_STATE_LOW
+    else:
+        charge_state = mv.MAV_BATTERY_CHARGE_STATE_OK
+    return {"id": 0, "battery_function": mv.MAV_BATTERY_FUNCTION_ALL, "type": mv.MAV_BATTERY_TYPE_UNKNOWN,
+            "temperature": scaled(b.temperature_k - 273.15, 100, INT16_MIN, INT16_MAX - 1, INT16_MAX),
+            "voltages": cells, "current_battery": _battery_ca(b), "current_consumed": -1, "energy_consumed": -1,
+            "battery_remaining": _battery_remaining(b), "time_remaining": 0, "charge_state": charge_state,
+            "voltages_ext": [0, 0, 0, 0], "mode": 0, "fault_bitmask": 0}
+
+
+def gps_raw_int(s: VehicleSnapshot, frame: LocalFrame) -> dict | None:
+    """The receiver's own latest fix (not the estimate): fix type, satellites, accuracy."""
+    g = s.gnss
+    if g is None:
+        return None
+    lat, lon = _lat_lon_e7(frame, g.x_n_m, g.y_e_m)
+    return {"time_usec": _time_boot_ms(s) * 1000, "fix_type": int(g.fix_type), "lat": lat, "lon": lon, "alt": 0,
+            "eph": UINT16_MAX, "epv": UINT16_MAX, "vel": UINT16_MAX, "cog": UINT16_MAX,
+            "satellites_visible": g.satellites if 0 <= g.satellites < UINT8_MAX else UINT8_MAX,
+            "h_acc": scaled(g.std_m, 1000, 0, 2 ** 32 - 2, 0)}  # uint32 mm; 0 is its "unknown"
+
+
+def estimator_status(s: VehicleSnapshot) -> dict | None:
+    """The gates as EKF2 reports them: test ratios (above 1: rejected) and flags; a glitch sets
+    ESTIMATOR_GPS_GLITCH, as ground stations expect."""
+    e = s.estimator
+    if e is None:
+        return None
+    flags = 0
+    if e.healthy:
+        flags |= (mv.ESTIMATOR_ATTITUDE | mv.ESTIMATOR_VELOCITY_HORIZ | mv.ESTIMATOR_POS_HORIZ_REL
+                  | mv.ESTIMATOR_POS_HORIZ_ABS | mv.ESTIMATOR_PRED_POS_HORIZ_REL | mv.ESTIMATOR_PRED_POS_HORIZ_ABS)
+    if e.position_glitch:
+        flags |= mv.ESTIMATOR_GPS_GLITCH
+    return {"time_usec": _time_boot_ms(s) * 1000, "flags": flags, "vel_ratio": math.nan,
+            "pos_horiz_ratio": f32(e.position_test_ratio), "pos_vert_ratio": math.nan,
+            "mag_ratio": f32(e.heading_test_ratio), "hagl_ratio": math.nan, "tas_ratio": math.nan,
+            "pos_horiz_accuracy": math.nan, "pos_vert_accuracy": math.nan}
 
 
 def mission_current(s: VehicleSnapshot) -> dict:
@@ -129,9 +237,9 @@ def mission_current(s: VehicleSnapshot) -> dict:
 def home_position(s: VehicleSnapshot, frame: LocalFrame) -> dict | None:
     if s.home_xy is None:
         return None
-    lat, lon = frame.to_global(*s.home_xy)
-    return {"latitude": round(lat * 1e7), "longitude": round(lon * 1e7), "altitude": 0, "x": s.home_xy[0],
-            "y": s.home_xy[1], "z": 0.0, "q": [1.0, 0.0, 0.0, 0.0], "approach_x": 0.0, "approach_y": 0.0,
+    lat, lon = _lat_lon_e7(frame, *s.home_xy)
+    return {"latitude": lat, "longitude": lon, "altitude": 0, "x": f32(s.home_xy[0]),
+            "y": f32(s.home_xy[1]), "z": 0.0, "q": [1.0, 0.0, 0.0, 0.0], "approach_x": 0.0, "approach_y": 0.0,
             "approach_z": 0.0, "time_usec": 0}
 
 
@@ -152,6 +260,8 @@ class Streams:
                           mv.MAVLINK_MSG_ID_GLOBAL_POSITION_INT: fast, mv.MAVLINK_MSG_ID_LOCAL_POSITION_NED: fast,
                           mv.MAVLINK_MSG_ID_ATTITUDE: fast, mv.MAVLINK_MSG_ID_VFR_HUD: fast,
                           mv.MAVLINK_MSG_ID_ESC_TELEMETRY_1_TO_4: 1.0, mv.MAVLINK_MSG_ID_MISSION_CURRENT: 1.0,
+                          mv.MAVLINK_MSG_ID_BATTERY_STATUS: 1.0, mv.MAVLINK_MSG_ID_GPS_RAW_INT: 1.0,
+                          mv.MAVLINK_MSG_ID_ESTIMATOR_STATUS: 1.0,
                           mv.MAVLINK_MSG_ID_HOME_POSITION: 0.0}  # 0: only on request
         self.interval_s = dict(self.default_s)
         self._next_s: dict[int, float] = {}

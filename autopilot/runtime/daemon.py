@@ -34,6 +34,7 @@ import numpy as np
 
 from autopilot import vehicle as v
 from autopilot.allocation import NonFiniteDemand, PseudoInverseAllocator, saturate, thrust_to_shaft_speed
+from autopilot.battery import BatteryFailsafe, battery_reading
 from autopilot.controllers import ESTIMATORS, estimator_for, make_controller
 from autopilot.integrity import make_checked_estimator
 from autopilot.mavlink.params import ParamStore, apply_stored
@@ -139,7 +140,8 @@ class Daemon:
         self._fresh_t_s: list[float] = []  # stamps of the samples this tick's command answers
         self.loop: FixedRateLoop | None = None
         # Vehicle state: armed, mode, home, mission; and the link to ground stations.
-        self.frame = LocalFrame(cfg.mavlink.origin_lat_deg, cfg.mavlink.origin_lon_deg)
+        self.frame = LocalFrame(cfg.mavlink.origin_lat_deg, cfg.mavlink.origin_lon_deg,
+                                first_fix=cfg.gnss.origin == "first_fix" and cfg.gnss.source != "zenoh")
         self.mission_store = MissionStore(state_dir(cfg))
         self.navigator = Navigator(self.frame, mission_settings(cfg))
         # Loaded through the upload's checks: a mission an upload would refuse is set aside.
@@ -148,6 +150,9 @@ class Daemon:
         self.mode_log: deque[dict] = deque(maxlen=1000)  # {"t_s", "mode", "armed", "why"}
         self.reached: deque[int] = deque(maxlen=1000)  # mission items reached, in order (the latest 1000)
         self.gcs_failsafe = GcsFailsafe(cfg.mavlink.gcs_timeout_s, cfg.mavlink.gcs_failsafe_action)
+        self.battery_failsafe = BatteryFailsafe(cfg.failsafe.batt_voltage_v, cfg.failsafe.batt_timer_s,
+                                                cfg.failsafe.batt_action)
+        self._battery = None  # this tick's BatteryReading (None: unknown)
         self._health = VehicleHealth(sensors_fresh=False, escs_alive=False)
         self._sticks: v.ManualSticks | None = None
         self._start_mode: Mode | None = None  # autopilot.guidance's mode, until it could arm
@@ -168,7 +173,8 @@ class Daemon:
             self.wire = open_wire_source(cfg, self.frame, self.intake, self.clock)
             self.telemetry = Publisher(self.session, cfg.link.vessel_id)
             self.driver = ThrusterDriver(open_bus(cfg.can, role="autopilot"), cfg.can.node_id, cfg.esc.indices,
-                                         cfg.esc.full_scale_rps, self.clock)
+                                         cfg.esc.full_scale_rps, self.clock, esc_node_ids=cfg.esc.node_ids,
+                                         battery_node_id=cfg.esc.battery_node_id)
         except BaseException:
             # Whatever opened must close, or its threads keep a failed start from exiting.
             self.close()
@@ -241,10 +247,12 @@ class Daemon:
                                      faults=tuple(health.faults), warnings=tuple(health.warnings),
                                      position_ok=estimate is not None and not estimate.position_glitch,
                                      heading_ok=estimate is not None and not estimate.heading_glitch,
-                                     estimate_ok=estimate is not None and estimate.ok)
+                                     estimate_ok=estimate is not None and estimate.ok,
+                                     battery_ok=not self.battery_failsafe.triggered)
         self._apply_requests(now_s, nav)
         self._auto_start(now_s, nav)
         self._check_gcs(now_s, nav)
+        self._check_battery(now_s, nav)
         beyond_capacity = False
         if estimate is None:
             self._command_zero(FAULT if self.state != WAITING else WAITING)
@@ -456,7 +464,7 @@ class Daemon:
         """A parameter set over MAVLink, between ticks: every running object takes what it uses
         from the new configuration (PX4's updateParams()); the supervisor reads self.cfg each tick."""
         self.cfg = cfg
-        for part in (self.pipeline, self.navigator, self.gcs_failsafe, self.ground):
+        for part in (self.pipeline, self.navigator, self.gcs_failsafe, self.battery_failsafe, self.ground):
             if part is not None:
                 part.update_params(cfg)
 
@@ -464,7 +472,7 @@ class Daemon:
         """The live parameters as the running objects hold them (what the parameter test checks)."""
         used = {"failsafe.sensor_timeout_s": self.cfg.failsafe.sensor_timeout_s,
                 "esc.status_timeout_s": self.cfg.esc.status_timeout_s}
-        for part in (self.pipeline, self.navigator, self.gcs_failsafe, self.ground):
+        for part in (self.pipeline, self.navigator, self.gcs_failsafe, self.battery_failsafe, self.ground):
             if part is not None:
                 used.update(part.params_in_use())
         return used
@@ -483,6 +491,23 @@ class Daemon:
         self._say(2, f"Failsafe: GCS lost, {self.cfg.mavlink.gcs_failsafe_action}")
         if mode != self.navigator.mode:
             self._set_mode(mode, now_s, nav, "GCS failsafe")
+
+    def _check_battery(self, now_s: float, nav) -> None:
+        """The battery from this tick's ESC status (or monitor), and its failsafe (autopilot/battery.py)."""
+        self._battery = battery_reading([m.get() for m in self.driver.esc_status], self.driver.battery.get(), now_s,
+                                        self.cfg.esc.status_timeout_s)
+        voltage_v = math.nan if self._battery is None else self._battery.voltage_v
+        if not self.battery_failsafe.check(now_s, voltage_v):
+            return
+        action = self.battery_failsafe.action
+        self._health = replace(self._health, battery_ok=False)
+        self.faults.append({"t_s": now_s, "reason": "battery low"})
+        log.error("FAILSAFE: battery %.2f V below %.2f V for %.1f s: %s", voltage_v,
+                  self.battery_failsafe.threshold_v, self.battery_failsafe.timer_s, action)
+        self._say(2, f"Failsafe: battery low {voltage_v:.2f} V, {action}")
+        mode = self.battery_failsafe.mode()
+        if self.armed and mode is not None and mode != self.navigator.mode:
+            self._set_mode(mode, now_s, nav, "battery failsafe")
 
     # -- what the link sees ------------------------------------------------------------------
     def _say(self, severity: int, text: str) -> None:
@@ -521,7 +546,22 @@ class Daemon:
             home_xy=nav_.home_xy, mission_seq=nav_.mission_seq if total else 0, mission_total=total,
             mission_state=state, n_cmd_rps=tuple(float(x) for x in self._last["n_rps"]),
             n_limit_rps=min(self.cfg.plant.max_shaft_speed_rps, self.cfg.esc.full_scale_rps),
-            escs=self._esc_readings(now_s), loop_load=self._loop_load()), now_s)
+            escs=self._esc_readings(now_s), loop_load=self._loop_load(), battery=self._battery,
+            gnss=self._gnss_reading(now_s), estimator=self._estimator_reading(now_s)), now_s)
+
+    def _gnss_reading(self, now_s: float):
+        fix, received_s = self.mailboxes["position"].get()
+        if fix is None:
+            return None
+        return v.GnssReading(now_s - received_s, fix.x_n_m, fix.y_e_m, fix.fix_type, fix.satellites, fix.std_m)
+
+    def _estimator_reading(self, now_s: float):
+        if self.pipeline is None:
+            return None
+        est = self.pipeline.estimator
+        health = est.health(now_s, self.estimate_timeout_s)
+        return v.EstimatorReading(health.ok, est.position.test_ratio, est.heading.test_ratio,
+                                  health.position_glitch, health.heading_glitch)
 
     def _esc_readings(self, now_s: float):
         readings = []
@@ -595,7 +635,8 @@ class Daemon:
             "sensor_wire": None if self.wire is None else self.wire.counters(),
             "estimator": self._estimator_summary(now_s), "can_frames_rx": self.driver.frames_rx,
             "can_bad_frames": self.driver.bad_frames, "can_send_errors": self.driver.send_errors,
-            "armed": self.armed, "mode": self.navigator.mode.name, "mission_seq": self.navigator.mission_seq,
+            "esc_foreign_status": sum(dict(self.driver.foreign_esc_status).values()),
+            **self._battery_fields(), "armed": self.armed, "mode": self.navigator.mode.name, "mission_seq": self.navigator.mission_seq,
             "mission_items": len(self.navigator.mission), "mission_finished": self.navigator.mission_finished,
             "reached": list(self.reached)[-20:], "leg": type(leg).__name__ if leg is not None else None,
             "leg_t0_s": getattr(leg, "t0_s", None)})
@@ -660,7 +701,9 @@ class Daemon:
             "tick_lateness_p50_ms": stats["lateness_ms_p50"], "tick_lateness_p99_ms": stats["lateness_ms_p99"],
             "tick_lateness_max_ms": stats["lateness_ms_max"], "can_frames_tx": self.driver.frames_tx,
             "can_frames_rx": self.driver.frames_rx, "can_bad_frames": self.driver.bad_frames,
-            "can_bad_frame_kinds": {k: v for k, v in self.driver.reassembler.counters.items() if v and k != "decoded"},
+            "can_bad_frame_kinds": self.driver.bad_frame_kinds(),
+            "esc_foreign_status": {str(node): n for node, n in dict(self.driver.foreign_esc_status).items()},
+            "battery_foreign_info": {str(node): n for node, n in dict(self.driver.foreign_battery_info).items()},
             "can_send_errors": self.driver.send_errors, "sensor_samples_rx": self.intake.samples_received,
             "sensor_samples_malformed": self.subscriber.malformed,
             "sensor_samples_rejected": self.intake.rejected_by_kind(),
@@ -674,8 +717,15 @@ class Daemon:
             "modes": list(self.mode_log), "reached": list(self.reached), "mission_items": len(self.navigator.mission),
             "mavlink": None if self.ground is None else self.ground.counters(), **self.latency.summary(),
             "beyond_capacity_ticks": self.beyond_capacity_ticks, "beyond_capacity_episodes": self.capacity_episodes,
+            **self._battery_fields(),
             "params_in_use": self.params_in_use(),
         }
+
+    def _battery_fields(self) -> dict:
+        b = self._battery
+        return {"battery_v": None if b is None else b.voltage_v, "battery_a": None if b is None else b.current_a,
+                "battery_source": None if b is None else b.source,
+                "battery_failsafe": self.battery_failsafe.triggered}
 
     def close(self) -> None:
         """Close whatever is open (also a half-opened start)."""
