@@ -119,6 +119,7 @@ class Daemon:
         self.guidance_t0_s: float | None = None  # when the start mode (or the last mode) began
         self._used = {name: None for name in SENSORS}  # the sample objects already fed in
         self._active_faults: tuple[str, ...] = ()
+        self._announced = False  # the active faults were said (the wait for the first samples is not)
         self._sensor_fault = False  # last tick's sensors were stale or rejected: restart the estimator
         self._dead_reckon_since_s: float | None = None  # when the estimate went unhealthy
         self._dead_reckon_eta: np.ndarray | None = None  # where station keeping holds meanwhile
@@ -614,11 +615,14 @@ class Daemon:
                                else "thrusters stopped")
                 log.error("FAULT: %s: %s", reason, consequence)
                 self.events.put(v.StatusText(2, f"Fault: {reason}: {consequence}"))
-        if self._active_faults and not health.faults and self.pipeline is not None:
-            cleared = ("Estimate healthy again" if all(f.startswith("estimate") for f in self._active_faults)
+        announced = self._active_faults if self._announced else ()
+        if announced and not health.faults:
+            cleared = ("Estimate healthy again" if all(f.startswith("estimate") for f in announced)
                        else "Sensors fresh again")
             log.warning("%s", cleared)
             self.events.put(v.StatusText(5, cleared))
+        # (Waiting for the first samples was never announced, so its end is not news either.)
+        self._announced = bool(health.faults) and (self._announced or self.pipeline is not None)
         self._active_faults = health.faults
         for warning in set(health.warnings) - self.warnings:
             log.warning("%s", warning)
