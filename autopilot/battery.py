@@ -54,6 +54,14 @@ class BatteryFailsafe:
     triggered: bool = False
     _low_since_s: float | None = field(default=None, repr=False)
 
+    def update_params(self, cfg) -> None:
+        f = cfg.failsafe
+        self.threshold_v, self.timer_s, self.action = f.batt_voltage_v, f.batt_timer_s, f.batt_action
+
+    def params_in_use(self) -> dict:
+        return {"failsafe.batt_voltage_v": self.threshold_v, "failsafe.batt_timer_s": self.timer_s,
+                "failsafe.batt_action": self.action}
+
     def check(self, now_s: float, voltage_v: float) -> bool:
         if self.triggered or self.threshold_v <= 0:
             return False

@@ -30,10 +30,10 @@ def sensor_timeouts_s(cfg) -> dict[str, float]:
 
 
 def open_wire_source(cfg, frame, intake, clock) -> ByteSource | None:
-    """The serial or UDP backend gnss.source names (not yet started), or None for zenoh and dronecan."""
+    """The serial or UDP backend gnss.source names (not yet started); None for zenoh, mavlink, dronecan."""
     g = cfg.gnss
-    if g.source in ("zenoh", "dronecan"):
-        return None
+    if g.source in ("zenoh", "mavlink", "dronecan"):  # mavlink: the ground link feeds the intake;
+        return None                                    # dronecan: the thruster bus (drivers/dronecan_sensors.py)
     sensors = ("position", "heading") if g.source.startswith(cfg.heading.source) else ("position",)
     if g.source.startswith("nmea"):
         decoder = NmeaDecoder(frame, uere_m=g.uere_m, delay_s=g.delay_s)

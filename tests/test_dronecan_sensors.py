@@ -321,8 +321,10 @@ def test_a_failing_sensor_backend_is_counted_and_the_esc_status_still_arrives():
 
 
 def test_the_demos_dronecan_settings_are_a_valid_config(tmp_path):
-    from autopilot.runtime.demo import sensor_overrides
+    from autopilot.runtime.demo import sensor_setup
 
-    cfg = load_config(overrides=sensor_overrides("dronecan", tmp_path))
+    overrides, endpoints = sensor_setup("dronecan", tmp_path)
+    cfg = load_config(overrides=overrides)
+    assert endpoints == []  # the module is on the CAN bus, not the ground link
     assert (cfg.gnss.source, cfg.heading.source, cfg.heading.mag_std_rad) == ("dronecan", "dronecan_mag",
                                                                             cfg.estimator.heading_std_rad)

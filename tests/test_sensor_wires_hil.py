@@ -1,7 +1,7 @@
 """Hardware-in-the-loop through the sensors' real wires: the simulator speaks NMEA 0183 on a
-pseudo-terminal or over UDP, u-blox UBX on a pseudo-terminal, or DroneCAN Fix2 and
-MagneticFieldStrength2 on the thruster bus, and the daemon parses it (pyserial, pynmea2, pyubx2,
-its own DroneCAN codec), both as processes."""
+pseudo-terminal or over UDP, u-blox UBX on a pseudo-terminal, MAVLink ODOMETRY as a motion-capture
+system does, or DroneCAN Fix2 and MagneticFieldStrength2 on the thruster bus, and the daemon parses
+it (pyserial, pynmea2, pyubx2, pymavlink, its own DroneCAN codec), both as processes."""
 from __future__ import annotations
 
 import json
@@ -21,6 +21,7 @@ UERE = "gnss.uere_m=0.0167"
 def _cases(tmp_path):
     """case -> (gnss.source, heading.source, the rest of its settings)."""
     pty = f"gnss.device={tmp_path / 'gnss.pty'}"
+    mocap_port = free_udp_port()
     # A compass 12 degrees to port with offsets and a 4.5 degree declination: the simulator adds
     # what the daemon is told to remove, so a wrong sign anywhere shows as a heading error.
     compass = ["heading.mag_std_rad=0.005", "heading.declination_deg=4.5", "heading.mount_yaw_deg=-12",
@@ -28,13 +29,16 @@ def _cases(tmp_path):
     return {"nmea_serial": ("nmea_serial", "nmea", [pty, UERE]),
             "nmea_udp": ("nmea_udp", "nmea", [f"gnss.udp_port={free_udp_port()}", UERE]),
             "ubx_serial": ("ubx_serial", "ubx", [pty]),
+            "mavlink": ("mavlink", "mavlink", [f"simulator.odometry_to=127.0.0.1:{mocap_port}",
+                                               f'mavlink.endpoints=["udpin:127.0.0.1:{mocap_port}", '
+                                               f'"udpout:127.0.0.1:{free_udp_port()}"]']),
             "dronecan": ("dronecan", "dronecan_mag", compass),
             "dronecan_ahrs": ("dronecan", "dronecan_ahrs", ["heading.mount_yaw_deg=90"]),
             # A CAN compass beside a serial receiver: the heading is not on the gnss wire.
             "nmea_serial+dronecan_mag": ("nmea_serial", "dronecan_mag", [pty, UERE, *compass])}
 
 
-@pytest.mark.parametrize("case", ["nmea_serial", "nmea_udp", "ubx_serial", "dronecan", "dronecan_ahrs",
+@pytest.mark.parametrize("case", ["nmea_serial", "nmea_udp", "ubx_serial", "mavlink", "dronecan", "dronecan_ahrs",
                                   "nmea_serial+dronecan_mag"])
 def test_the_circle_over_a_sensor_wire(tmp_path, case):
     source, heading_source, settings = _cases(tmp_path)[case]
@@ -61,7 +65,8 @@ def test_the_circle_over_a_sensor_wire(tmp_path, case):
         seen = bench.telemetry.samples[-1]
         wire = seen["sensor_wire"]
         heading_wire = seen["can_sensors"] if heading_source.startswith("dronecan") else wire
-        assert wire["connected"] and wire["positions"] > 1000 and heading_wire["headings"] > 1000, (wire, heading_wire)
+        assert wire.get("connected", True) and wire["positions"] > 1000 and heading_wire["headings"] > 1000, \
+            (wire, heading_wire)
         assert not wire.get("bad_checksum") and not wire.get("unparseable"), wire
         assert stop(bench.daemon, signal.SIGINT) == 0
         summary = json.loads(report.read_text())

@@ -24,6 +24,7 @@ from __future__ import annotations
 import logging
 import math
 import os
+import sys
 import threading
 from collections import deque
 from dataclasses import replace
@@ -48,6 +49,7 @@ from autopilot.runtime.clock import MonotonicClock
 from autopilot.runtime.latency import SensorToCommandLatency
 from autopilot.runtime.loop import FixedRateLoop, Task, divisor_rate
 from autopilot.runtime.mailbox import Mailbox
+from autopilot.runtime.process import remove_orphaned_temporaries
 from autopilot.runtime.sdnotify import SystemdNotifier
 from autopilot.runtime.supervisor import assess
 from drivers.can_bus import open_bus
@@ -67,6 +69,8 @@ CAN_FAULT = "can: send failed"
 CONTROL_FAULT = "control: non-finite demand"
 
 
+STATE_FILES = ("mission.json", "params.json", "signing.json")
+LINK_SWITCH_INTERVAL_S = 0.0005
 START_MODES = {"hold": None, "station_keeping": Mode.LOITER, "circle": Mode.CIRCLE}
 MANUAL_TIMEOUT_S = 1.0  # sticks older than this count as released
 CAPACITY_CLEAR_S = 1.0  # a beyond-capacity episode ends after this long within capacity
@@ -96,6 +100,8 @@ def state_dir(cfg) -> Path:
 
 class Daemon:
     def __init__(self, cfg, clock=None, guidance: str | None = None):
+        for name in STATE_FILES:  # a kill during a save leaves its temporary file behind
+            remove_orphaned_temporaries(state_dir(cfg) / name)
         self.params_store = ParamStore(state_dir(cfg))
         cfg = apply_stored(cfg, self.params_store.load())  # values set over MAVLink survive restarts
         self.cfg = cfg
@@ -107,17 +113,14 @@ class Daemon:
         self.faults: list[dict] = []  # episodes: {"t_s", "reason"}
         self.warnings: set[str] = set()
         self.mailboxes = {name: Mailbox() for name in (*SENSORS, "yaw_rate")}
-        self.sensor_timeout_s = sensor_timeouts_s(cfg)
-        self.intake = SampleIntake(self.mailboxes, self.clock, max_age_s=self.sensor_timeout_s,
-                                   max_future_s=cfg.failsafe.max_future_s)
-        # No accepted sample for this long is an unhealthy estimate (never shorter than a sensor's period).
-        self.estimate_timeout_s = max(cfg.failsafe.estimate_timeout_s, self.sensor_timeout_s["position"],
-                                      self.sensor_timeout_s["heading"])
+        self.intake = SampleIntake(self.mailboxes, self.clock, max_future_s=cfg.failsafe.max_future_s)
+        self._set_timeouts(cfg)
         self.notifier = SystemdNotifier()
         self.pipeline: ControlPipeline | None = None
         self.guidance_t0_s: float | None = None  # when the start mode (or the last mode) began
         self._used = {name: None for name in SENSORS}  # the sample objects already fed in
         self._active_faults: tuple[str, ...] = ()
+        self._announced = False  # the active faults were said (the wait for the first samples is not)
         self._sensor_fault = False  # last tick's sensors were stale or rejected: restart the estimator
         self._dead_reckon_since_s: float | None = None  # when the estimate went unhealthy
         self._dead_reckon_eta: np.ndarray | None = None  # where station keeping holds meanwhile
@@ -139,7 +142,8 @@ class Daemon:
                                 first_fix=cfg.gnss.origin == "first_fix" and cfg.gnss.source != "zenoh")
         self.mission_store = MissionStore(state_dir(cfg))
         self.navigator = Navigator(self.frame, mission_settings(cfg))
-        self.navigator.mission = self.mission_store.load()
+        # Loaded through the upload's checks: a mission an upload would refuse is set aside.
+        self.navigator.mission, mission_problem = self.mission_store.load_checked(self._limits(), self.frame.distance_m)
         self.armed = False
         self.mode_log: deque[dict] = deque(maxlen=1000)  # {"t_s", "mode", "armed", "why"}
         self.reached: deque[int] = deque(maxlen=1000)  # mission items reached, in order (the latest 1000)
@@ -153,6 +157,8 @@ class Daemon:
         self._manual = _ManualMap(cfg)
         self.snapshots: Mailbox = Mailbox()
         self.requests, self.events = v.Inbox(), v.Inbox()
+        if mission_problem:
+            self._say(4, mission_problem)
         # The ground link first: a bad endpoint or signing key fails here with a clear error,
         # before Zenoh and CAN threads exist that would keep a failed start from exiting.
         self.ground = self._open_ground_link() if cfg.mavlink.endpoints else None
@@ -176,17 +182,28 @@ class Daemon:
         if self.navigator.mission:
             log.info("stored mission: %d items (%s)", len(self.navigator.mission), self.mission_store.path)
 
+    def _limits(self) -> Limits:
+        mc = self.cfg.mission
+        return Limits(mc.max_items, mc.max_range_m, mc.max_speed_mps)
+
     def _open_ground_link(self):
-        from autopilot.mavlink.link import MavlinkLink, load_signing_key
+        from autopilot.mavlink.link import MavlinkLink, RxBudget, load_signing_key
         from autopilot.mavlink.mission_protocol import MissionServer
         from autopilot.mavlink.params import ParamServer
         from autopilot.mavlink.server import GroundLink
+        from autopilot.mavlink.signing import SigningStore
 
         m = self.cfg.mavlink
+        # A busy link thread keeps the interpreter until the switch interval (5 ms by default) when
+        # the loop wakes: under a flood that was the loop's lateness. 0.5 ms bounds that wait.
+        sys.setswitchinterval(LINK_SWITCH_INTERVAL_S)
         key = load_signing_key(os.path.expanduser(m.signing_key_file)) if m.signing_key_file else None
-        link = MavlinkLink(list(m.endpoints), m.system_id, m.component_id, signing_key=key)
+        signing_store = SigningStore(state_dir(self.cfg)) if key else None
+        link = MavlinkLink(list(m.endpoints), m.system_id, m.component_id, signing_key=key,
+                           signing_streams=signing_store.load() if signing_store else None,
+                           rx_budget=RxBudget(m.peer_rx_per_s, m.rx_total_per_s), gcs_system_id=m.gcs_system_id)
         mc = self.cfg.mission
-        mission = MissionServer(self.navigator.mission, Limits(mc.max_items, mc.max_range_m, mc.max_speed_mps),
+        mission = MissionServer(self.navigator.mission, self._limits(),
                                 save=self.mission_store.save, distance_m=self.frame.distance_m,
                                 home_item=self._home_item, on_change=lambda items: self.requests.put(v.NewMission(tuple(items))),
                                 item_timeout_s=mc.item_timeout_s, retries=mc.item_retries)
@@ -194,8 +211,22 @@ class Daemon:
                              on_change=lambda cfg, key: self.requests.put(v.NewConfig(cfg, key)))
         log.info("MAVLink: system %d component %d, %s%s", m.system_id, m.component_id, ", ".join(m.endpoints),
                  ", signing on" if key else "")
-        return GroundLink(self.cfg, link, self.frame, mission, params, self.snapshots, self.requests,
-                          self.events, self.clock)
+        ground = GroundLink(self.cfg, link, self.frame, mission, params, self.snapshots, self.requests,
+                            self.events, self.clock, signing_store=signing_store)
+        ground.external_nav = self._external_nav(key is not None)
+        return ground
+
+    def _external_nav(self, signing: bool):
+        """Position and heading from MAVLink (motion capture, a companion computer), where configured."""
+        sensors = tuple(s for s, source in (("position", self.cfg.gnss.source), ("heading", self.cfg.heading.source))
+                        if source == "mavlink")
+        if not sensors:
+            return None
+        from autopilot.mavlink.external_nav import ExternalNavDecoder, ExternalNavSource
+
+        decoder = ExternalNavDecoder(self.frame, delay_s=self.cfg.gnss.delay_s)
+        return ExternalNavSource(decoder, self.intake, sensors, system_id=self.cfg.gnss.mavlink_system_id,
+                                 signing=signing)
 
     def _home_item(self):
         home = self.navigator.home_xy
@@ -385,8 +416,8 @@ class Daemon:
             self.navigator.set_mission(list(r.items), nav, now_s)
             log.info("mission replaced: %d items", len(r.items))
         elif isinstance(r, v.SetMissionCurrent):
-            self.navigator.set_current(r.seq, nav, now_s)
-            self._say(6, f"mission: current item {r.seq}")
+            if self.navigator.set_current(r.seq, nav, now_s):  # the running item again: nothing to do
+                self._say(6, f"mission: current item {r.seq}")
         elif isinstance(r, v.GuidedTarget):
             if self.navigator.mode == Mode.GUIDED and nav is not None:
                 self.navigator.guided_target(r.x_n_m, r.y_e_m, r.psi_rad, nav, now_s)
@@ -443,26 +474,34 @@ class Daemon:
         if mode != previous:
             self._say(6, f"Mode {mode.name} ({why})")
 
+    def _set_timeouts(self, cfg) -> None:
+        """Per sensor, how old is stale (and too old to fuse); and how long without an accepted
+        sample the estimate is unhealthy: never shorter than a sensor's own period."""
+        self.sensor_timeout_s = sensor_timeouts_s(cfg)
+        self.intake.set_max_age(self.sensor_timeout_s)
+        self.estimate_timeout_s = max(cfg.failsafe.estimate_timeout_s, self.sensor_timeout_s["position"],
+                                      self.sensor_timeout_s["heading"])
+
     def _retune(self, cfg, key: str) -> None:
-        """A parameter set over MAVLink: live gains go into the running controller."""
-        section, name = key.split(".")
+        """A parameter set over MAVLink, between ticks: every running object takes what it uses
+        from the new configuration (PX4's updateParams()); the supervisor reads self.cfg each tick."""
         self.cfg = cfg
-        controller = self.pipeline.controller if self.pipeline else None
-        if section == "robust" and controller is not None and hasattr(controller, "p"):
-            controller.p = cfg.robust
-        elif section in ("controller", "pid") and controller is not None and hasattr(controller, name):
-            setattr(controller, name, float(getattr(getattr(cfg, section), name)))
-        elif section == "mission":
-            self.navigator.settings = mission_settings(cfg)
-        elif key.startswith("mavlink.gcs"):
-            self.gcs_failsafe.timeout_s, self.gcs_failsafe.action = (cfg.mavlink.gcs_timeout_s,
-                                                                     cfg.mavlink.gcs_failsafe_action)
-        elif key.startswith("failsafe.batt"):
-            f = cfg.failsafe
-            self.battery_failsafe.threshold_v, self.battery_failsafe.timer_s = f.batt_voltage_v, f.batt_timer_s
-            self.battery_failsafe.action = f.batt_action
-        if self.ground is not None:
-            self.ground.cfg = cfg
+        self._set_timeouts(cfg)
+        for part in (self.pipeline, self.navigator, self.gcs_failsafe, self.battery_failsafe, self.ground):
+            if part is not None:
+                part.update_params(cfg)
+
+    def params_in_use(self) -> dict:
+        """The live parameters as the running objects hold them (what the parameter test checks)."""
+        f = self.cfg.failsafe
+        used = {"failsafe.sensor_timeout_s": min(self.sensor_timeout_s.values()),
+                "esc.status_timeout_s": self.cfg.esc.status_timeout_s,
+                "failsafe.estimate_timeout_s": f.estimate_timeout_s,  # (the floor of self.estimate_timeout_s)
+                "failsafe.estimate_action": f.estimate_action, "failsafe.dead_reckon_s": f.dead_reckon_s}
+        for part in (self.pipeline, self.navigator, self.gcs_failsafe, self.battery_failsafe, self.ground):
+            if part is not None:
+                used.update(part.params_in_use())
+        return used
 
     def _check_gcs(self, now_s: float, nav) -> None:
         if self.ground is None:
@@ -579,11 +618,14 @@ class Daemon:
                                else "thrusters stopped")
                 log.error("FAULT: %s: %s", reason, consequence)
                 self.events.put(v.StatusText(2, f"Fault: {reason}: {consequence}"))
-        if self._active_faults and not health.faults and self.pipeline is not None:
-            cleared = ("Estimate healthy again" if all(f.startswith("estimate") for f in self._active_faults)
+        announced = self._active_faults if self._announced else ()
+        if announced and not health.faults:
+            cleared = ("Estimate healthy again" if all(f.startswith("estimate") for f in announced)
                        else "Sensors fresh again")
             log.warning("%s", cleared)
             self.events.put(v.StatusText(5, cleared))
+        # (Waiting for the first samples was never announced, so its end is not news either.)
+        self._announced = bool(health.faults) and (self._announced or self.pipeline is not None)
         self._active_faults = health.faults
         for warning in set(health.warnings) - self.warnings:
             log.warning("%s", warning)
@@ -619,7 +661,7 @@ class Daemon:
             "sensor_samples_rx": self.intake.samples_received,
             "sensor_samples_malformed": self.subscriber.malformed,
             "sensor_samples_rejected": self.intake.rejected_by_kind(),
-            "sensor_wire": self._sensor_wire(), "can_sensors": self._can_sensor_counters(),
+            "sensor_wire": self._wire_counters(), "can_sensors": self._can_sensor_counters(),
             "estimator": self._estimator_summary(now_s), "can_frames_rx": self.driver.frames_rx,
             "can_bad_frames": self.driver.bad_frames, "can_send_errors": self.driver.send_errors,
             "esc_foreign_status": sum(dict(self.driver.foreign_esc_status).values()),
@@ -628,17 +670,22 @@ class Daemon:
             "reached": list(self.reached)[-20:], "leg": type(leg).__name__ if leg is not None else None,
             "leg_t0_s": getattr(leg, "t0_s", None)})
 
-    def _sensor_wire(self) -> dict | None:
-        """The position's wire: a serial or UDP source, or the CAN receiver (None: Zenoh)."""
-        wire = self.wire if self.wire is not None or self.cfg.gnss.source != "dronecan" else self.can_sensors
-        return None if wire is None else wire.counters()
-
     def _can_sensor_counters(self) -> dict | None:
         return None if self.can_sensors is None else self.can_sensors.counters()
 
     def _current_faults(self) -> list[str]:
         return (list(self._active_faults) + ([CAN_FAULT] if self._can_fault else [])
                 + ([CONTROL_FAULT] if self._control_fault else []))
+
+    def _wire_counters(self) -> dict | None:
+        """The position's wire: a serial or UDP source, the CAN receiver, or the ground link's
+        external navigation (None: Zenoh)."""
+        if self.wire is not None:
+            return self.wire.counters()
+        if self.cfg.gnss.source == "dronecan":
+            return self.can_sensors.counters()
+        nav = self.ground.external_nav if self.ground is not None else None
+        return None if nav is None else nav.counters()
 
     def _estimator_summary(self, now_s: float) -> dict | None:
         """Innovations, test ratios, ages of the last accepted samples, rejections and resets."""
@@ -703,7 +750,7 @@ class Daemon:
             "sensor_samples_malformed": self.subscriber.malformed,
             "sensor_samples_rejected": self.intake.rejected_by_kind(),
             "sensor_source": self.cfg.gnss.source, "heading_source": self.cfg.heading.source,
-            "sensor_wire": self._sensor_wire(), "can_sensors": self._can_sensor_counters(),
+            "sensor_wire": self._wire_counters(), "can_sensors": self._can_sensor_counters(),
             "estimator": self._estimator_summary(self.clock.now_s()),
             "estimator_events": list(self.estimator_events), "faults": self.faults,
             "warnings": sorted(self.warnings), "state": self.state, "guidance": self.guidance_name,
@@ -713,6 +760,7 @@ class Daemon:
             "mavlink": None if self.ground is None else self.ground.counters(), **self.latency.summary(),
             "beyond_capacity_ticks": self.beyond_capacity_ticks, "beyond_capacity_episodes": self.capacity_episodes,
             **self._battery_fields(),
+            "params_in_use": self.params_in_use(),
         }
 
     def _battery_fields(self) -> dict:
