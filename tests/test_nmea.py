@@ -217,3 +217,38 @@ def test_nmea_over_udp_on_loopback():
     finally:
         sender.close()
         source.close()
+
+
+def test_a_flood_of_10000_sentences_a_second_on_a_pseudo_terminal_is_counted_and_survived():
+    mailboxes, intake = _intake()
+    master, slave = os.openpty()
+    source = SerialSource(os.ttyname(slave), 115200, NmeaDecoder(FRAME), intake, MonotonicClock(),
+                          ("position", "heading"), reopen_s=0.1)
+    try:
+        source.start()
+        assert _wait(lambda: source.connected)
+        garbage = b"$GNGGA,nonsense*00\r\n\xff\xfe\r\n"
+        batch = b"".join((_gga() if k % 10 else garbage) for k in range(100))  # 100 sentences, 10 of them bad
+        deadline = time.monotonic() + 1.0
+        sent = 0
+        while time.monotonic() < deadline:  # 10,000 sentences in a second, as fast as the terminal takes them
+            if sent < 10_000:
+                os.write(master, batch)
+                sent += 100
+            else:
+                time.sleep(0.01)  # the rest of the second: the flood's rate, not a wait for the reader
+        counters = source.decoder.counters
+        assert _wait(lambda: counters["sentences"] + counters["superseded"] >= 1 and counters["bad_checksum"] >= 1)
+        assert source.connected and source.disconnects == 0
+        os.write(master, encode_gga(*FRAME.to_global(1.0, 1.0), utc_s=9.0) + encode_hdt(0.25))
+        assert _wait(lambda: mailboxes["heading"].get()[0] is not None
+                     and abs(mailboxes["heading"].get()[0].psi_rad - 0.25) < 1e-3)  # still reading, the newest
+        fix, _ = mailboxes["position"].get()
+        assert math.hypot(fix.x_n_m - 1.0, fix.y_e_m - 1.0) < 1e-3
+        assert counters["sentences"] > 1000 and counters["bad_checksum"] > 100
+        print(f"flood: {sent} sentences written, {counters['sentences']} valid read, {counters['superseded']} "
+              f"superseded, {counters['bad_checksum']} bad checksums, {counters['unparseable']} unparseable")
+    finally:
+        source.close()
+        os.close(master)
+        os.close(slave)

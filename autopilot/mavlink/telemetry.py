@@ -204,8 +204,13 @@ def gps_raw_int(s: VehicleSnapshot, frame: LocalFrame) -> dict | None:
     if g is None:
         return None
     lat, lon = _lat_lon_e7(frame, g.x_n_m, g.y_e_m)
+    vel = cog = UINT16_MAX  # over ground, from the estimate: the samples carry no velocity of their own
+    if s.eta_dot is not None:
+        vx, vy, _ = s.eta_dot
+        vel = scaled(math.hypot(vx, vy), 100, 0, UINT16_MAX - 1, UINT16_MAX)
+        cog = scaled(math.degrees(math.atan2(vy, vx)) % 360.0, 100, 0, 35999, UINT16_MAX)
     return {"time_usec": _time_boot_ms(s) * 1000, "fix_type": int(g.fix_type), "lat": lat, "lon": lon, "alt": 0,
-            "eph": UINT16_MAX, "epv": UINT16_MAX, "vel": UINT16_MAX, "cog": UINT16_MAX,
+            "eph": UINT16_MAX, "epv": UINT16_MAX, "vel": vel, "cog": cog,
             "satellites_visible": g.satellites if 0 <= g.satellites < UINT8_MAX else UINT8_MAX,
             "h_acc": scaled(g.std_m, 1000, 0, 2 ** 32 - 2, 0)}  # uint32 mm; 0 is its "unknown"
 
