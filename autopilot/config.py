@@ -163,6 +163,22 @@ class RobustConfig:
 
 
 @dataclass(frozen=True)
+class GovernorConfig:
+    """Path-speed governor (autopilot/governor.py): beyond capacity the reference slows along its
+    path instead of running away from the vessel."""
+
+    enabled: bool = param(True, "", "slow the reference along its path while the allocation reports "
+                          "the demand beyond the thrusters' capacity (off: the reference keeps its "
+                          "schedule, as in the paper)")
+    slow_down_s: float = param(4.0, "s", "time the path speed takes from full to a stop while the "
+                               "demand stays beyond capacity", gt=0, le=600)
+    recover_s: float = param(20.0, "s", "time the path speed takes from a stop back to full once the "
+                             "demand is within capacity", gt=0, le=600)
+    min_speed_ratio: float = param(0.0, "", "the slowest the governor lets the reference go, as a "
+                                   "fraction of its scheduled speed", ge=0, le=1)
+
+
+@dataclass(frozen=True)
 class PidConfig:
     """Baseline nonlinear PID controller (eqs. 73-74)."""
 
@@ -411,6 +427,7 @@ class Config:
     controller: ControllerConfig = field(default_factory=ControllerConfig)
     pid: PidConfig = field(default_factory=PidConfig)
     robust: RobustConfig = field(default_factory=RobustConfig)
+    governor: GovernorConfig = field(default_factory=GovernorConfig)
     estimator: EstimatorConfig = field(default_factory=EstimatorConfig)
     loop: LoopConfig = field(default_factory=LoopConfig)
     plant: PlantConfig = field(default_factory=PlantConfig)

@@ -29,7 +29,11 @@ class ControlPipeline:
         if observe is not None:  # guidance that depends on where the vessel is (a mission)
             observe(nav, t_s)
         ref = self.guidance.reference(t_s)
-        return nav, ref, self.control(nav, ref, dt_s)
+        out = self.control(nav, ref, dt_s)
+        on_control = getattr(self.guidance, "on_control", None)
+        if on_control is not None:  # guidance that paces itself by the capacity (the governor)
+            on_control(out, dt_s)
+        return nav, ref, out
 
     def estimate(self, t_s: float) -> NavState:
         self.estimator.predict(t_s)

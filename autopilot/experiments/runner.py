@@ -12,6 +12,8 @@ import numpy as np
 from autopilot.controllers import ESTIMATORS, make_controller
 from autopilot.integrity import make_checked_estimator
 from autopilot.experiments.metrics import TrackingMetrics
+from autopilot.experiments.path_metrics import PathMetrics, PathProjector
+from autopilot.governor import GovernedGuidance, make_governor
 from autopilot.pipeline import ControlPipeline
 from autopilot.runtime.clock import SimulatedClock
 from autopilot.runtime.loop import FixedRateLoop, Task
@@ -57,6 +59,11 @@ def run_closed_loop(cfg, guidance, eta0, duration_s: float, record_period_s: flo
     sensors = SensorSuite(cfg.sensors)
     estimator = make_checked_estimator(cfg.estimator, auto=ESTIMATORS[cfg.controller.type])
     estimator.reset(0.0, np.array(eta0, dtype=float))
+    # The path, sampled before the run from the schedule the governor (if any) slows down.
+    path_metrics = PathMetrics(PathProjector(guidance, 0.0, duration_s), duration_s)
+    governor = make_governor(cfg)
+    if governor is not None:
+        guidance = GovernedGuidance(guidance, governor)
     pipeline = ControlPipeline(estimator, guidance, make_controller(cfg, dt_s))
     metrics = TrackingMetrics(duration_s)
     recording = Recording(record_period_s)
@@ -87,6 +94,7 @@ def run_closed_loop(cfg, guidance, eta0, duration_s: float, record_period_s: flo
             loop.stop()
             return
         metrics.add(t_s, error_m, n_actual, dt_s)
+        path_metrics.add(t_s, true_eta[0], true_eta[1], t_s if governor is None else governor.path_time(t_s))
         beyond_capacity_ticks += out.beyond_capacity
         if i % record_every == 0:
             recording.t_s.append(t_s)
@@ -125,5 +133,8 @@ def run_closed_loop(cfg, guidance, eta0, duration_s: float, record_period_s: flo
                                    "resets": estimator.position.resets + estimator.heading.resets
                                    + estimator.inconsistent_resets},
         beyond_capacity_fraction=beyond_capacity_ticks / max(1, tick_index),
+        governor="on" if governor is not None else "off",
+        governor_active_fraction=0.0 if governor is None else governor.active_ticks / max(1, governor.ticks),
+        **path_metrics.summary(),
     )
     return RunResult(summary=summary, recording=recording, diverged=diverged_at is not None, diverged_at_s=diverged_at)
