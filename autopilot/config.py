@@ -151,6 +151,9 @@ class RobustConfig:
                                  "J = (1 - w) V_a / (|n| D)", ge=0, lt=1)
     bias_feedforward: bool = param(True, "", "subtract the estimator's bias force (kalman_input): "
                                    "integral action against current, stream force and thrust error")
+    anti_windup: bool = param(True, "", "while the demand is beyond capacity, hold the bias the force "
+                              "law compensates (the learned gains are frozen then anyway): the integral "
+                              "action stops integrating what the thrusters cannot deliver")
     weathervane_either_end: bool = param(True, "", "heading-free station keeping points the bow or "
                                          "the stern, whichever is nearer, along the demanded force")
     weathervane_min_force_n: float = param(0.05, "N", "heading-free station keeping turns "

@@ -130,6 +130,7 @@ class RobustAdaptiveController:
         self.weathervane_psi: float | None = None
         self.weathervane_force: np.ndarray | None = None
         self.demand_beyond_capacity = False
+        self.held_bias_ned: tuple[float, float, float] | None = None  # the bias the force law uses
 
     def _heading_reference(self, ref: Reference, psi: float, force_body: np.ndarray | None, dt_s: float) -> float:
         if not ref.heading_free:
@@ -168,7 +169,7 @@ class RobustAdaptiveController:
         c, s = math.cos(psi), math.sin(psi)
         bias_force = None
         if p.bias_feedforward and nav.accel_bias_ned is not None:
-            bx, by, bpsi = (float(b) for b in nav.accel_bias_ned)
+            bx, by, bpsi = self._integral_action(nav.accel_bias_ned)
             bias_force = self.mass @ np.array([c * bx + s * by, -s * bx + c * by, bpsi])
         psi_d = self._heading_reference(ref, psi, self._weather_force(bias_force), dt_s)
         dx, dy = float(ref.eta_d[0] - eta[0]), float(ref.eta_d[1] - eta[1])
@@ -222,6 +223,19 @@ class RobustAdaptiveController:
         accel_ned = np.array([c * a_x - s * a_y, s * a_x + c * a_y, a_body[2]])
         return ControlOutput(n_rps=np.array(n_rps), tau_n=tau, thrust_n=thrust, saturated=np.array(saturated),
                              accel_cmd_ned=accel_ned, beyond_capacity=self.demand_beyond_capacity)
+
+    def _integral_action(self, accel_bias_ned) -> tuple[float, float, float]:
+        """The bias acceleration the force law compensates: the estimator's, except while the
+        last demand was beyond capacity. There the estimator's bias takes up the shortfall of
+        thrusters at their limits (the believed thrust is what the allocation asked, the vessel
+        gets less), and compensating it asks still more of thrusters that have no more:
+        integrator windup. Conditional integration: beyond capacity the compensated bias is
+        held; within capacity it follows the estimate again (anti-windup)."""
+        bias = (float(accel_bias_ned[0]), float(accel_bias_ned[1]), float(accel_bias_ned[2]))
+        if self.p.anti_windup and self.demand_beyond_capacity and self.held_bias_ned is not None:
+            return self.held_bias_ned
+        self.held_bias_ned = bias
+        return bias
 
     def _weather_force(self, bias_force: np.ndarray | None) -> np.ndarray | None:
         """The force (body frame) the weathervane turns to: the steady part of the demand."""

@@ -1,0 +1,111 @@
+"""Beyond capacity: the integrators stop (anti-windup), the reference slows along its path
+(governor), and the path metrics measure the distance to the path itself."""
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+from autopilot.config import load_config
+from autopilot.controllers import make_controller
+from autopilot.experiments.path_metrics import PathMetrics, PathProjector
+from autopilot.experiments.scenarios import REPO_CONFIGS
+from autopilot.governor import GovernedGuidance, GovernorSettings, PathSpeedGovernor
+from autopilot.guidance import CircleGuidance
+from autopilot.messages import NavState, Reference
+
+REALISTIC = REPO_CONFIGS / "realistic.toml"
+DT_S = 0.05
+
+
+def _nav(t_s, bias):
+    return NavState(t_s=t_s, eta=np.zeros(3), nu=np.zeros(3), accel_bias_ned=np.array(bias, dtype=float))
+
+
+def _run_episode(anti_windup: bool):
+    """60 s far from the reference with an estimator bias that keeps growing (what the bias of
+    thrusters at their limits does), then 30 s at the reference with the bias back to small."""
+    cfg = load_config(REALISTIC, overrides=["controller.type=robust", f"robust.anti_windup={str(anti_windup).lower()}"])
+    ctl = make_controller(cfg, DT_S)
+    far = Reference(t_s=0.0, eta_d=np.array([30.0, 0.0, 0.0]), eta_d_dot=np.zeros(3))
+    here = Reference(t_s=0.0, eta_d=np.zeros(3), eta_d_dot=np.zeros(3))
+    episode = []
+    for i in range(1200):
+        out = ctl.step(_nav(i * DT_S, (-0.002 * i * DT_S, 0.0, 0.0)), far, DT_S)
+        episode.append((out.beyond_capacity, ctl.held_bias_ned, float(out.tau_n[0]),
+                        ctl.gain_forward.tolist() + ctl.gain_reverse.tolist()))
+    after = []
+    for i in range(600):
+        out = ctl.step(_nav(60.0 + i * DT_S, (-0.001, 0.0, 0.0)), here, DT_S)
+        after.append((out.beyond_capacity, ctl.held_bias_ned))
+    return episode, after
+
+
+def test_integrators_are_bounded_through_a_long_beyond_capacity_episode_and_come_back():
+    episode, after = _run_episode(anti_windup=True)
+    beyond = [e for e in episode[1:] if e[0]]
+    assert len(beyond) > 1000, "the episode must really be beyond capacity"
+    # The compensated bias is the one from before the episode; the gains do not move.
+    held = {e[1] for e in beyond}
+    assert len(held) == 1 and abs(next(iter(held))[0]) < 0.001
+    assert {tuple(e[3]) for e in beyond} == {tuple(beyond[0][3])}
+    # After it: within capacity, and the force law uses the estimator's bias again.
+    assert not any(b for b, _ in after[-400:])
+    assert after[-1][1] == pytest.approx((-0.001, 0.0, 0.0))
+
+
+def test_without_anti_windup_the_demand_winds_up_with_the_bias():
+    held_tau = [e[2] for e in _run_episode(anti_windup=True)[0][100:]]
+    wound_tau = [e[2] for e in _run_episode(anti_windup=False)[0][100:]]
+    assert max(held_tau) - min(held_tau) < 0.05  # bounded: the PD on a fixed error, filtered
+    assert max(wound_tau) - min(wound_tau) > 2.0  # grows with the 0.12 m/s^2 bias, times the mass
+
+
+def test_governor_is_exact_while_never_beyond_capacity():
+    g = PathSpeedGovernor()
+    circle = CircleGuidance(10.0, 0.2)
+    governed = GovernedGuidance(circle, g)
+    for i in range(1000):
+        t = i * 0.01
+        a, b = governed.reference(t), circle.reference(t)
+        assert a.eta_d.tolist() == b.eta_d.tolist() and a.eta_d_dot.tolist() == b.eta_d_dot.tolist()
+        g.note_capacity(False, 0.01)
+    assert g.lag_s == 0.0 and g.active_ticks == 0
+
+
+def test_governor_slows_to_a_stop_beyond_capacity_and_recovers():
+    settings = GovernorSettings(slow_down_s=4.0, recover_s=20.0)
+    g = PathSpeedGovernor(settings)
+    governed = GovernedGuidance(CircleGuidance(10.0, 0.2), g)
+    t, dt = 0.0, 0.05
+    taus = []
+    for _ in range(int(30 / dt)):  # 30 s beyond capacity
+        taus.append(g.path_time(t))
+        governed.reference(t)
+        g.note_capacity(True, dt)
+        t += dt
+    assert g.speed_ratio == 0.0
+    assert taus[-1] == pytest.approx(2.0, abs=0.06)  # the area under the 4 s ramp from 1 to 0
+    assert np.all(governed.reference(t).eta_d_dot == 0.0)  # stopped on the path, not off it
+    for _ in range(int(25 / dt)):  # capacity back: 20 s to full speed
+        governed.reference(t)
+        g.note_capacity(False, dt)
+        t += dt
+    assert g.speed_ratio == 1.0
+    ref = governed.reference(t)
+    assert math.hypot(*ref.eta_d_dot[:2]) == pytest.approx(0.2)
+    assert math.hypot(ref.eta_d[0], ref.eta_d[1]) == pytest.approx(10.0)  # still on the circle
+
+
+def test_path_error_is_the_distance_to_the_path_and_lag_the_schedule_lost():
+    circle = CircleGuidance(10.0, 0.2)
+    metrics = PathMetrics(PathProjector(circle, 0.0, 400.0), 400.0)
+    # A vessel 0.3 m outside the circle and 20 s behind its schedule (4 m of arc).
+    for i in range(4000):
+        t = i * 0.1
+        phase = 0.02 * max(0.0, t - 20.0)
+        metrics.add(t, 10.3 * math.cos(phase), 10.3 * math.sin(phase), t)
+    s = metrics.summary()
+    assert s["path_error_mean_m"] == pytest.approx(0.3, abs=1e-3)
+    assert s["along_track_lag_s"] == pytest.approx(20.0, abs=0.05)
