@@ -118,7 +118,8 @@ def _run_demo(args) -> int:
 
 
 def _run_robustness(args) -> int:
-    from autopilot.experiments.robustness import BASELINE, plot_heatmap, run_sweep, table
+    from autopilot.experiments.robustness import (BASELINE, grid_table, plot_grids, plot_heatmap, run_grids,
+                                                  run_sweep, table)
 
     baseline = args.config or BASELINE
     load_config(baseline, overrides=args.overrides)  # fail fast on a bad config, before the pool starts
@@ -126,12 +127,17 @@ def _run_robustness(args) -> int:
     runs = run_sweep(duration_s, baseline, args.overrides)
     print(f"circle, {duration_s:g} s, one departure at a time from {baseline}: steady mean position error")
     print(table(runs))
+    grid_runs = run_grids(duration_s, baseline, args.overrides)
+    print(f"\ncircle, {duration_s:g} s, two departures at once from {baseline}:")
+    print(grid_table(grid_runs))
     if args.json:
         write_json(args.json, {"experiment": "robustness", "baseline": str(baseline), "duration_s": duration_s,
-                               "runs": runs})
+                               "runs": runs, "grid_runs": grid_runs})
     if args.plot:
         plot_heatmap(runs, args.plot, f"Robustness on the circle ({duration_s:g} s, from {Path(baseline).name})")
-        print(f"plot: {args.plot}")
+        grid_plot = args.plot.with_name(args.plot.stem + "_grid" + args.plot.suffix)
+        plot_grids(grid_runs, grid_plot, f"Two departures at once, circle ({duration_s:g} s, from {Path(baseline).name})")
+        print(f"plot: {args.plot}, {grid_plot}")
     return 0
 
 

@@ -151,6 +151,10 @@ class RobustConfig:
                                  "J = (1 - w) V_a / (|n| D)", ge=0, lt=1)
     bias_feedforward: bool = param(True, "", "subtract the estimator's bias force (kalman_input): "
                                    "integral action against current, stream force and thrust error")
+    thrust_uncertainty: float = param(0.3, "", "1-sigma error of the thrust the known map and the learned "
+                                      "gains give, as a fraction: the estimator widens its process noise "
+                                      "by this share of the thrust acceleration, so thrusters weaker than "
+                                      "believed move its bias, not its innovation gates (0: off)", ge=0, le=2)
     anti_windup: bool = param(True, "", "while the demand is beyond capacity, hold the bias the force "
                               "law compensates (the learned gains are frozen then anyway): the integral "
                               "action stops integrating what the thrusters cannot deliver")

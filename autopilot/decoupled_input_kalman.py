@@ -31,7 +31,7 @@ import math
 
 import numpy as np
 
-from autopilot.estimator import (_DEFAULT_BIAS_STD_MPS2, _DEFAULT_YAW_BIAS_STD_RADPS2, _RESET_BIAS_STD_MPS2,
+from autopilot.estimator import (_DEFAULT_BIAS_STD_MPS2, _DEFAULT_YAW_BIAS_STD_RADPS2, _RESET_BIAS_STD_MPS2, _input_variance,
                                  _RESET_SPEED_STD_MPS, _RESET_YAW_BIAS_STD_RADPS2, _RESET_YAW_RATE_STD_RADPS,
                                  _UNKNOWN_HEADING_STD_RAD, _UNKNOWN_POSITION_STD_M, _checked_pose, _input_state)
 from autopilot.decoupled_kalman import PerAxisFixes
@@ -80,6 +80,7 @@ class DecoupledInputKalmanEstimator(PerAxisFixes):
         self._t_s: float | None = None
         self._last_fix: tuple[float, float, float] | None = None  # (t_s, x_n_m, y_e_m)
         self._u = [0.0, 0.0, 0.0]   # commanded acceleration, zero-order hold
+        self._u_var = None          # its variance per axis ((m/s^2)^2 * 1 s), None: exact
         self._set_prior((0.0, 0.0, 0.0), [_UNKNOWN_POSITION_STD_M ** 2] * 2 + [_UNKNOWN_HEADING_STD_RAD ** 2])
 
     def _set_prior(self, pose, pose_var) -> None:
@@ -99,18 +100,24 @@ class DecoupledInputKalmanEstimator(PerAxisFixes):
         (see `InputKalmanEstimator.reset` for why the input is cleared)."""
         self._set_prior(_checked_pose(t_s, eta), [self._pos_var_m2, self._pos_var_m2, self._psi_var_rad2])
         self._u = [0.0, 0.0, 0.0]
+        self._u_var = None
         self._t_s = float(t_s)
         self._last_fix = None
 
-    def set_input(self, accel_ned) -> None:
+    def set_input(self, accel_ned, accel_std_ned=None) -> None:
         """Commanded acceleration [a_x m/s^2, a_y m/s^2, a_psi rad/s^2] in the local frame, held
-        until the next call; a non-finite value is rejected and counted (see
-        `InputKalmanEstimator.set_input`)."""
+        until the next call, and optionally its 1-sigma error per axis; a non-finite value or a
+        negative error is rejected and counted (see `InputKalmanEstimator.set_input`)."""
         a_x, a_y, a_psi = (float(v) for v in accel_ned)
         if not (math.isfinite(a_x) and math.isfinite(a_y) and math.isfinite(a_psi)):
             self.rejected_samples += 1
             return
+        var = _input_variance(accel_std_ned)
+        if var is False:
+            self.rejected_samples += 1
+            return
         self._u = [a_x, a_y, a_psi]
+        self._u_var = var
 
     def bias(self) -> np.ndarray:
         """Copy of the bias estimate [b_x m/s^2, b_y m/s^2, b_psi rad/s^2] (local frame)."""
@@ -129,6 +136,9 @@ class DecoupledInputKalmanEstimator(PerAxisFixes):
         paa, pab, pac, pbb, pbc, pcc = self.paa, self.pab, self.pac, self.pbb, self.pbc, self.pcc
         q_aa, q_ab, q_ac = self._q_aa, self._q_ab, self._q_ac
         q_bb, q_bc, q_cc = self._q_bb, self._q_bc, self._q_cc
+        u_var = self._u_var
+        if u_var is not None:
+            t3_3, t2_2 = T * T * T / 3.0, T * T / 2.0
         for i in _AXES:
             aa, ab, ac, bb, bc, cc = paa[i], pab[i], pac[i], pbb[i], pbc[i], pcc[i]
             # F P F^T + Q with F = [[1, T, h], [0, 1, T], [0, 0, 1]]: first the rows of F P
@@ -141,6 +151,11 @@ class DecoupledInputKalmanEstimator(PerAxisFixes):
             pbb[i] = b_v + T * c_v + q_bb[i]
             pbc[i] = c_v + q_bc[i]
             pcc[i] = cc + q_cc[i]
+            if u_var is not None:  # the input's own error: more white acceleration this step
+                q = u_var[i]
+                paa[i] += q * t3_3
+                pab[i] += q * t2_2
+                pbb[i] += q * T
             # x <- F x + B u with B = [h, T, 0]: input and bias act alike
             accel = b[i] + u[i]
             p[i] += T * v[i] + h * accel

@@ -293,6 +293,17 @@ class KalmanEstimator(_PoseFixKalman):
         return _constant_velocity_state(self._t_s, t_s, *self._kf.x[:, 0].tolist())
 
 
+def _input_variance(accel_std_ned):
+    """(var_x, var_y, var_psi) of a 1-sigma input error, None for none (or all zero), False if
+    it is not three finite numbers >= 0."""
+    if accel_std_ned is None:
+        return None
+    s = [float(v) for v in accel_std_ned]
+    if len(s) != 3 or not all(math.isfinite(v) and v >= 0.0 for v in s):
+        return False
+    return None if s == [0.0, 0.0, 0.0] else (s[0] * s[0], s[1] * s[1], s[2] * s[2])
+
+
 class InputKalmanEstimator(_PoseFixKalman):
     """Kalman filter with the commanded acceleration as a known input and a bias acceleration.
 
@@ -349,6 +360,7 @@ class InputKalmanEstimator(_PoseFixKalman):
         self._B_T = (np.arange(3, 6), np.arange(3))
         self._dt_model_s = math.nan  # dt that F/B/Q currently hold
         self._u = np.zeros((3, 1))  # commanded acceleration, zero-order hold
+        self._u_var = None  # its variance per axis, None: exact
         self._kf.x = np.zeros((9, 1))
         self._kf.P = np.diag([_UNKNOWN_POSITION_STD_M ** 2] * 2 + [_UNKNOWN_HEADING_STD_RAD ** 2]
                              + self._reset_velocity_bias_variances())
@@ -372,22 +384,30 @@ class InputKalmanEstimator(_PoseFixKalman):
         self._kf.P = np.diag([self.position_std_m ** 2] * 2 + [self.heading_std_rad ** 2]
                              + self._reset_velocity_bias_variances())
         self._u[:, 0] = 0.0
+        self._u_var = None
         self._t_s = float(t_s)
         self._last_fix = None
 
-    def set_input(self, accel_ned) -> None:
+    def set_input(self, accel_ned, accel_std_ned=None) -> None:
         """Commanded acceleration [a_x m/s^2, a_y m/s^2, a_psi rad/s^2] in the local frame.
 
         Held from the filter's current time until the next call (zero-order hold): call it
         after `predict(t)`/`state(t)` with the command that applies from t on. A non-finite
         value is rejected and counted, and the previous input stays in force.
+        accel_std_ned, if given, is the input's 1-sigma error per axis: while it holds, each
+        step adds it as white acceleration (intensity std^2 * 1 s, like accel_std) to Q.
         """
         a_x, a_y, a_psi = (float(v) for v in accel_ned)
         if not (math.isfinite(a_x) and math.isfinite(a_y) and math.isfinite(a_psi)):
             self.rejected_samples += 1
             return
+        var = _input_variance(accel_std_ned)
+        if var is False:
+            self.rejected_samples += 1
+            return
         u = self._u
         u[0, 0], u[1, 0], u[2, 0] = a_x, a_y, a_psi
+        self._u_var = var
 
     def bias(self) -> np.ndarray:
         """Copy of the bias estimate [b_x m/s^2, b_y m/s^2, b_psi rad/s^2] (local frame)."""
@@ -407,7 +427,17 @@ class InputKalmanEstimator(_PoseFixKalman):
             B[self._B_T] = dt_s
             np.dot(np.power(dt_s, self._q_exponents), self._q_basis, out=self._q_flat)
             self._dt_model_s = dt_s
-        self._kf.predict(u=self._u)
+        if self._u_var is None:
+            self._kf.predict(u=self._u)
+        else:
+            q = self._kf.Q.copy()
+            for i, var in enumerate(self._u_var):
+                p, v = i, i + 3
+                q[p, p] += var * dt_s ** 3 / 3.0
+                q[p, v] += var * dt_s ** 2 / 2.0
+                q[v, p] += var * dt_s ** 2 / 2.0
+                q[v, v] += var * dt_s
+            self._kf.predict(u=self._u, Q=q)
         self._t_s = t_s
 
     def state(self, t_s: float) -> NavState:

@@ -169,9 +169,12 @@ class CheckedEstimator:
     def predict(self, t_s: float) -> None:
         self.inner.predict(t_s)
 
-    def set_input(self, accel_ned) -> None:
+    def set_input(self, accel_ned, accel_std_ned=None) -> None:
         if self._takes_input:
-            self.inner.set_input(accel_ned)
+            if accel_std_ned is None:
+                self.inner.set_input(accel_ned)
+            else:
+                self.inner.set_input(accel_ned, accel_std_ned)
 
     def update_position(self, t_s: float, x_n_m: float, y_e_m: float) -> bool:
         """Gate and fuse a fix; True if it was fused (accepted, or a reset to it)."""

@@ -42,7 +42,10 @@ class ControlPipeline:
     def control(self, nav: NavState, ref: Reference, dt_s: float) -> ControlOutput:
         out = self.controller.step(nav, ref, dt_s)
         if out.accel_cmd_ned is not None and hasattr(self.estimator, "set_input"):
-            self.estimator.set_input(out.accel_cmd_ned)
+            if out.accel_cmd_std_ned is None:
+                self.estimator.set_input(out.accel_cmd_ned)
+            else:
+                self.estimator.set_input(out.accel_cmd_ned, out.accel_cmd_std_ned)
         return out
 
     def coast(self) -> None:

@@ -109,3 +109,68 @@ def test_path_error_is_the_distance_to_the_path_and_lag_the_schedule_lost():
     s = metrics.summary()
     assert s["path_error_mean_m"] == pytest.approx(0.3, abs=1e-3)
     assert s["along_track_lag_s"] == pytest.approx(20.0, abs=0.05)
+
+
+# --- the commanded acceleration's own uncertainty -----------------------------------------------
+
+def _input_filters():
+    from autopilot.decoupled_input_kalman import DecoupledInputKalmanEstimator
+    from autopilot.estimator import InputKalmanEstimator
+
+    args = (0.02, 0.008727, 0.005, 0.005, 0.05, 0.0005, 0.0005)
+    return InputKalmanEstimator(*args), DecoupledInputKalmanEstimator(*args)
+
+
+def test_input_uncertainty_is_the_same_in_the_scalar_filter_and_its_filterpy_reference():
+    rng = np.random.default_rng(3)
+    ref, fast = _input_filters()
+    for e in (ref, fast):
+        e.reset(0.0, (1.0, 2.0, 0.3))
+    for k in range(1, 2001):
+        t = k * 0.05
+        accel = rng.normal(0.0, 0.02, 3)
+        std = np.abs(rng.normal(0.0, 0.01, 3)) if k % 7 else None  # sometimes none: exact input
+        fix = (1.0 + rng.normal(0, 0.02), 2.0 + rng.normal(0, 0.02)) if k % 2 == 0 else None
+        for e in (ref, fast):
+            e.predict(t)
+            if fix is not None:
+                e.update_position(t, *fix)
+            e.update_heading(t, 0.3 + rng.normal(0, 0.0))
+            e.set_input(accel, std)
+        assert np.allclose(ref.covariance, fast.covariance, rtol=1e-12, atol=1e-15 * np.max(np.abs(ref.covariance)) + 1e-18)
+        assert np.allclose(ref.state_vector, fast.state_vector, rtol=1e-12, atol=1e-13)
+
+
+def test_input_uncertainty_widens_the_prediction_and_bad_values_are_refused():
+    exact, unsure = _input_filters()[1], _input_filters()[1]
+    for e in (exact, unsure):
+        e.reset(0.0, (0.0, 0.0, 0.0))
+    exact.set_input((0.1, 0.0, 0.0))
+    unsure.set_input((0.1, 0.0, 0.0), (0.05, 0.0, 0.0))
+    for e in (exact, unsure):
+        e.predict(1.0)
+    assert unsure.pose_variances()[0] > exact.pose_variances()[0]
+    assert unsure.pose_variances()[1] == exact.pose_variances()[1]  # only the uncertain axis
+    for bad in ((math.nan, 0.0, 0.0), (-0.1, 0.0, 0.0), (0.1, 0.2)):
+        before = unsure.rejected_samples
+        unsure.set_input((0.2, 0.0, 0.0), bad)
+        assert unsure.rejected_samples == before + 1
+    unsure.predict(2.0)
+    assert unsure.state(2.0).nu is not None
+
+
+@pytest.mark.parametrize("uncertainty, rejected", [(0.3, False), (0.0, True)])
+def test_thrusters_weaker_than_believed_do_not_trip_the_innovation_gates(uncertainty, rejected):
+    """Thrust x0.7 against the paper's K_T (the thrusters give 0.47 of what the map says): with
+    the input's uncertainty the estimator's bias takes it up; without it the heading and position
+    estimates ran more than 5 sigma from the fixes and true samples were rejected."""
+    from autopilot.experiments.runner import run_closed_loop
+    from autopilot.experiments.scenarios import EXPERIMENTS
+
+    cfg = load_config(REALISTIC, overrides=["controller.type=robust", "plant.thrust_scale=0.7",
+                                            f"robust.thrust_uncertainty={uncertainty}", "governor.enabled=false"])
+    setup = EXPERIMENTS["circle"].build(100.0, None)
+    summary = run_closed_loop(cfg, setup.guidance, setup.eta0, setup.duration_s).summary
+    assert (summary["estimator_rejected_samples"] > 0) is rejected
+    if not rejected:
+        assert summary["rse_steady_mean_m"] < 0.1

@@ -18,7 +18,9 @@ class ControlOutput:
     saturated: which thrusters hit their shaft-speed limit; accel_cmd_ned: the acceleration the
     command asks of the vessel in the local frame [m/s^2, m/s^2, rad/s^2], for an estimator that
     takes it as its input (None: this controller does not say); beyond_capacity: the force
-    asked for is more than the thrusters have, and the allocation gave the nearest it could.
+    asked for is more than the thrusters have, and the allocation gave the nearest it could;
+    accel_cmd_std_ned: how uncertain accel_cmd_ned is, 1 sigma per axis in the same frame and
+    units (None: as certain as the estimator assumes anyway).
     """
 
     n_rps: np.ndarray
@@ -27,6 +29,7 @@ class ControlOutput:
     saturated: np.ndarray
     accel_cmd_ned: np.ndarray | None = None
     beyond_capacity: bool = False
+    accel_cmd_std_ned: np.ndarray | None = None
 
 
 class Controller(Protocol):

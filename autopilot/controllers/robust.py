@@ -222,7 +222,20 @@ class RobustAdaptiveController:
         a_x, a_y = a_body[0] - r * v, a_body[1] + r * u
         accel_ned = np.array([c * a_x - s * a_y, s * a_x + c * a_y, a_body[2]])
         return ControlOutput(n_rps=np.array(n_rps), tau_n=tau, thrust_n=thrust, saturated=np.array(saturated),
-                             accel_cmd_ned=accel_ned, beyond_capacity=self.demand_beyond_capacity)
+                             accel_cmd_ned=accel_ned, beyond_capacity=self.demand_beyond_capacity,
+                             accel_cmd_std_ned=self._thrust_accel_std(achieved, c, s))
+
+    def _thrust_accel_std(self, achieved: np.ndarray, c: float, s: float) -> np.ndarray | None:
+        """1 sigma of the commanded acceleration: the thrust part is only as good as the map.
+        Unmodelled, a thrust error that varies faster than the bias can follow (thrust x0.7
+        against the paper's K_T is a factor of 2, reverse x0.3 of 7) drove the heading and
+        position estimates more than 5 sigma off the fixes: the innovation gates then rejected
+        true samples, reset the filter and its bias with it, and the vessel was lost."""
+        rel = self.p.thrust_uncertainty
+        if rel == 0.0:
+            return None
+        t_x, t_y, t_psi = (self.mass_inv @ achieved).tolist()  # body frame, m/s^2 and rad/s^2
+        return np.array([rel * abs(c * t_x - s * t_y), rel * abs(s * t_x + c * t_y), rel * abs(t_psi)])
 
     def _integral_action(self, accel_bias_ned) -> tuple[float, float, float]:
         """The bias acceleration the force law compensates: the estimator's, except while the
