@@ -174,3 +174,41 @@ def test_thrusters_weaker_than_believed_do_not_trip_the_innovation_gates(uncerta
     assert (summary["estimator_rejected_samples"] > 0) is rejected
     if not rejected:
         assert summary["rse_steady_mean_m"] < 0.1
+
+
+# --- the governor in the daemon's navigator: every mode's reference, missions included ---------
+
+def _navigator_sail(beyond_between_s, duration_s=80.0, dt=0.05):
+    from autopilot.mission import items as mi
+    from autopilot.mission.executor import MissionSettings
+    from autopilot.mission.geo import LocalFrame
+    from autopilot.modes import Mode
+    from autopilot.runtime.navigator import Navigator
+
+    nav_obj = Navigator(LocalFrame(63.43, 10.39), MissionSettings(), PathSpeedGovernor())
+    nav_obj.mission = [mi.MissionItem(seq=s, frame=mi.FRAME_LOCAL_NED, command=mi.NAV_WAYPOINT,
+                                      x=round(x * 1e4), y=0) for s, x in ((0, 0.0), (1, 20.0))]
+    state = NavState(t_s=0.0, eta=np.zeros(3), nu=np.zeros(3))
+    nav_obj.enter(Mode.AUTO, state, 0.0)
+    xs = []
+    for i in range(int(duration_s / dt)):
+        t = i * dt
+        ref = nav_obj.reference(state, t)
+        xs.append((t, float(ref.eta_d[0]), float(ref.eta_d[1]), float(ref.eta_d_dot[0])))
+        nav_obj.note_capacity(beyond_between_s[0] <= t < beyond_between_s[1], dt)
+    return xs
+
+
+def test_navigator_mission_leg_stops_on_its_line_beyond_capacity_and_goes_on_after():
+    free = _navigator_sail((math.inf, math.inf))
+    held = _navigator_sail((20.0, 50.0))
+    at = {round(t, 2): (x, y, xd) for t, x, y, xd in held}
+    # Beyond capacity from 20 s: within 4 s the reference stops, on the line (y = 0), and waits.
+    assert at[30.0][2] == 0.0 and at[49.0][2] == 0.0 and at[30.0][0] == at[49.0][0]
+    assert all(y == 0.0 for _, _, y, _ in held)
+    assert 0.0 < at[30.0][0] < 20.0
+    # Then it sails on: further along later, and behind the free-running schedule.
+    free_at = {round(t, 2): x for t, x, _, _ in free}
+    assert at[79.95][0] > at[49.0][0] + 1.0
+    assert at[79.95][0] < free_at[79.95]
+    assert [x for t, x, _, _ in held if t < 20.0] == [x for t, x, _, _ in free if t < 20.0]

@@ -41,6 +41,7 @@ from autopilot.mission.items import Limits
 from autopilot.messages import Reference
 from autopilot.mission.store import MissionStore
 from autopilot.modes import GcsFailsafe, Mode, VehicleHealth, mode_refusal, prearm_failures
+from autopilot.governor import make_governor
 from autopilot.pipeline import ControlPipeline
 from autopilot.runtime.navigator import Navigator, mission_settings
 from autopilot.runtime.clock import MonotonicClock
@@ -127,7 +128,7 @@ class Daemon:
         # Vehicle state: armed, mode, home, mission; and the link to ground stations.
         self.frame = LocalFrame(cfg.mavlink.origin_lat_deg, cfg.mavlink.origin_lon_deg)
         self.mission_store = MissionStore(state_dir(cfg))
-        self.navigator = Navigator(self.frame, mission_settings(cfg))
+        self.navigator = Navigator(self.frame, mission_settings(cfg), make_governor(cfg))
         self.navigator.mission = self.mission_store.load()
         self.armed = False
         self.mode_log: deque[dict] = deque(maxlen=1000)  # {"t_s", "mode", "armed", "why"}
@@ -228,6 +229,7 @@ class Daemon:
             self._dead_reckon_since_s = None
             beyond_capacity = self._steer(now_s, nav)
         self._note_capacity(now_s, beyond_capacity)
+        self.navigator.note_capacity(beyond_capacity, self.dt_s)  # the path-speed governor
         self._publish_events()
 
     def _check_estimate(self, now_s: float):

@@ -9,13 +9,16 @@
     RTL           a mission of one NAV_RETURN_TO_LAUNCH: to home, then station keeping there
     GUIDED        station keeping until a target comes, then to the target and station keeping there
 
-Pure: the daemon passes the estimated state and the time.
+Pure: the daemon passes the estimated state and the time. With a path-speed governor
+(autopilot/governor.py) every reference runs on its path time: beyond capacity the mode's
+reference slows along its path, and the daemon reports the capacity after each tick.
 """
 from __future__ import annotations
 
 import math
 from dataclasses import replace
 
+from autopilot.governor import PathSpeedGovernor
 from autopilot.messages import NavState, Reference
 from autopilot.mission import items as mi
 from autopilot.mission.executor import MissionExecutor, MissionSettings
@@ -39,8 +42,9 @@ def _local_item(seq: int, command: int, x_m: float, y_m: float, **params) -> mi.
 
 
 class Navigator:
-    def __init__(self, frame: LocalFrame, settings: MissionSettings):
+    def __init__(self, frame: LocalFrame, settings: MissionSettings, governor: PathSpeedGovernor | None = None):
         self.frame, self.settings = frame, settings
+        self.governor = governor
         self.mode = Mode.HOLD
         self.guidance = None  # a leg or an executor; None: no reference
         self.mission: list[mi.MissionItem] = []
@@ -49,7 +53,16 @@ class Navigator:
         self.home_xy: tuple[float, float] | None = None
 
     # -- mode changes ------------------------------------------------------------------------
+    def _path_time(self, t_s: float) -> float:
+        return t_s if self.governor is None else self.governor.path_time(t_s)
+
+    def note_capacity(self, beyond_capacity: bool, dt_s: float) -> None:
+        """After each tick: whether the demand was beyond the thrusters' capacity."""
+        if self.governor is not None:
+            self.governor.note_capacity(beyond_capacity, dt_s)
+
     def enter(self, mode: Mode, nav: NavState | None, t_s: float) -> None:
+        t_s = self._path_time(t_s)
         self.mode = mode
         self.guidance = None
         if nav is None or mode in (Mode.HOLD, Mode.MANUAL):
@@ -74,6 +87,7 @@ class Navigator:
             self.guidance = MissionExecutor(rtl, self.frame, self.home_xy, self.settings)
 
     def guided_target(self, x_n_m: float, y_e_m: float, psi_rad: float | None, nav: NavState, t_s: float) -> None:
+        t_s = self._path_time(t_s)
         heading = math.nan if psi_rad is None else math.degrees(psi_rad)
         items = [_local_item(0, mi.NAV_WAYPOINT, *(self.home_xy or (0.0, 0.0))),
                  _local_item(1, mi.NAV_LOITER_UNLIM, x_n_m, y_e_m, param4=heading)]
@@ -89,7 +103,7 @@ class Navigator:
     def set_current(self, seq: int, nav: NavState | None, t_s: float) -> None:
         self.mission_seq, self.mission_finished = seq, False
         if self.mode == Mode.AUTO and isinstance(self.guidance, MissionExecutor) and nav is not None:
-            self.guidance.set_current(seq, nav, t_s)
+            self.guidance.set_current(seq, nav, self._path_time(t_s))
 
     def change_speed(self, speed_mps: float) -> None:
         self.settings = replace(self.settings, cruise_speed_mps=speed_mps)
@@ -101,11 +115,13 @@ class Navigator:
         g = self.guidance
         if g is None:
             return None
+        path_t_s = self._path_time(t_s)
         if isinstance(g, MissionExecutor):
-            g.observe(nav, t_s)
+            g.observe(nav, path_t_s)
             if self.mode == Mode.AUTO:
                 self.mission_seq, self.mission_finished = g.current_seq, g.finished
-        return g.reference(t_s)
+        ref = g.reference(path_t_s)
+        return ref if self.governor is None else self.governor.scale(ref, t_s)
 
     def leg(self):
         """The leg the reference comes from now (Turn, Line, Hold, Arc), or None."""
