@@ -155,9 +155,9 @@ class RobustConfig:
                                       "gains give, as a fraction: the estimator widens its process noise "
                                       "by this share of the thrust acceleration, so thrusters weaker than "
                                       "believed move its bias, not its innovation gates (0: off)", ge=0, le=2)
-    anti_windup: bool = param(True, "", "while the demand is beyond capacity, hold the bias the force "
-                              "law compensates (the learned gains are frozen then anyway): the integral "
-                              "action stops integrating what the thrusters cannot deliver")
+    anti_windup_s: float = param(10.0, "s", "while the demand is beyond capacity, the bias the force law "
+                                 "compensates tracks the estimator's only with this time constant "
+                                 "(back-calculation; inf: held; 0: off, it is the estimate)", ge=0, inf_ok=True)
     weathervane_either_end: bool = param(True, "", "heading-free station keeping points the bow or "
                                          "the stern, whichever is nearer, along the demanded force")
     weathervane_min_force_n: float = param(0.05, "N", "heading-free station keeping turns "

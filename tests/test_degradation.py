@@ -23,10 +23,10 @@ def _nav(t_s, bias):
     return NavState(t_s=t_s, eta=np.zeros(3), nu=np.zeros(3), accel_bias_ned=np.array(bias, dtype=float))
 
 
-def _run_episode(anti_windup: bool):
+def _run_episode(anti_windup_s: float):
     """60 s far from the reference with an estimator bias that keeps growing (what the bias of
     thrusters at their limits does), then 30 s at the reference with the bias back to small."""
-    cfg = load_config(REALISTIC, overrides=["controller.type=robust", f"robust.anti_windup={str(anti_windup).lower()}"])
+    cfg = load_config(REALISTIC, overrides=["controller.type=robust", f"robust.anti_windup_s={anti_windup_s}"])
     ctl = make_controller(cfg, DT_S)
     far = Reference(t_s=0.0, eta_d=np.array([30.0, 0.0, 0.0]), eta_d_dot=np.zeros(3))
     here = Reference(t_s=0.0, eta_d=np.zeros(3), eta_d_dot=np.zeros(3))
@@ -42,8 +42,8 @@ def _run_episode(anti_windup: bool):
     return episode, after
 
 
-def test_integrators_are_bounded_through_a_long_beyond_capacity_episode_and_come_back():
-    episode, after = _run_episode(anti_windup=True)
+def test_held_integrators_are_bounded_through_a_long_beyond_capacity_episode_and_come_back():
+    episode, after = _run_episode(anti_windup_s=math.inf)
     beyond = [e for e in episode[1:] if e[0]]
     assert len(beyond) > 1000, "the episode must really be beyond capacity"
     # The compensated bias is the one from before the episode; the gains do not move.
@@ -56,10 +56,25 @@ def test_integrators_are_bounded_through_a_long_beyond_capacity_episode_and_come
 
 
 def test_without_anti_windup_the_demand_winds_up_with_the_bias():
-    held_tau = [e[2] for e in _run_episode(anti_windup=True)[0][100:]]
-    wound_tau = [e[2] for e in _run_episode(anti_windup=False)[0][100:]]
+    held_tau = [e[2] for e in _run_episode(anti_windup_s=math.inf)[0][100:]]
+    wound_tau = [e[2] for e in _run_episode(anti_windup_s=0.0)[0][100:]]
     assert max(held_tau) - min(held_tau) < 0.05  # bounded: the PD on a fixed error, filtered
     assert max(wound_tau) - min(wound_tau) > 2.0  # grows with the 0.12 m/s^2 bias, times the mass
+
+
+def test_back_calculation_tracks_the_bias_only_slowly_beyond_capacity_and_exactly_after():
+    tracking_s = load_config(REALISTIC).robust.anti_windup_s
+    assert 0.0 < tracking_s < math.inf  # the default is back-calculation
+    episode, after = _run_episode(anti_windup_s=tracking_s)
+    beyond = [e for e in episode[1:] if e[0]]
+    assert len(beyond) > 1000
+    # The estimate falls at 0.002 m/s^2 per second; a first-order tracker with time constant T
+    # lags it by 0.002 T in the end, and never overtakes it.
+    t_end_s, compensated = 1199 * DT_S, beyond[-1][1][0]
+    assert -0.002 * t_end_s < compensated < -0.002 * t_end_s + 0.002 * tracking_s * 1.05
+    assert {tuple(e[3]) for e in beyond} == {tuple(beyond[0][3])}  # the gains stay frozen
+    assert not any(b for b, _ in after[-400:])
+    assert after[-1][1] == pytest.approx((-0.001, 0.0, 0.0))
 
 
 def test_governor_is_exact_while_never_beyond_capacity():

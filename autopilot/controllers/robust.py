@@ -8,7 +8,9 @@ thrusters (docs/robust_controller.md has the reasoning and the evidence).
                                                                K = diag(k_v, k_v, k_psi); T_f one
                                                                for surge and sway, a shorter one
                                                                for yaw; b: the estimator's bias
-                                                               acceleration (integral action)
+                                                               acceleration (integral action),
+                                                               beyond capacity tracked only with
+                                                               a time constant (back-calculation)
     f      = constrained allocation of tau within the thrust the thrusters have (null space of T),
              the heading first when the demand is beyond them
     n      = g'^-1(f, V_a): the known open-water curve T = K_T(J) rho D^4 |n| n, with the
@@ -18,6 +20,9 @@ thrusters (docs/robust_controller.md has the reasoning and the evidence).
                                                                while a thruster is at a limit,
                                                                beyond capacity and without a bias
                                                                estimate, boxed
+The commanded acceleration handed to the estimator carries its own 1-sigma error, a share of
+the thrust acceleration: the map is only so good, and the estimator must not take true fixes
+for glitches when the thrusters are weaker than believed.
 Heading-free station keeping (weathervaning) turns the line of the main propellers, bow or
 stern, towards the force the vessel has to make, so the main propellers hold it against the
 current instead of the weak tunnel thrusters.
@@ -169,7 +174,7 @@ class RobustAdaptiveController:
         c, s = math.cos(psi), math.sin(psi)
         bias_force = None
         if p.bias_feedforward and nav.accel_bias_ned is not None:
-            bx, by, bpsi = self._integral_action(nav.accel_bias_ned)
+            bx, by, bpsi = self._integral_action(nav.accel_bias_ned, dt_s)
             bias_force = self.mass @ np.array([c * bx + s * by, -s * bx + c * by, bpsi])
         psi_d = self._heading_reference(ref, psi, self._weather_force(bias_force), dt_s)
         dx, dy = float(ref.eta_d[0] - eta[0]), float(ref.eta_d[1] - eta[1])
@@ -237,18 +242,25 @@ class RobustAdaptiveController:
         t_x, t_y, t_psi = (self.mass_inv @ achieved).tolist()  # body frame, m/s^2 and rad/s^2
         return np.array([rel * abs(c * t_x - s * t_y), rel * abs(s * t_x + c * t_y), rel * abs(t_psi)])
 
-    def _integral_action(self, accel_bias_ned) -> tuple[float, float, float]:
+    def _integral_action(self, accel_bias_ned, dt_s: float) -> tuple[float, float, float]:
         """The bias acceleration the force law compensates: the estimator's, except while the
         last demand was beyond capacity. There the estimator's bias takes up the shortfall of
         thrusters at their limits (the believed thrust is what the allocation asked, the vessel
-        gets less), and compensating it asks still more of thrusters that have no more:
-        integrator windup. Conditional integration: beyond capacity the compensated bias is
-        held; within capacity it follows the estimate again (anti-windup)."""
+        gets less), and compensating it at once asks still more of thrusters that have no more:
+        integrator windup. Back-calculation: beyond capacity the compensated bias only tracks
+        the estimate with the time constant robust.anti_windup_s (inf: held); within capacity
+        it is the estimate again."""
         bias = (float(accel_bias_ned[0]), float(accel_bias_ned[1]), float(accel_bias_ned[2]))
-        if self.p.anti_windup and self.demand_beyond_capacity and self.held_bias_ned is not None:
-            return self.held_bias_ned
-        self.held_bias_ned = bias
-        return bias
+        held, tracking_s = self.held_bias_ned, self.p.anti_windup_s
+        if tracking_s > 0.0 and self.demand_beyond_capacity and held is not None:
+            if math.isinf(tracking_s):
+                return held
+            alpha = dt_s / (tracking_s + dt_s)
+            held = tuple(h + alpha * (b - h) for h, b in zip(held, bias))
+        else:
+            held = bias
+        self.held_bias_ned = held
+        return held
 
     def _weather_force(self, bias_force: np.ndarray | None) -> np.ndarray | None:
         """The force (body frame) the weathervane turns to: the steady part of the demand."""
