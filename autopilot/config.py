@@ -236,6 +236,10 @@ class LoopConfig:
     """Control loop timing."""
 
     rate_hz: float = param(100.0, "Hz", "control loop rate", gt=0, le=1000)
+    sample_trigger_window: float = param(1.0, "periods", "the daemon starts a tick early, when a fresh "
+                                         "position sample arrives at most this many loop periods before "
+                                         "its deadline (PX4/ArduPilot run on the sample); 0: the fixed "
+                                         "grid only. Experiments on the simulated clock keep the grid", ge=0, le=1)
 
 
 @dataclass(frozen=True)

@@ -6,6 +6,7 @@ faster than real time (no sleeping at all) on a `SimulatedClock`.
 from __future__ import annotations
 
 import os
+import threading
 import time
 from typing import Protocol
 
@@ -17,6 +18,10 @@ class Clock(Protocol):
 
     def sleep_until(self, t_s: float) -> None:
         """Return at (or as soon as possible after) time `t_s`; return at once if it has passed."""
+        ...
+
+    def wait_event_until(self, event: threading.Event, t_s: float) -> bool:
+        """Return when `event` is set (True) or at time `t_s` (False), whichever comes first."""
         ...
 
 
@@ -48,6 +53,18 @@ class MonotonicClock:
         while time.monotonic() < t_s:
             os.sched_yield()
 
+    def wait_event_until(self, event: threading.Event, t_s: float) -> bool:
+        """Event.wait for the coarse part (woken by the setter's thread, not a poll), then the
+        same spin as sleep_until, watching the event, so a timeout is as punctual as a sleep."""
+        remaining_s = t_s - time.monotonic()
+        if remaining_s > self.spin_s and event.wait(remaining_s - self.spin_s):
+            return True
+        while time.monotonic() < t_s:
+            if event.is_set():
+                return True
+            os.sched_yield()
+        return event.is_set()
+
 
 class SimulatedClock:
     """Simulated time: `sleep_until` jumps straight to the deadline, so loops run as fast as the
@@ -62,6 +79,14 @@ class SimulatedClock:
     def sleep_until(self, t_s: float) -> None:
         if t_s > self._t_s:
             self._t_s = t_s
+
+    def wait_event_until(self, event: threading.Event, t_s: float) -> bool:
+        """No other thread runs on simulated time: a set event returns at once, else time jumps
+        to t_s (so a loop without real sensors keeps its grid, deterministically)."""
+        if event.is_set():
+            return True
+        self.sleep_until(t_s)
+        return False
 
     def advance(self, dt_s: float) -> None:
         """Let simulated time pass, e.g. a test callback simulating work that takes `dt_s`."""

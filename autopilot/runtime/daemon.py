@@ -46,7 +46,7 @@ from autopilot.pipeline import ControlPipeline
 from autopilot.runtime.navigator import Navigator, mission_settings
 from autopilot.runtime.clock import MonotonicClock
 from autopilot.runtime.latency import SensorToCommandLatency
-from autopilot.runtime.loop import FixedRateLoop, Task, divisor_rate
+from autopilot.runtime.loop import FixedRateLoop, SampleTrigger, Task, divisor_rate
 from autopilot.runtime.mailbox import Mailbox
 from autopilot.runtime.sdnotify import SystemdNotifier
 from autopilot.runtime.supervisor import assess
@@ -103,7 +103,9 @@ class Daemon:
         self.state = WAITING
         self.faults: list[dict] = []  # episodes: {"t_s", "reason"}
         self.warnings: set[str] = set()
-        self.mailboxes = {name: Mailbox() for name in (*SENSORS, "yaw_rate")}
+        self.sample_trigger = SampleTrigger()  # a fresh position fix starts the tick (loop.sample_trigger_window)
+        self.mailboxes = {name: Mailbox(self.sample_trigger.notify if name == "position" else None)
+                          for name in (*SENSORS, "yaw_rate")}
         self.notifier = SystemdNotifier()
         self.pipeline: ControlPipeline | None = None
         self.guidance_t0_s: float | None = None  # when the start mode (or the last mode) began
@@ -609,7 +611,9 @@ class Daemon:
         self.driver.start()
         if self.ground is not None:
             self.ground.start()
-        self.loop = FixedRateLoop(self.clock, self.cfg.loop.rate_hz, self.schedule(), stop_event=stop_event)
+        self.loop = FixedRateLoop(self.clock, self.cfg.loop.rate_hz, self.schedule(), stop_event=stop_event,
+                                  trigger=self.sample_trigger,
+                                  trigger_window_s=self.cfg.loop.sample_trigger_window / self.cfg.loop.rate_hz)
         log.info("autopilot running at %g Hz (%s controller, %s estimator, %s); CAN %s/%s; sensors from %s",
                  self.cfg.loop.rate_hz, self.cfg.controller.type, estimator_for(self.cfg), self.guidance_name,
                  self.cfg.can.interface, self.cfg.can.channel, self.cfg.link.sensor_endpoint)

@@ -7,6 +7,12 @@ ends after the next deadline (an overrun) the loop does not burst to catch up: i
 deadlines and resumes on the next future deadline of the same grid.
 
 All timing goes through the injected `Clock`, so the loop runs unchanged on a `SimulatedClock`.
+
+Sample-triggered ticks (PX4 runs its estimator on the sample's arrival; ArduPilot waits for the
+IMU sample): with a `SampleTrigger` and a window W, tick k may start early, as soon as a sample
+is notified within [t_k - W, t_k], instead of at t_k. Only when each tick starts moves: one tick
+per grid slot, the same tick indices, the same schedule table, the same overrun rule. Lateness
+is measured from the tick's due time, the sample's arrival for a triggered tick.
 """
 from __future__ import annotations
 
@@ -50,6 +56,7 @@ class LoopStats:
     rate_hz: float
     tasks: list[Task]
     ticks: int = 0
+    triggered_ticks: int = 0     # ticks started early by a sample (SampleTrigger)
     overruns: int = 0            # ticks whose work ended after the next deadline
     skipped_ticks: int = 0       # deadlines skipped to realign after overruns
     lateness_max_s: float = -math.inf
@@ -81,6 +88,7 @@ class LoopStats:
         ms = 1e3
         return {
             "ticks": self.ticks,
+            "triggered_ticks": self.triggered_ticks,
             "overruns": self.overruns,
             "overrun_fraction": self.overruns / self.ticks if self.ticks else 0.0,
             "skipped_ticks": self.skipped_ticks,
@@ -112,13 +120,41 @@ class LoopStats:
         return "\n".join(lines)
 
 
+class SampleTrigger:
+    """A fresh sample's arrival, for the loop to start its tick on. `notify(t_s)` may be called
+    from any thread (a receive thread), t_s on the loop's clock."""
+
+    def __init__(self) -> None:
+        self.event = threading.Event()
+        self._arrival_s: float | None = None
+        self.notified = 0
+
+    def notify(self, t_s: float) -> None:
+        self._arrival_s = t_s
+        self.notified += 1
+        self.event.set()
+
+    def take(self) -> float | None:
+        """The latest arrival since the last take (None if none), and re-arm."""
+        if not self.event.is_set():
+            return None
+        self.event.clear()
+        return self._arrival_s
+
+
 class FixedRateLoop:
     """Runs `tasks` at rates dividing `rate_hz` against absolute deadlines on `clock`."""
 
     def __init__(self, clock: Clock, rate_hz: float, tasks: list[Task],
-                 stop_event: threading.Event | None = None, fail_fast: bool = False):
+                 stop_event: threading.Event | None = None, fail_fast: bool = False,
+                 trigger: SampleTrigger | None = None, trigger_window_s: float = 0.0):
         if not rate_hz > 0:
             raise ValueError(f"loop rate must be > 0 Hz, got {rate_hz}")
+        if not 0.0 <= trigger_window_s <= 1.0 / rate_hz:
+            raise ValueError(f"trigger window must be in [0, one period = {1.0 / rate_hz} s], "
+                             f"got {trigger_window_s}")
+        self.trigger = trigger if trigger_window_s > 0.0 else None
+        self.trigger_window_s = trigger_window_s
         self._dividers = []      # task runs every `divider` ticks
         names = set()
         for t in tasks:
@@ -161,7 +197,7 @@ class FixedRateLoop:
             if (until_s is not None and deadline_s >= until_s) or \
                (max_ticks is not None and ticks >= max_ticks):
                 break
-            clock.sleep_until(deadline_s)
+            due_s = self._wait(deadline_s)
             if stop.is_set():                    # set while we slept: stop within one period
                 break
             wake_s = t_s = clock.now_s()
@@ -185,7 +221,7 @@ class FixedRateLoop:
                     task.last_error = f"{type(error).__name__}: {error}"
                     if self.fail_fast:
                         raise error
-            stats.record_tick(wake_s - deadline_s, t_s - wake_s)
+            stats.record_tick(wake_s - due_s, t_s - wake_s)
             ticks += 1
             k += 1
             if t_s > t0_s + k / rate_hz:
@@ -199,6 +235,24 @@ class FixedRateLoop:
                 stats.skipped_ticks += k_next - k
                 k = k_next
         return stats
+
+    def _wait(self, deadline_s: float) -> float:
+        """Sleep to the deadline, or start early on a sample within the window; the due time."""
+        clock, trigger = self.clock, self.trigger
+        if trigger is None:
+            clock.sleep_until(deadline_s)
+            return deadline_s
+        opens_s = deadline_s - self.trigger_window_s
+        clock.sleep_until(opens_s)
+        # A sample that came before the window opened (during the last tick) is still fresh.
+        if clock.wait_event_until(trigger.event, deadline_s):
+            arrival_s = trigger.take()
+            if arrival_s is not None and clock.now_s() < deadline_s:
+                self.stats.triggered_ticks += 1
+                return max(opens_s, min(arrival_s, clock.now_s()))
+            return deadline_s
+        trigger.take()
+        return deadline_s
 
 
 def divisor_rate(rate_hz: float, loop_hz: float) -> float:

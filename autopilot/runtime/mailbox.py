@@ -15,13 +15,16 @@ T = TypeVar("T")
 
 
 class Mailbox(Generic[T]):
-    def __init__(self) -> None:
+    def __init__(self, on_put=None) -> None:
         self._slot: tuple[T | None, float | None, int] = (None, None, 0)
         self._write_lock = threading.Lock()
+        self._on_put = on_put  # called with t_s after each put (a SampleTrigger's notify)
 
     def put(self, value: T, t_s: float) -> None:
         with self._write_lock:
             self._slot = (value, t_s, self._slot[2] + 1)
+        if self._on_put is not None:
+            self._on_put(t_s)
 
     def get(self) -> tuple[T | None, float | None]:
         """The latest value and the time it was put; (None, None) when empty."""
