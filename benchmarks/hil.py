@@ -111,8 +111,16 @@ def run(ctx: Context) -> list[Figure]:
                            f"the same, 99th percentile over {r.get('sensor_to_command_samples')} samples",
                            latency_note),
                     Figure("sensor_to_command_ms_max", r.get("sensor_to_command_ms_max"), "ms", "the same, largest"),
+                    Figure("hil_100hz_daemon_cpu_fraction", r.get("cpu_fraction_of_one_core"), "of one core",
+                           "the daemon's process CPU time / wall time while its loop ran (100 Hz run); the "
+                           "deployed ARM board is about 3-4x slower per core", "" if "cpu_fraction_of_one_core" in r
+                           else "this daemon does not report it"),
+                    Figure("hil_100hz_triggered_ticks", r.get("triggered_ticks"), "ticks",
+                           f"ticks started early by a fresh position fix (of {r['ticks']})"),
                 ]
             else:
+                figures.append(Figure(f"hil_{rate}hz_sensor_to_command_ms_p50", r.get("sensor_to_command_ms_p50"),
+                                      "ms", "sensor-to-command latency, median, 200 Hz run"))
                 figures.append(Figure(f"hil_{rate}hz_sensor_to_command_ms_p99", r.get("sensor_to_command_ms_p99"),
                                       "ms", "sensor-to-command latency, 99th percentile, 200 Hz run"))
     if refused:

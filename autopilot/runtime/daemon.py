@@ -25,6 +25,7 @@ import logging
 import math
 import os
 import threading
+import time
 from collections import deque
 from dataclasses import replace
 from pathlib import Path
@@ -617,9 +618,12 @@ class Daemon:
         log.info("autopilot running at %g Hz (%s controller, %s estimator, %s); CAN %s/%s; sensors from %s",
                  self.cfg.loop.rate_hz, self.cfg.controller.type, estimator_for(self.cfg), self.guidance_name,
                  self.cfg.can.interface, self.cfg.can.channel, self.cfg.link.sensor_endpoint)
+        cpu0_s, wall0_s = time.process_time(), self.clock.now_s()  # the process's CPU use while it runs
         try:
             self.loop.run(until_s=None if duration_s is None else self.clock.now_s() + duration_s)
         finally:
+            wall_s = self.clock.now_s() - wall0_s
+            self.cpu_fraction = (time.process_time() - cpu0_s) / wall_s if wall_s > 0 else None
             self.notifier.stopping()
             self.driver.stop()
             if self.ground is not None:
@@ -647,6 +651,7 @@ class Daemon:
             "modes": list(self.mode_log), "reached": list(self.reached), "mission_items": len(self.navigator.mission),
             "mavlink": None if self.ground is None else self.ground.counters(), **self.latency.summary(),
             "beyond_capacity_ticks": self.beyond_capacity_ticks, "beyond_capacity_episodes": self.capacity_episodes,
+            "triggered_ticks": stats["triggered_ticks"], "cpu_fraction_of_one_core": getattr(self, "cpu_fraction", None),
         }
 
     def close(self) -> None:
