@@ -362,6 +362,9 @@ class DaemonConfig:
     telemetry_rate_hz: float = param(10.0, "Hz", "rate of the telemetry samples it publishes",
                                      gt=0, le=100)
     status_log_period_s: float = param(10.0, "s", "how often the log gets a status line", gt=0)
+    gil_switch_interval_s: float = param(0.0005, "s", "sys.setswitchinterval for the daemon: how long a "
+                                         "receive thread may hold the GIL while the control thread waits "
+                                         "for it (Python's default is 0.005)", gt=0, le=0.1)
 
 
 @dataclass(frozen=True)

@@ -24,6 +24,7 @@ from __future__ import annotations
 import logging
 import math
 import os
+import sys
 import threading
 import time
 from collections import deque
@@ -618,6 +619,9 @@ class Daemon:
         log.info("autopilot running at %g Hz (%s controller, %s estimator, %s); CAN %s/%s; sensors from %s",
                  self.cfg.loop.rate_hz, self.cfg.controller.type, estimator_for(self.cfg), self.guidance_name,
                  self.cfg.can.interface, self.cfg.can.channel, self.cfg.link.sensor_endpoint)
+        # A woken control thread waits for the GIL up to the switch interval while a receive
+        # thread decodes; Python's 5 ms is half a period at 100 Hz.
+        sys.setswitchinterval(self.cfg.autopilot.gil_switch_interval_s)
         cpu0_s, wall0_s = time.process_time(), self.clock.now_s()  # the process's CPU use while it runs
         try:
             self.loop.run(until_s=None if duration_s is None else self.clock.now_s() + duration_s)
