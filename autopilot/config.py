@@ -177,7 +177,7 @@ class GovernorConfig:
     enabled: bool = param(True, "", "slow the reference along its path while the allocation reports "
                           "the demand beyond the thrusters' capacity (off: the reference keeps its "
                           "schedule, as in the paper)")
-    slow_down_s: float = param(4.0, "s", "time the path speed takes from full to a stop while the "
+    slow_down_s: float = param(20.0, "s", "time the path speed takes from full to a stop while the "
                                "demand stays beyond capacity", gt=0, le=600)
     recover_s: float = param(20.0, "s", "time the path speed takes from a stop back to full once the "
                              "demand is within capacity", gt=0, le=600)

@@ -26,7 +26,7 @@ from autopilot.messages import Reference
 
 @dataclass(frozen=True)
 class GovernorSettings:
-    slow_down_s: float = 4.0    # s: full speed to a stop while the demand stays beyond capacity
+    slow_down_s: float = 20.0   # s: full speed to a stop while the demand stays beyond capacity
     recover_s: float = 20.0     # s: a stop back to full speed once it is within capacity
     min_speed_ratio: float = 0.0  # sigma never falls below this
 
