@@ -215,15 +215,16 @@ def _navigator_sail(beyond_between_s, duration_s=80.0, dt=0.05):
 
 
 def test_navigator_mission_leg_stops_on_its_line_beyond_capacity_and_goes_on_after():
-    free = _navigator_sail((math.inf, math.inf))
-    held = _navigator_sail((20.0, 50.0))
+    free = _navigator_sail((math.inf, math.inf), duration_s=120.0)
+    held = _navigator_sail((20.0, 70.0), duration_s=120.0)
     at = {round(t, 2): (x, y, xd) for t, x, y, xd in held}
-    # Beyond capacity from 20 s: within 4 s the reference stops, on the line (y = 0), and waits.
-    assert at[30.0][2] == 0.0 and at[49.0][2] == 0.0 and at[30.0][0] == at[49.0][0]
+    # Beyond capacity from 20 s: after the 20 s slow-down the reference stands, on the line
+    # (y = 0), and waits.
+    assert at[45.0][2] == 0.0 and at[69.0][2] == 0.0 and at[45.0][0] == at[69.0][0]
     assert all(y == 0.0 for _, _, y, _ in held)
-    assert 0.0 < at[30.0][0] < 20.0
+    assert 0.0 < at[45.0][0] < 20.0
     # Then it sails on: further along later, and behind the free-running schedule.
     free_at = {round(t, 2): x for t, x, _, _ in free}
-    assert at[79.95][0] > at[49.0][0] + 1.0
-    assert at[79.95][0] < free_at[79.95]
+    assert at[119.95][0] > at[69.0][0] + 1.0
+    assert at[119.95][0] < free_at[119.95]
     assert [x for t, x, _, _ in held if t < 20.0] == [x for t, x, _, _ in free if t < 20.0]
