@@ -77,3 +77,17 @@ def test_a_sample_put_from_another_thread_wakes_the_real_time_loop_early():
     assert stats.triggered_ticks == 1 and stats.ticks == 4
     assert starts[2] < t0 + 0.95
     assert starts[3] >= t0 + 1.5  # and tick 3 is back on the grid
+
+
+def test_a_triggered_tick_gathers_the_rest_of_the_sensor_step():
+    trigger = SampleTrigger()
+    clock = ArrivalsClock(trigger, [0.0371, 0.0374])  # a fix, then the heading of the same step
+    starts = []
+    loop = FixedRateLoop(clock, 100.0, [Task("control", 100.0, 1.0, lambda now: starts.append(round(now, 6)))],
+                         trigger=trigger, trigger_window_s=0.004, trigger_gather_s=0.001)
+    stats = loop.run(max_ticks=7)
+    # Tick 4 starts 1 ms after the fix, with the heading in; tick 5 is back on the grid.
+    assert starts == [0.0, 0.01, 0.02, 0.03, 0.0381, 0.05, 0.06]
+    assert stats.triggered_ticks == 1
+    with pytest.raises(ValueError):
+        FixedRateLoop(clock, 100.0, [], trigger=trigger, trigger_window_s=0.004, trigger_gather_s=0.005)

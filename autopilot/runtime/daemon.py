@@ -105,8 +105,8 @@ class Daemon:
         self.state = WAITING
         self.faults: list[dict] = []  # episodes: {"t_s", "reason"}
         self.warnings: set[str] = set()
-        self.sample_trigger = SampleTrigger()  # a fresh position fix starts the tick (loop.sample_trigger_window)
-        self.mailboxes = {name: Mailbox(self.sample_trigger.notify if name == "position" else None)
+        self.sample_trigger = SampleTrigger()  # a fresh fix or heading starts the tick (loop.sample_trigger_window)
+        self.mailboxes = {name: Mailbox(self.sample_trigger.notify if name in SENSORS else None)
                           for name in (*SENSORS, "yaw_rate")}
         self.notifier = SystemdNotifier()
         self.pipeline: ControlPipeline | None = None
@@ -615,7 +615,9 @@ class Daemon:
             self.ground.start()
         self.loop = FixedRateLoop(self.clock, self.cfg.loop.rate_hz, self.schedule(), stop_event=stop_event,
                                   trigger=self.sample_trigger,
-                                  trigger_window_s=self.cfg.loop.sample_trigger_window / self.cfg.loop.rate_hz)
+                                  trigger_window_s=self.cfg.loop.sample_trigger_window / self.cfg.loop.rate_hz,
+                                  trigger_gather_s=min(self.cfg.loop.sample_gather_s,
+                                                       self.cfg.loop.sample_trigger_window / self.cfg.loop.rate_hz))
         log.info("autopilot running at %g Hz (%s controller, %s estimator, %s); CAN %s/%s; sensors from %s",
                  self.cfg.loop.rate_hz, self.cfg.controller.type, estimator_for(self.cfg), self.guidance_name,
                  self.cfg.can.interface, self.cfg.can.channel, self.cfg.link.sensor_endpoint)

@@ -10,9 +10,11 @@ All timing goes through the injected `Clock`, so the loop runs unchanged on a `S
 
 Sample-triggered ticks (PX4 runs its estimator on the sample's arrival; ArduPilot waits for the
 IMU sample): with a `SampleTrigger` and a window W, tick k may start early, as soon as a sample
-is notified within [t_k - W, t_k], instead of at t_k. Only when each tick starts moves: one tick
-per grid slot, the same tick indices, the same schedule table, the same overrun rule. Lateness
-is measured from the tick's due time, the sample's arrival for a triggered tick.
+is notified within [t_k - W, t_k], instead of at t_k, after a short gather time G for the
+samples sent with it (a fix and a heading from the same sensor step arrive a fraction of a
+millisecond apart). Only when each tick starts moves: one tick per grid slot, the same tick
+indices, the same schedule table, the same overrun rule. Lateness is measured from the tick's
+due time: the arrival plus G for a triggered tick.
 """
 from __future__ import annotations
 
@@ -147,14 +149,19 @@ class FixedRateLoop:
 
     def __init__(self, clock: Clock, rate_hz: float, tasks: list[Task],
                  stop_event: threading.Event | None = None, fail_fast: bool = False,
-                 trigger: SampleTrigger | None = None, trigger_window_s: float = 0.0):
+                 trigger: SampleTrigger | None = None, trigger_window_s: float = 0.0,
+                 trigger_gather_s: float = 0.0):
         if not rate_hz > 0:
             raise ValueError(f"loop rate must be > 0 Hz, got {rate_hz}")
         if not 0.0 <= trigger_window_s <= 1.0 / rate_hz:
             raise ValueError(f"trigger window must be in [0, one period = {1.0 / rate_hz} s], "
                              f"got {trigger_window_s}")
+        if not 0.0 <= trigger_gather_s <= trigger_window_s or (trigger_window_s == 0.0 and trigger_gather_s):
+            raise ValueError(f"trigger gather time must be in [0, the window {trigger_window_s} s], "
+                             f"got {trigger_gather_s}")
         self.trigger = trigger if trigger_window_s > 0.0 else None
         self.trigger_window_s = trigger_window_s
+        self.trigger_gather_s = trigger_gather_s
         self._dividers = []      # task runs every `divider` ticks
         names = set()
         for t in tasks:
@@ -249,7 +256,10 @@ class FixedRateLoop:
             arrival_s = trigger.take()
             if arrival_s is not None and clock.now_s() < deadline_s:
                 self.stats.triggered_ticks += 1
-                return max(opens_s, min(arrival_s, clock.now_s()))
+                due_s = min(max(opens_s, min(arrival_s, clock.now_s())) + self.trigger_gather_s, deadline_s)
+                clock.sleep_until(due_s)  # the rest of the step's samples, into their mailboxes
+                trigger.take()            # (they need no tick of their own)
+                return due_s
             return deadline_s
         trigger.take()
         return deadline_s
