@@ -111,6 +111,10 @@ def run(ctx: Context) -> list[Figure]:
                            f"the same, 99th percentile over {r.get('sensor_to_command_samples')} samples",
                            latency_note),
                     Figure("sensor_to_command_ms_max", r.get("sensor_to_command_ms_max"), "ms", "the same, largest"),
+                    Figure("arrival_to_command_ms_p50", r.get("arrival_to_command_ms_p50"), "ms",
+                           "the daemon's part of it: from the sample's arrival in its mailbox, median"),
+                    Figure("arrival_to_command_ms_p99", r.get("arrival_to_command_ms_p99"), "ms",
+                           "the same, 99th percentile"),
                     Figure("hil_100hz_daemon_cpu_fraction", r.get("cpu_fraction_of_one_core"), "of one core",
                            "the daemon's process CPU time / wall time while its loop ran (100 Hz run); the "
                            "deployed ARM board is about 3-4x slower per core", "" if "cpu_fraction_of_one_core" in r

@@ -127,6 +127,9 @@ class Daemon:
         self._capacity_episode_since_s: float | None = None
         self._capacity_last_s = 0.0
         self.latency = SensorToCommandLatency()
+        # The same from the sample's arrival in its mailbox: the daemon's own part of it.
+        self.latency_in_daemon = SensorToCommandLatency("arrival_to_command")
+        self._fresh_arrival_s: list[float] = []
         self._fresh_t_s: list[float] = []  # stamps of the samples this tick's command answers
         self.loop: FixedRateLoop | None = None
         # Vehicle state: armed, mode, home, mission; and the link to ground stations.
@@ -206,7 +209,7 @@ class Daemon:
             fix, heading = samples["position"][0], samples["heading"][0]
             if self.pipeline is None or self._sensor_fault:
                 self._start(now_s, fix, heading)
-            self._feed(fix, heading)
+            self._feed(fix, heading, samples["position"][1], samples["heading"][1])
             nav = self.pipeline.estimate(now_s)
             estimate = self._check_estimate(now_s)
             if not estimate.ok:
@@ -285,19 +288,25 @@ class Daemon:
             return False
         self._control_fault = False
         self._send(out.n_rps)
-        self.latency.answered(self._fresh_t_s, self.clock.now_s())
+        sent_s = self.clock.now_s()
+        self.latency.answered(self._fresh_t_s, sent_s)
+        self.latency_in_daemon.answered(self._fresh_arrival_s, sent_s)
         return out.beyond_capacity
 
-    def _feed(self, fix, heading) -> None:
-        self._fresh_t_s = []
+    def _feed(self, fix, heading, fix_arrival_s=None, heading_arrival_s=None) -> None:
+        self._fresh_t_s, self._fresh_arrival_s = [], []
         if fix is not self._used["position"]:
             self.pipeline.on_position(fix)
             self._used["position"] = fix
             self._fresh_t_s.append(fix.t_s)
+            if fix_arrival_s is not None:
+                self._fresh_arrival_s.append(fix_arrival_s)
         if heading is not self._used["heading"]:
             self.pipeline.on_heading(heading)
             self._used["heading"] = heading
             self._fresh_t_s.append(heading.t_s)
+            if heading_arrival_s is not None:
+                self._fresh_arrival_s.append(heading_arrival_s)
 
     def _steer(self, now_s: float, nav) -> bool:
         """Armed: the mode's reference through the controller (or the sticks); else zero.
@@ -656,6 +665,7 @@ class Daemon:
             "tasks": stats.get("tasks", {}), "armed": self.armed, "mode": self.navigator.mode.name,
             "modes": list(self.mode_log), "reached": list(self.reached), "mission_items": len(self.navigator.mission),
             "mavlink": None if self.ground is None else self.ground.counters(), **self.latency.summary(),
+            **self.latency_in_daemon.summary(),
             "beyond_capacity_ticks": self.beyond_capacity_ticks, "beyond_capacity_episodes": self.capacity_episodes,
             "triggered_ticks": stats["triggered_ticks"], "cpu_fraction_of_one_core": getattr(self, "cpu_fraction", None),
         }

@@ -20,7 +20,8 @@ _N_BINS = round(RANGE_S / BIN_S)
 
 
 class SensorToCommandLatency:
-    def __init__(self) -> None:
+    def __init__(self, name: str = "sensor_to_command") -> None:
+        self.name = name  # the summary's key prefix
         self.samples = 0
         self.max_s = -math.inf
         self.total_s = 0.0
@@ -47,10 +48,11 @@ class SensorToCommandLatency:
     def summary(self) -> dict:
         ms = 1e3
         empty = not self.samples
+        n = self.name
         return {
-            "sensor_to_command_samples": self.samples,
-            "sensor_to_command_ms_p50": self.quantile_s(0.50) * ms,
-            "sensor_to_command_ms_p99": self.quantile_s(0.99) * ms,
-            "sensor_to_command_ms_max": math.nan if empty else self.max_s * ms,
-            "sensor_to_command_ms_mean": math.nan if empty else self.total_s / self.samples * ms,
+            f"{n}_samples": self.samples,
+            f"{n}_ms_p50": self.quantile_s(0.50) * ms,
+            f"{n}_ms_p99": self.quantile_s(0.99) * ms,
+            f"{n}_ms_max": math.nan if empty else self.max_s * ms,
+            f"{n}_ms_mean": math.nan if empty else self.total_s / self.samples * ms,
         }
