@@ -48,6 +48,7 @@ class VehicleHealth:
     position_ok: bool = False  # a fresh, finite position the estimator accepts
     heading_ok: bool = False  # a fresh, finite heading the estimator accepts
     estimate_ok: bool = False  # the estimate is healthy (the estimate failsafe is not active)
+    battery_ok: bool = True  # the battery failsafe has not triggered (true while it is off or the voltage unknown)
 
 
 def prearm_failures(health: VehicleHealth, mode: Mode) -> list[str]:
@@ -65,6 +66,8 @@ def prearm_failures(health: VehicleHealth, mode: Mode) -> list[str]:
     failures.extend(health.faults)
     if mode == Mode.AUTO and health.mission_items < 2:
         failures.append("no mission")
+    if not health.battery_ok:
+        failures.append("battery low")
     return failures
 
 
@@ -89,6 +92,12 @@ class GcsFailsafe:
     action: str = "loiter"
     triggered: bool = False
     _last_heard_s: float | None = field(default=None, repr=False)
+
+    def update_params(self, cfg) -> None:
+        self.timeout_s, self.action = cfg.mavlink.gcs_timeout_s, cfg.mavlink.gcs_failsafe_action
+
+    def params_in_use(self) -> dict:
+        return {"mavlink.gcs_timeout_s": self.timeout_s, "mavlink.gcs_failsafe_action": self.action}
 
     def heard(self, t_s: float) -> None:
         """A ground-station heartbeat arrived at t_s (calling again with the same time is a no-op)."""

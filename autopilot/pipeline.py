@@ -18,10 +18,10 @@ class ControlPipeline:
         self.controller = controller
 
     def on_position(self, fix: PositionFix) -> None:
-        self.estimator.update_position(fix.t_s, fix.x_n_m, fix.y_e_m)
+        self.estimator.update_position(fix.t_s, fix.x_n_m, fix.y_e_m, fix.std_m)
 
     def on_heading(self, sample: HeadingSample) -> None:
-        self.estimator.update_heading(sample.t_s, sample.psi_rad)
+        self.estimator.update_heading(sample.t_s, sample.psi_rad, sample.std_rad)
 
     def tick(self, t_s: float, dt_s: float) -> tuple[NavState, Reference, ControlOutput]:
         nav = self.estimate(t_s)
@@ -47,6 +47,19 @@ class ControlPipeline:
             else:
                 self.estimator.set_input(out.accel_cmd_ned, out.accel_cmd_std_ned)
         return out
+
+    def update_params(self, cfg) -> None:
+        """A parameter change, between ticks: each stage takes what it uses from cfg."""
+        for stage in (self.estimator, self.guidance, self.controller):
+            update = getattr(stage, "update_params", None)
+            if update is not None:
+                update(cfg)
+
+    def params_in_use(self) -> dict:
+        used = {}
+        for stage in (self.estimator, self.guidance, self.controller):
+            used.update(getattr(stage, "params_in_use", dict)())
+        return used
 
     def coast(self) -> None:
         """The thrusters are off (disarmed, HOLD, a fault): the estimator's input is zero."""

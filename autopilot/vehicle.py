@@ -10,6 +10,7 @@ from __future__ import annotations
 import queue
 from dataclasses import dataclass
 
+from autopilot.battery import BatteryReading
 from autopilot.modes import VehicleHealth, Mode
 
 # MISSION_STATE (MISSION_CURRENT.mission_state)
@@ -24,6 +25,29 @@ class EscReading:
     current_a: float
     temperature_k: float
     age_s: float
+
+
+@dataclass(frozen=True)
+class GnssReading:
+    """The latest position sample as its wire gave it (for GPS_RAW_INT)."""
+
+    age_s: float
+    x_n_m: float
+    y_e_m: float
+    fix_type: int  # GPS_FIX_TYPE
+    satellites: int  # -1: unknown
+    std_m: float  # horizontal accuracy; NaN: unknown
+
+
+@dataclass(frozen=True)
+class EstimatorReading:
+    """The estimator's gates (for ESTIMATOR_STATUS): test ratios (1 is the gate) and glitches."""
+
+    healthy: bool
+    position_test_ratio: float  # NaN: no sample tested yet
+    heading_test_ratio: float
+    position_glitch: bool
+    heading_glitch: bool
 
 
 @dataclass(frozen=True)
@@ -45,6 +69,9 @@ class VehicleSnapshot:
     n_limit_rps: float = 100.0
     escs: tuple[EscReading | None, ...] = ()
     loop_load: float = 0.0  # share of the tick budget the control task uses
+    battery: BatteryReading | None = None  # None: nothing fresh says what the battery is
+    gnss: GnssReading | None = None  # None: no position sample yet
+    estimator: EstimatorReading | None = None  # None: not estimating
 
 
 # -- link -> loop --------------------------------------------------------------------------

@@ -79,9 +79,9 @@ FILE_ERRORS = [
     ("section not a table", "controller = 5\n",
      "controller: expected a table [controller], got 5"),
     ("wrong type", '[controller]\nk = "fast"\n',
-     "controller.k: expected a number > 0, got 'fast'"),
+     "controller.k: expected a number > 0 and <= 10000, got 'fast'"),
     ("bool for float", "[controller]\nk = true\n",
-     "controller.k: expected a number > 0, got True"),
+     "controller.k: expected a number > 0 and <= 10000, got True"),
     ("bool for int", "[controller]\nneurons = true\n",
      "controller.neurons: expected an integer >= 1 and <= 10000, got True"),
     ("float for int", "[controller]\nneurons = 50.0\n",
@@ -89,14 +89,14 @@ FILE_ERRORS = [
     ("number for bool", "[controller]\nstate_uncertainty = 1\n",
      "controller.state_uncertainty: expected true or false, got 1"),
     ("out of range", "[controller]\nk = -5\n",
-     "controller.k: expected a number > 0, got -5"),
+     "controller.k: expected a number > 0 and <= 10000, got -5"),
     ("exclusive upper bound", "[plant]\nwake_fraction = 1.0\n",
      "plant.wake_fraction: expected a number >= 0 and < 1, got 1.0"),
     ("above maximum", "[controller]\nneurons = 10001\n",
      "controller.neurons: expected an integer >= 1 and <= 10000, got 10001"),
     ("bad choice", '[controller]\nupdate_sign = "foo"\n',
      "controller.update_sign: expected one of 'corrected', 'printed', got 'foo'"),
-    ("NaN", "[controller]\nk = nan\n", "controller.k: expected a number > 0, got nan"),
+    ("NaN", "[controller]\nk = nan\n", "controller.k: expected a number > 0 and <= 10000, got nan"),
     ("NaN where inf is fine", "[plant]\nmax_shaft_speed_rps = nan\n",
      "plant.max_shaft_speed_rps: expected a number > 0, got nan"),
     ("inf not allowed", "[vessel]\nmass_kg = inf\n",
@@ -206,8 +206,8 @@ def test_set_parses_toml_values_or_bare_strings(text, key, value):
 SET_ERRORS = [
     ("controller.k", "--set controller.k: expected key=value"),
     ("=5", "--set =5: expected key=value"),
-    ("controller.k=abc", "--set controller.k=abc: expected a number > 0, got 'abc'"),
-    ("controller.k=0", "--set controller.k=0: expected a number > 0, got 0"),
+    ("controller.k=abc", "--set controller.k=abc: expected a number > 0 and <= 10000, got 'abc'"),
+    ("controller.k=0", "--set controller.k=0: expected a number > 0 and <= 10000, got 0"),
     ("controller.kk=5", "--set controller.kk=5: unknown key (did you mean controller.k?)"),
     ("neurons=5", "--set neurons=5: unknown key (did you mean controller.neurons?)"),
     ("controller.update_sign=foo",
@@ -230,6 +230,50 @@ def test_set_errors(text, message):
     assert str(err.value) == message
 
 
+NODE_ID_ERRORS = [
+    ("esc.indices=[0,1,1,2]", "--set esc.indices=[0,1,1,2]: expected a list of unique integers, got [0, 1, 1, 2]"),
+    ("esc.node_ids=[20,21,21,23]",
+     "--set esc.node_ids=[20,21,21,23]: expected a list of unique integers, got [20, 21, 21, 23]"),
+    ("can.node_id=22", "--set can.node_id=22: the autopilot's can.node_id 22 is also an ESC's "
+                       "(esc.node_ids = [20, 21, 22, 23]): expected node ids that differ"),
+    ("esc.node_ids=[20,10,22,23]", "--set esc.node_ids=[20,10,22,23]: the autopilot's can.node_id 10 is also an "
+                                   "ESC's (esc.node_ids = [20, 10, 22, 23]): expected node ids that differ"),
+    ("esc.battery_node_id=23", "--set esc.battery_node_id=23: esc.battery_node_id 23 is also an ESC's node id: "
+                               "expected node ids that differ"),
+    ("esc.battery_node_id=10", "--set esc.battery_node_id=10: esc.battery_node_id 10 is also the autopilot's "
+                               "node id: expected node ids that differ"),
+]
+
+
+@pytest.mark.parametrize("text, message", NODE_ID_ERRORS)
+def test_duplicate_esc_indices_and_node_ids_are_refused(text, message):
+    with pytest.raises(ConfigError) as err:
+        load_config(overrides=[text])
+    assert str(err.value) == message
+
+
+def test_a_node_id_clash_in_a_file_names_the_file_and_the_key(tmp_path):
+    path = write(tmp_path, "[can]\nnode_id = 21\n")
+    with pytest.raises(ConfigError) as err:
+        load_config(path)
+    assert str(err.value).startswith(f"{path}: can.node_id: the autopilot's can.node_id 21 is also an ESC's")
+    assert load_config(path, overrides=["esc.node_ids=[30,31,32,33]"]).can.node_id == 21  # a later layer fixes it
+
+
+def test_a_state_dir_that_is_a_file_is_refused(tmp_path):
+    (tmp_path / "state").write_text("not a folder")
+    with pytest.raises(ConfigError) as err:
+        load_config(overrides=[f"storage.state_dir={tmp_path / 'state'}"])
+    assert str(err.value) == (f"--set storage.state_dir={tmp_path / 'state'}: expected a folder (or a path to "
+                              f"create one at), but {tmp_path / 'state'} exists and is not a folder")
+    path = write(tmp_path, f'[storage]\nstate_dir = "{tmp_path / "state"}"\n')
+    with pytest.raises(ConfigError, match=f"^{path}: storage.state_dir: expected a folder"):
+        load_config(path)
+    # A folder, or one not made yet, is fine.
+    assert load_config(overrides=[f"storage.state_dir={tmp_path}"]).storage.state_dir == str(tmp_path)
+    assert load_config(overrides=[f"storage.state_dir={tmp_path / 'new'}"])
+
+
 def test_layers_apply_file_then_presets_then_set(tmp_path):
     path = write(tmp_path, "[controller]\nk = 600\nmu = 0.2\n[loop]\nrate_hz = 50\n")
     presets = {"controller.k": 700, "controller.mu": 0.3}
@@ -250,7 +294,7 @@ def test_consistency_is_checked_after_all_layers(tmp_path):
 def test_preset_errors_name_the_preset():
     with pytest.raises(ConfigError) as err:
         load_config(presets={"controller.k": -1})
-    assert str(err.value) == "preset: controller.k: expected a number > 0, got -1"
+    assert str(err.value) == "preset: controller.k: expected a number > 0 and <= 10000, got -1"
 
 
 # --- with_values, get_value, to_toml --------------------------------------------------------
@@ -262,7 +306,7 @@ def test_with_values_returns_a_new_validated_config():
     assert base.controller.k == 500.0 and sweep[1] == base
     with pytest.raises(ConfigError) as err:
         with_values(base, {"controller.k": -1.0})
-    assert str(err.value) == "override: controller.k: expected a number > 0, got -1.0"
+    assert str(err.value) == "override: controller.k: expected a number > 0 and <= 10000, got -1.0"
     with pytest.raises(ConfigError, match=r"^sweep: controller\.mu: expected a number >= 0"):
         with_values(base, {"controller.mu": -1}, source="sweep")
 
@@ -296,7 +340,7 @@ def test_to_toml_round_trips(tmp_path, cfg):
     assert load_config(path) == cfg
 
 
-@given(st.floats(min_value=0, exclude_min=True, allow_infinity=False))
+@given(st.floats(min_value=0, exclude_min=True, max_value=1e4))  # ANN_K has a range a vessel can live with
 def test_to_toml_round_trips_any_gain(k):
     cfg = with_values(Config(), {"controller.k": k})
     assert load_config(overrides=[f"controller.k={cfg.controller.k!r}"]) == cfg
@@ -312,7 +356,7 @@ def test_iter_params_describes_every_field():
     assert len(params) == n_fields
     assert all(p.doc for p in params.values())
     k = params["controller.k"]
-    assert (k.type, k.default, k.range) == ("float", 500.0, "> 0")
+    assert (k.type, k.default, k.range) == ("float", 500.0, "> 0 and <= 10000")
     assert params["plant.max_shaft_speed_rps"].range == "> 0, inf allowed"
     assert params["thrusters.k_t"].range == "one per thruster, each > 0"
     assert params["controller.update_sign"].range == "one of 'corrected', 'printed'"

@@ -13,7 +13,7 @@ from autopilot.config import load_config
 from autopilot.estimator import make_estimator
 from autopilot.integrity import CheckedEstimator, gate_settings, make_checked_estimator
 from autopilot.messages import HeadingSample, PositionFix
-from drivers.sensor_link import FUTURE, NOT_FINITE, OUT_OF_ORDER, TOO_OLD, stamp_rejection
+from drivers.sensor_intake import FUTURE, NO_FIX, NOT_FINITE, OUT_OF_ORDER, TOO_OLD, stamp_rejection
 
 TYPES = ("kalman", "kalman_filterpy", "kalman_input", "kalman_input_filterpy", "difference")
 DT_S = 0.01
@@ -177,6 +177,17 @@ def test_an_inconsistent_state_is_reset_and_never_returned(corrupt):
     assert est.health(2.1, 1.0).ok
 
 
+@pytest.mark.parametrize("kind", TYPES)
+def test_the_reported_accuracy_is_the_measurement_noise(kind):
+    """A fix 0.3 m off is a glitch for a receiver claiming 1 cm, and fine for one claiming 10 cm."""
+    for std_m, accepted in ((0.01, False), (0.1, True), (math.nan, False)):
+        est = _checked(kind)
+        _run(est, 0.0, 2.0)
+        x, y, _ = _track(2.0)
+        assert est.update_position(2.0, x + 0.3, y, std_m) is accepted
+        assert (est.position.test_ratio <= 1.0) is accepted
+
+
 def test_health_names_what_is_missing():
     est = _checked()
     _run(est, 0.0, 1.0, heading=lambda t, psi: None if t > 0.5 else psi)
@@ -204,6 +215,9 @@ NOW_S = 1000.0
     (PositionFix(NOW_S, 1.0, math.inf), None, NOT_FINITE),
     (HeadingSample(NOW_S, -math.inf), None, NOT_FINITE),
     (HeadingSample(math.nan, 1.0), None, NOT_FINITE),
+    (HeadingSample(NOW_S, 1.0, math.nan), None, None),  # no reported accuracy: the configured one
+    (PositionFix(NOW_S, 1.0, 2.0, std_m=math.nan, satellites=-1), None, None),
+    (PositionFix(NOW_S, 1.0, 2.0, fix_type=2), None, NO_FIX),  # a 2D fix is not enough to steer by
 ])
 def test_stamp_rejection(sample, last_t_s, expected):
     assert stamp_rejection(sample, NOW_S, last_t_s, max_age_s=0.5, max_future_s=0.05) == expected

@@ -63,6 +63,9 @@ class PathMetrics:
     """path_error_mean_m / path_error_max_m over the steady window (as rse_steady_*),
     along_track_lag_s (at the end of the run) and its largest value."""
 
+    EMPTY = {"path_error_mean_m": None, "path_error_max_m": None, "along_track_lag_s": None,
+             "along_track_lag_max_s": None}  # no path known before the run
+
     def __init__(self, projector: PathProjector, duration_s: float):
         self.projector = projector
         self.steady_from_s = steady_start_s(duration_s)

@@ -20,8 +20,12 @@ from autopilot.runtime.loop import FixedRateLoop, Task
 from simulator.plant import Plant
 from simulator.sensors import SensorSuite
 
-# A run has diverged once the vessel is this far off its reference or anything is non-finite.
+# A run has diverged once the vessel is this far off its reference, a shaft-speed command is this
+# far beyond any thruster (ten times the ESCs' full scale), or anything is non-finite. Before the
+# estimator's gates a diverging controller always ended in NaN; behind them the estimate stays
+# finite, so a runaway command has to be caught by its size.
 DIVERGED_ERROR_M = 50.0
+DIVERGED_SHAFT_SPEED_RPS = 1000.0
 
 
 @dataclass
@@ -59,8 +63,10 @@ def run_closed_loop(cfg, guidance, eta0, duration_s: float, record_period_s: flo
     sensors = SensorSuite(cfg.sensors)
     estimator = make_checked_estimator(cfg.estimator, auto=ESTIMATORS[cfg.controller.type])
     estimator.reset(0.0, np.array(eta0, dtype=float))
-    # The path, sampled before the run from the schedule the governor (if any) slows down.
-    path_metrics = PathMetrics(PathProjector(guidance, 0.0, duration_s), duration_s)
+    # The path, sampled before the run from the schedule the governor (if any) slows down. A
+    # guidance that watches the vessel (a mission: observe) has no path before it is sailed.
+    path_metrics = (None if hasattr(guidance, "observe")
+                    else PathMetrics(PathProjector(guidance, 0.0, duration_s), duration_s))
     governor = make_governor(cfg)
     if governor is not None:
         guidance = GovernedGuidance(guidance, governor)
@@ -89,12 +95,13 @@ def run_closed_loop(cfg, guidance, eta0, duration_s: float, record_period_s: flo
         error_m = math.hypot(true_eta[0] - x_d, true_eta[1] - y_d)
         n_actual = list(plant.thrusters.n_rps)
         n_cmd = out.n_rps.tolist()
-        if not (error_m < DIVERGED_ERROR_M and all(map(math.isfinite, n_cmd))):
+        if not (error_m < DIVERGED_ERROR_M and all(abs(n) < DIVERGED_SHAFT_SPEED_RPS for n in n_cmd)):
             diverged_at = t_s
             loop.stop()
             return
         metrics.add(t_s, error_m, n_actual, dt_s)
-        path_metrics.add(t_s, true_eta[0], true_eta[1], t_s if governor is None else governor.path_time(t_s))
+        if path_metrics is not None:
+            path_metrics.add(t_s, true_eta[0], true_eta[1], t_s if governor is None else governor.path_time(t_s))
         beyond_capacity_ticks += out.beyond_capacity
         if i % record_every == 0:
             recording.t_s.append(t_s)
@@ -135,6 +142,6 @@ def run_closed_loop(cfg, guidance, eta0, duration_s: float, record_period_s: flo
         beyond_capacity_fraction=beyond_capacity_ticks / max(1, tick_index),
         governor="on" if governor is not None else "off",
         governor_active_fraction=0.0 if governor is None else governor.active_ticks / max(1, governor.ticks),
-        **path_metrics.summary(),
+        **(PathMetrics.EMPTY if path_metrics is None else path_metrics.summary()),
     )
     return RunResult(summary=summary, recording=recording, diverged=diverged_at is not None, diverged_at_s=diverged_at)

@@ -18,7 +18,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Callable
 
-from autopilot.config import Config, ConfigError, get_value, with_values
+from autopilot.config import Config, ConfigError, get_value, mavlink_params, with_values
 from autopilot.mavlink.mission_protocol import Address, Out
 from autopilot.runtime.process import write_text_atomic
 
@@ -39,28 +39,8 @@ class ParamSpec:
         return INT32 if self.choices or self.integer else REAL32
 
 
-PARAMS = (
-    ParamSpec("ANN_K", "controller.k"),
-    ParamSpec("ANN_MU", "controller.mu"),
-    ParamSpec("ANN_GAMMA", "controller.gamma"),
-    ParamSpec("PID_KP", "pid.k_p"),
-    ParamSpec("PID_KD", "pid.k_d"),
-    ParamSpec("PID_KI", "pid.k_i"),
-    ParamSpec("PID_KM", "pid.k_m"),
-    ParamSpec("RBST_LOOKAHEAD", "robust.lookahead_s"),
-    ParamSpec("RBST_KV", "robust.k_v"),
-    ParamSpec("RBST_GAMMA", "robust.gamma"),
-    ParamSpec("RBST_FORCE_TC", "robust.force_filter_s"),
-    ParamSpec("WP_SPEED", "mission.cruise_speed_mps"),
-    ParamSpec("WP_RADIUS", "mission.acceptance_radius_m"),
-    ParamSpec("WP_ACCEL", "mission.accel_mps2"),
-    ParamSpec("WP_TURN_RATE", "mission.turn_rate_radps"),
-    ParamSpec("MIS_DONE_BEHAVE", "mission.done_action", choices=("hold", "loiter")),
-    ParamSpec("FS_GCS_TIMEOUT", "mavlink.gcs_timeout_s"),
-    ParamSpec("FS_GCS_ACTION", "mavlink.gcs_failsafe_action", choices=("hold", "loiter", "rtl", "continue")),
-    ParamSpec("FS_SENSOR_TMO", "failsafe.sensor_timeout_s"),
-    ParamSpec("ESC_STATUS_TMO", "esc.status_timeout_s"),
-)
+# Declared once, beside each configuration field (`param(..., mavlink="WP_SPEED")`).
+PARAMS = tuple(ParamSpec(p.name, p.key, choices=p.values or (), integer=p.kind == "int") for p in mavlink_params())
 BY_NAME = {p.name: p for p in PARAMS}
 
 
@@ -100,7 +80,7 @@ class ParamStore:
             if not isinstance(values, dict):
                 raise ValueError("not a table")
             return {k: v for k, v in values.items() if any(p.key == k for p in PARAMS)}
-        except ValueError as exc:
+        except (ValueError, RecursionError, OSError) as exc:  # UnicodeDecodeError is a ValueError
             log.error("stored parameters %s unreadable (%s): using the configuration's", self.path, exc)
             return {}
 
@@ -129,18 +109,18 @@ class ParamServer:
 
     def handle(self, name: str, msg, source: Address, now_s: float) -> list[Out]:
         if name == "PARAM_REQUEST_LIST":
-            return [self._value(i) for i in range(len(PARAMS))]
+            return [self._value(i, source) for i in range(len(PARAMS))]
         if name == "PARAM_REQUEST_READ":
             index = msg.param_index if msg.param_index >= 0 else self._index(_param_id(msg))
             if index is None or not 0 <= index < len(PARAMS):
                 self.counters["unknown"] += 1
                 return []
-            return [self._value(index)]
+            return [self._value(index, source)]
         if name == "PARAM_SET":
-            return self._set(_param_id(msg), msg.param_value)
+            return self._set(_param_id(msg), msg.param_value, source)
         return []
 
-    def _set(self, param_id: str, value: float) -> list[Out]:
+    def _set(self, param_id: str, value: float, source: Address = (0, 0)) -> list[Out]:
         index = self._index(param_id)
         if index is None:
             self.counters["unknown"] += 1
@@ -155,27 +135,28 @@ class ParamServer:
             reason = str(exc).split(": ", 2)[-1]
             log.warning("PARAM_SET %s = %r refused: %s", spec.name, value, reason)
             self.statustext(4, f"{spec.name} refused: {reason}"[:50])
-            return [self._value(index)]  # the old value: the ground station shows what holds
+            return [self._value(index, source)]  # the old value: the ground station shows what holds
         stored = {**self.stored, spec.key: new_value}
         try:
             self.save(stored)
         except OSError as exc:
             self.counters["sets_refused"] += 1
             self.statustext(3, f"{spec.name}: cannot store: {exc}"[:50])
-            return [self._value(index)]
+            return [self._value(index, source)]
         self.cfg, self.stored = new_cfg, stored
         self.counters["sets_accepted"] += 1
         log.info("parameter %s (%s) = %r", spec.name, spec.key, new_value)
         self.on_change(new_cfg, spec.key)
-        return [self._value(index)]
+        return [self._value(index)]  # a change is news for every ground station
 
     def _index(self, param_id: str) -> int | None:
         spec = BY_NAME.get(param_id)
         return None if spec is None else PARAMS.index(spec)
 
-    def _value(self, index: int) -> Out:
+    def _value(self, index: int, target: Address = (0, 0)) -> Out:
+        """PARAM_VALUE for one ground station, or (target (0, 0)) for all."""
         spec = PARAMS[index]
-        return Out((0, 0), "param_value", {
+        return Out(target, "param_value", {
             "param_id": spec.name.encode(), "param_value": to_float(spec, get_value(self.cfg, spec.key)),
             "param_type": spec.param_type, "param_count": len(PARAMS), "param_index": index})
 

@@ -35,6 +35,7 @@ import numpy as np
 
 from autopilot import vehicle as v
 from autopilot.allocation import NonFiniteDemand, PseudoInverseAllocator, saturate, thrust_to_shaft_speed
+from autopilot.battery import BatteryFailsafe, battery_reading
 from autopilot.controllers import ESTIMATORS, estimator_for, make_controller
 from autopilot.integrity import make_checked_estimator
 from autopilot.mavlink.params import ParamStore, apply_stored
@@ -50,10 +51,13 @@ from autopilot.runtime.clock import MonotonicClock
 from autopilot.runtime.latency import SensorToCommandLatency
 from autopilot.runtime.loop import FixedRateLoop, SampleTrigger, Task, divisor_rate
 from autopilot.runtime.mailbox import Mailbox
+from autopilot.runtime.process import remove_orphaned_temporaries
 from autopilot.runtime.sdnotify import SystemdNotifier
 from autopilot.runtime.supervisor import assess
 from drivers.can_bus import open_bus
+from drivers.sensor_intake import SampleIntake
 from drivers.sensor_link import Publisher, SensorSubscriber
+from drivers.sensor_sources import open_wire_source, sensor_timeouts_s, zenoh_sensors
 from drivers.thruster_driver import FAULTED as DRIVER_FAULTED
 from drivers.thruster_driver import ThrusterDriver
 from drivers.zenoh_session import open_session
@@ -66,6 +70,8 @@ CAN_FAULT = "can: send failed"
 CONTROL_FAULT = "control: non-finite demand"
 
 
+STATE_FILES = ("mission.json", "params.json", "signing.json")
+LINK_SWITCH_INTERVAL_S = 0.0005
 START_MODES = {"hold": None, "station_keeping": Mode.LOITER, "circle": Mode.CIRCLE}
 MANUAL_TIMEOUT_S = 1.0  # sticks older than this count as released
 CAPACITY_CLEAR_S = 1.0  # a beyond-capacity episode ends after this long within capacity
@@ -95,6 +101,8 @@ def state_dir(cfg) -> Path:
 
 class Daemon:
     def __init__(self, cfg, clock=None, guidance: str | None = None):
+        for name in STATE_FILES:  # a kill during a save leaves its temporary file behind
+            remove_orphaned_temporaries(state_dir(cfg) / name)
         self.params_store = ParamStore(state_dir(cfg))
         cfg = apply_stored(cfg, self.params_store.load())  # values set over MAVLink survive restarts
         self.cfg = cfg
@@ -108,6 +116,12 @@ class Daemon:
         self.sample_trigger = SampleTrigger()  # a fresh fix or heading starts the tick (loop.sample_trigger_window)
         self.mailboxes = {name: Mailbox(self.sample_trigger.notify if name in SENSORS else None)
                           for name in (*SENSORS, "yaw_rate")}
+        self.sensor_timeout_s = sensor_timeouts_s(cfg)
+        self.intake = SampleIntake(self.mailboxes, self.clock, max_age_s=self.sensor_timeout_s,
+                                   max_future_s=cfg.failsafe.max_future_s)
+        # No accepted sample for this long is an unhealthy estimate (never shorter than a sensor's period).
+        self.estimate_timeout_s = max(cfg.failsafe.estimate_timeout_s, self.sensor_timeout_s["position"],
+                                      self.sensor_timeout_s["heading"])
         self.notifier = SystemdNotifier()
         self.pipeline: ControlPipeline | None = None
         self.guidance_t0_s: float | None = None  # when the start mode (or the last mode) began
@@ -133,33 +147,41 @@ class Daemon:
         self._fresh_t_s: list[float] = []  # stamps of the samples this tick's command answers
         self.loop: FixedRateLoop | None = None
         # Vehicle state: armed, mode, home, mission; and the link to ground stations.
-        self.frame = LocalFrame(cfg.mavlink.origin_lat_deg, cfg.mavlink.origin_lon_deg)
+        self.frame = LocalFrame(cfg.mavlink.origin_lat_deg, cfg.mavlink.origin_lon_deg,
+                                first_fix=cfg.gnss.origin == "first_fix" and cfg.gnss.source != "zenoh")
         self.mission_store = MissionStore(state_dir(cfg))
         self.navigator = Navigator(self.frame, mission_settings(cfg), make_governor(cfg))
-        self.navigator.mission = self.mission_store.load()
+        # Loaded through the upload's checks: a mission an upload would refuse is set aside.
+        self.navigator.mission, mission_problem = self.mission_store.load_checked(self._limits(), self.frame.distance_m)
         self.armed = False
         self.mode_log: deque[dict] = deque(maxlen=1000)  # {"t_s", "mode", "armed", "why"}
         self.reached: deque[int] = deque(maxlen=1000)  # mission items reached, in order (the latest 1000)
         self.gcs_failsafe = GcsFailsafe(cfg.mavlink.gcs_timeout_s, cfg.mavlink.gcs_failsafe_action)
+        self.battery_failsafe = BatteryFailsafe(cfg.failsafe.batt_voltage_v, cfg.failsafe.batt_timer_s,
+                                                cfg.failsafe.batt_action)
+        self._battery = None  # this tick's BatteryReading (None: unknown)
         self._health = VehicleHealth(sensors_fresh=False, escs_alive=False)
         self._sticks: v.ManualSticks | None = None
         self._start_mode: Mode | None = None  # autopilot.guidance's mode, until it could arm
         self._manual = _ManualMap(cfg)
         self.snapshots: Mailbox = Mailbox()
         self.requests, self.events = v.Inbox(), v.Inbox()
+        if mission_problem:
+            self._say(4, mission_problem)
         # The ground link first: a bad endpoint or signing key fails here with a clear error,
         # before Zenoh and CAN threads exist that would keep a failed start from exiting.
         self.ground = self._open_ground_link() if cfg.mavlink.endpoints else None
-        self.session = self.subscriber = self.telemetry = self.driver = None
+        self.session = self.subscriber = self.telemetry = self.driver = self.wire = None
         try:
             self.session = open_session(connect=[cfg.link.sensor_endpoint], listen=[cfg.link.telemetry_endpoint])
-            self.subscriber = SensorSubscriber(self.session, cfg.link.vessel_id, self.mailboxes, self.clock,
-                                               max_age_s=cfg.failsafe.sensor_timeout_s,
-                                               max_future_s=cfg.failsafe.max_future_s,
-                                               max_payload_bytes=cfg.link.max_payload_bytes)
+            self.subscriber = SensorSubscriber(self.session, cfg.link.vessel_id, self.intake,
+                                               max_payload_bytes=cfg.link.max_payload_bytes,
+                                               sensors=zenoh_sensors(cfg))
+            self.wire = open_wire_source(cfg, self.frame, self.intake, self.clock)
             self.telemetry = Publisher(self.session, cfg.link.vessel_id)
             self.driver = ThrusterDriver(open_bus(cfg.can, role="autopilot"), cfg.can.node_id, cfg.esc.indices,
-                                         cfg.esc.full_scale_rps, self.clock)
+                                         cfg.esc.full_scale_rps, self.clock, esc_node_ids=cfg.esc.node_ids,
+                                         battery_node_id=cfg.esc.battery_node_id)
         except BaseException:
             # Whatever opened must close, or its threads keep a failed start from exiting.
             self.close()
@@ -167,17 +189,28 @@ class Daemon:
         if self.navigator.mission:
             log.info("stored mission: %d items (%s)", len(self.navigator.mission), self.mission_store.path)
 
+    def _limits(self) -> Limits:
+        mc = self.cfg.mission
+        return Limits(mc.max_items, mc.max_range_m, mc.max_speed_mps)
+
     def _open_ground_link(self):
-        from autopilot.mavlink.link import MavlinkLink, load_signing_key
+        from autopilot.mavlink.link import MavlinkLink, RxBudget, load_signing_key
         from autopilot.mavlink.mission_protocol import MissionServer
         from autopilot.mavlink.params import ParamServer
         from autopilot.mavlink.server import GroundLink
+        from autopilot.mavlink.signing import SigningStore
 
         m = self.cfg.mavlink
+        # A busy link thread keeps the interpreter until the switch interval (5 ms by default) when
+        # the loop wakes: under a flood that was the loop's lateness. 0.5 ms bounds that wait.
+        sys.setswitchinterval(LINK_SWITCH_INTERVAL_S)
         key = load_signing_key(os.path.expanduser(m.signing_key_file)) if m.signing_key_file else None
-        link = MavlinkLink(list(m.endpoints), m.system_id, m.component_id, signing_key=key)
+        signing_store = SigningStore(state_dir(self.cfg)) if key else None
+        link = MavlinkLink(list(m.endpoints), m.system_id, m.component_id, signing_key=key,
+                           signing_streams=signing_store.load() if signing_store else None,
+                           rx_budget=RxBudget(m.peer_rx_per_s, m.rx_total_per_s), gcs_system_id=m.gcs_system_id)
         mc = self.cfg.mission
-        mission = MissionServer(self.navigator.mission, Limits(mc.max_items, mc.max_range_m, mc.max_speed_mps),
+        mission = MissionServer(self.navigator.mission, self._limits(),
                                 save=self.mission_store.save, distance_m=self.frame.distance_m,
                                 home_item=self._home_item, on_change=lambda items: self.requests.put(v.NewMission(tuple(items))),
                                 item_timeout_s=mc.item_timeout_s, retries=mc.item_retries)
@@ -185,8 +218,22 @@ class Daemon:
                              on_change=lambda cfg, key: self.requests.put(v.NewConfig(cfg, key)))
         log.info("MAVLink: system %d component %d, %s%s", m.system_id, m.component_id, ", ".join(m.endpoints),
                  ", signing on" if key else "")
-        return GroundLink(self.cfg, link, self.frame, mission, params, self.snapshots, self.requests,
-                          self.events, self.clock)
+        ground = GroundLink(self.cfg, link, self.frame, mission, params, self.snapshots, self.requests,
+                            self.events, self.clock, signing_store=signing_store)
+        ground.external_nav = self._external_nav(key is not None)
+        return ground
+
+    def _external_nav(self, signing: bool):
+        """Position and heading from MAVLink (motion capture, a companion computer), where configured."""
+        sensors = tuple(s for s, source in (("position", self.cfg.gnss.source), ("heading", self.cfg.heading.source))
+                        if source == "mavlink")
+        if not sensors:
+            return None
+        from autopilot.mavlink.external_nav import ExternalNavDecoder, ExternalNavSource
+
+        decoder = ExternalNavDecoder(self.frame, delay_s=self.cfg.gnss.delay_s)
+        return ExternalNavSource(decoder, self.intake, sensors, system_id=self.cfg.gnss.mavlink_system_id,
+                                 signing=signing)
 
     def _home_item(self):
         home = self.navigator.home_xy
@@ -201,9 +248,9 @@ class Daemon:
     def control(self, now_s: float) -> None:
         self._note_can(now_s)
         samples = {name: self.mailboxes[name].get() for name in SENSORS}
-        health = assess(now_s, samples, self.driver.status_times(), sensor_timeout_s=self.cfg.failsafe.sensor_timeout_s,
+        health = assess(now_s, samples, self.driver.status_times(), sensor_timeout_s=self.sensor_timeout_s,
                         esc_timeout_s=self.cfg.esc.status_timeout_s, thruster_names=self.cfg.thrusters.names,
-                        rejections=self.subscriber.latest_rejection)
+                        rejections=self.intake.latest_rejection)
         nav = estimate = None
         if health.ok:
             fix, heading = samples["position"][0], samples["heading"][0]
@@ -221,10 +268,12 @@ class Daemon:
                                      faults=tuple(health.faults), warnings=tuple(health.warnings),
                                      position_ok=estimate is not None and not estimate.position_glitch,
                                      heading_ok=estimate is not None and not estimate.heading_glitch,
-                                     estimate_ok=estimate is not None and estimate.ok)
+                                     estimate_ok=estimate is not None and estimate.ok,
+                                     battery_ok=not self.battery_failsafe.triggered)
         self._apply_requests(now_s, nav)
         self._auto_start(now_s, nav)
         self._check_gcs(now_s, nav)
+        self._check_battery(now_s, nav)
         beyond_capacity = False
         if estimate is None:
             self._command_zero(FAULT if self.state != WAITING else WAITING)
@@ -247,7 +296,7 @@ class Daemon:
             if event.kind in ("glitch", "reset", "inconsistent"):
                 self.estimator_events.append({"t_s": now_s, "kind": event.kind, "channel": event.channel,
                                               "text": event.text})
-        return estimator.health(now_s, self.cfg.failsafe.estimate_timeout_s)
+        return estimator.health(now_s, self.estimate_timeout_s)
 
     def _dead_reckon(self, now_s: float, nav) -> bool:
         """FS_EKF_ACTION while the estimate is unhealthy: hold the position where it went bad on
@@ -381,8 +430,8 @@ class Daemon:
             self.navigator.set_mission(list(r.items), nav, now_s)
             log.info("mission replaced: %d items", len(r.items))
         elif isinstance(r, v.SetMissionCurrent):
-            self.navigator.set_current(r.seq, nav, now_s)
-            self._say(6, f"mission: current item {r.seq}")
+            if self.navigator.set_current(r.seq, nav, now_s):  # the running item again: nothing to do
+                self._say(6, f"mission: current item {r.seq}")
         elif isinstance(r, v.GuidedTarget):
             if self.navigator.mode == Mode.GUIDED and nav is not None:
                 self.navigator.guided_target(r.x_n_m, r.y_e_m, r.psi_rad, nav, now_s)
@@ -440,21 +489,21 @@ class Daemon:
             self._say(6, f"Mode {mode.name} ({why})")
 
     def _retune(self, cfg, key: str) -> None:
-        """A parameter set over MAVLink: live gains go into the running controller."""
-        section, name = key.split(".")
+        """A parameter set over MAVLink, between ticks: every running object takes what it uses
+        from the new configuration (PX4's updateParams()); the supervisor reads self.cfg each tick."""
         self.cfg = cfg
-        controller = self.pipeline.controller if self.pipeline else None
-        if section == "robust" and controller is not None and hasattr(controller, "p"):
-            controller.p = cfg.robust
-        elif section in ("controller", "pid") and controller is not None and hasattr(controller, name):
-            setattr(controller, name, float(getattr(getattr(cfg, section), name)))
-        elif section == "mission":
-            self.navigator.settings = mission_settings(cfg)
-        elif key.startswith("mavlink.gcs"):
-            self.gcs_failsafe.timeout_s, self.gcs_failsafe.action = (cfg.mavlink.gcs_timeout_s,
-                                                                     cfg.mavlink.gcs_failsafe_action)
-        if self.ground is not None:
-            self.ground.cfg = cfg
+        for part in (self.pipeline, self.navigator, self.gcs_failsafe, self.battery_failsafe, self.ground):
+            if part is not None:
+                part.update_params(cfg)
+
+    def params_in_use(self) -> dict:
+        """The live parameters as the running objects hold them (what the parameter test checks)."""
+        used = {"failsafe.sensor_timeout_s": self.cfg.failsafe.sensor_timeout_s,
+                "esc.status_timeout_s": self.cfg.esc.status_timeout_s}
+        for part in (self.pipeline, self.navigator, self.gcs_failsafe, self.battery_failsafe, self.ground):
+            if part is not None:
+                used.update(part.params_in_use())
+        return used
 
     def _check_gcs(self, now_s: float, nav) -> None:
         if self.ground is None:
@@ -470,6 +519,23 @@ class Daemon:
         self._say(2, f"Failsafe: GCS lost, {self.cfg.mavlink.gcs_failsafe_action}")
         if mode != self.navigator.mode:
             self._set_mode(mode, now_s, nav, "GCS failsafe")
+
+    def _check_battery(self, now_s: float, nav) -> None:
+        """The battery from this tick's ESC status (or monitor), and its failsafe (autopilot/battery.py)."""
+        self._battery = battery_reading([m.get() for m in self.driver.esc_status], self.driver.battery.get(), now_s,
+                                        self.cfg.esc.status_timeout_s)
+        voltage_v = math.nan if self._battery is None else self._battery.voltage_v
+        if not self.battery_failsafe.check(now_s, voltage_v):
+            return
+        action = self.battery_failsafe.action
+        self._health = replace(self._health, battery_ok=False)
+        self.faults.append({"t_s": now_s, "reason": "battery low"})
+        log.error("FAILSAFE: battery %.2f V below %.2f V for %.1f s: %s", voltage_v,
+                  self.battery_failsafe.threshold_v, self.battery_failsafe.timer_s, action)
+        self._say(2, f"Failsafe: battery low {voltage_v:.2f} V, {action}")
+        mode = self.battery_failsafe.mode()
+        if self.armed and mode is not None and mode != self.navigator.mode:
+            self._set_mode(mode, now_s, nav, "battery failsafe")
 
     # -- what the link sees ------------------------------------------------------------------
     def _say(self, severity: int, text: str) -> None:
@@ -508,7 +574,22 @@ class Daemon:
             home_xy=nav_.home_xy, mission_seq=nav_.mission_seq if total else 0, mission_total=total,
             mission_state=state, n_cmd_rps=tuple(float(x) for x in self._last["n_rps"]),
             n_limit_rps=min(self.cfg.plant.max_shaft_speed_rps, self.cfg.esc.full_scale_rps),
-            escs=self._esc_readings(now_s), loop_load=self._loop_load()), now_s)
+            escs=self._esc_readings(now_s), loop_load=self._loop_load(), battery=self._battery,
+            gnss=self._gnss_reading(now_s), estimator=self._estimator_reading(now_s)), now_s)
+
+    def _gnss_reading(self, now_s: float):
+        fix, received_s = self.mailboxes["position"].get()
+        if fix is None:
+            return None
+        return v.GnssReading(now_s - received_s, fix.x_n_m, fix.y_e_m, fix.fix_type, fix.satellites, fix.std_m)
+
+    def _estimator_reading(self, now_s: float):
+        if self.pipeline is None:
+            return None
+        est = self.pipeline.estimator
+        health = est.health(now_s, self.estimate_timeout_s)
+        return v.EstimatorReading(health.ok, est.position.test_ratio, est.heading.test_ratio,
+                                  health.position_glitch, health.heading_glitch)
 
     def _esc_readings(self, now_s: float):
         readings = []
@@ -576,12 +657,14 @@ class Daemon:
             "n_cmd_rps": np.asarray(self._last["n_rps"]).tolist(),
             "faults": self._current_faults(),
             "warnings": sorted(self.warnings), "beyond_capacity": self._capacity_episode_since_s is not None,
-            "sensor_samples_rx": self.subscriber.samples_received,
+            "sensor_samples_rx": self.intake.samples_received,
             "sensor_samples_malformed": self.subscriber.malformed,
-            "sensor_samples_rejected": self.subscriber.rejected_by_kind(),
+            "sensor_samples_rejected": self.intake.rejected_by_kind(),
+            "sensor_wire": self._wire_counters(),
             "estimator": self._estimator_summary(now_s), "can_frames_rx": self.driver.frames_rx,
             "can_bad_frames": self.driver.bad_frames, "can_send_errors": self.driver.send_errors,
-            "armed": self.armed, "mode": self.navigator.mode.name, "mission_seq": self.navigator.mission_seq,
+            "esc_foreign_status": sum(dict(self.driver.foreign_esc_status).values()),
+            **self._battery_fields(), "armed": self.armed, "mode": self.navigator.mode.name, "mission_seq": self.navigator.mission_seq,
             "mission_items": len(self.navigator.mission), "mission_finished": self.navigator.mission_finished,
             "reached": list(self.reached)[-20:], "leg": type(leg).__name__ if leg is not None else None,
             "leg_t0_s": getattr(leg, "t0_s", None)})
@@ -589,6 +672,12 @@ class Daemon:
     def _current_faults(self) -> list[str]:
         return (list(self._active_faults) + ([CAN_FAULT] if self._can_fault else [])
                 + ([CONTROL_FAULT] if self._control_fault else []))
+
+    def _wire_counters(self) -> dict | None:
+        if self.wire is not None:
+            return self.wire.counters()
+        nav = self.ground.external_nav if self.ground is not None else None
+        return None if nav is None else nav.counters()
 
     def _estimator_summary(self, now_s: float) -> dict | None:
         """Innovations, test ratios, ages of the last accepted samples, rejections and resets."""
@@ -602,7 +691,7 @@ class Daemon:
         log.info("state %s | ticks %s overruns %s lateness p99 %.3f ms | CAN tx %d rx %d bad %d | sensor samples %d bad %d",
                  self.state, stats.get("ticks"), stats.get("overruns"), stats.get("lateness_ms_p99", math.nan),
                  self.driver.frames_tx, self.driver.frames_rx, self.driver.bad_frames,
-                 self.subscriber.samples_received, self.subscriber.malformed)
+                 self.intake.samples_received, self.subscriber.malformed)
 
     # -- lifecycle ---------------------------------------------------------------------------
     def schedule(self) -> list[Task]:
@@ -620,6 +709,8 @@ class Daemon:
 
     def run(self, stop_event: threading.Event, duration_s: float | None = None) -> dict:
         self.driver.start()
+        if self.wire is not None:
+            self.wire.start()
         if self.ground is not None:
             self.ground.start()
         self.loop = FixedRateLoop(self.clock, self.cfg.loop.rate_hz, self.schedule(), stop_event=stop_event,
@@ -654,10 +745,14 @@ class Daemon:
             "tick_lateness_p50_ms": stats["lateness_ms_p50"], "tick_lateness_p99_ms": stats["lateness_ms_p99"],
             "tick_lateness_max_ms": stats["lateness_ms_max"], "can_frames_tx": self.driver.frames_tx,
             "can_frames_rx": self.driver.frames_rx, "can_bad_frames": self.driver.bad_frames,
-            "can_bad_frame_kinds": {k: v for k, v in self.driver.reassembler.counters.items() if v and k != "decoded"},
-            "can_send_errors": self.driver.send_errors, "sensor_samples_rx": self.subscriber.samples_received,
+            "can_bad_frame_kinds": self.driver.bad_frame_kinds(),
+            "esc_foreign_status": {str(node): n for node, n in dict(self.driver.foreign_esc_status).items()},
+            "battery_foreign_info": {str(node): n for node, n in dict(self.driver.foreign_battery_info).items()},
+            "can_send_errors": self.driver.send_errors, "sensor_samples_rx": self.intake.samples_received,
             "sensor_samples_malformed": self.subscriber.malformed,
-            "sensor_samples_rejected": self.subscriber.rejected_by_kind(),
+            "sensor_samples_rejected": self.intake.rejected_by_kind(),
+            "sensor_source": self.cfg.gnss.source, "heading_source": self.cfg.heading.source,
+            "sensor_wire": self._wire_counters(),
             "estimator": self._estimator_summary(self.clock.now_s()),
             "estimator_events": list(self.estimator_events), "faults": self.faults,
             "warnings": sorted(self.warnings), "state": self.state, "guidance": self.guidance_name,
@@ -668,11 +763,19 @@ class Daemon:
             **self.latency_in_daemon.summary(),
             "beyond_capacity_ticks": self.beyond_capacity_ticks, "beyond_capacity_episodes": self.capacity_episodes,
             "triggered_ticks": stats["triggered_ticks"], "cpu_fraction_of_one_core": getattr(self, "cpu_fraction", None),
+            **self._battery_fields(),
+            "params_in_use": self.params_in_use(),
         }
+
+    def _battery_fields(self) -> dict:
+        b = self._battery
+        return {"battery_v": None if b is None else b.voltage_v, "battery_a": None if b is None else b.current_a,
+                "battery_source": None if b is None else b.source,
+                "battery_failsafe": self.battery_failsafe.triggered}
 
     def close(self) -> None:
         """Close whatever is open (also a half-opened start)."""
-        for part in (self.subscriber, self.telemetry, self.driver, self.session):
+        for part in (self.wire, self.subscriber, self.telemetry, self.driver, self.session):
             if part is not None:
                 part.close()
         if self.ground is not None:
