@@ -228,3 +228,17 @@ def test_navigator_mission_leg_stops_on_its_line_beyond_capacity_and_goes_on_aft
     assert at[119.95][0] > at[69.0][0] + 1.0
     assert at[119.95][0] < free_at[119.95]
     assert [x for t, x, _, _ in held if t < 20.0] == [x for t, x, _, _ in free if t < 20.0]
+
+
+@pytest.mark.parametrize("departures", [("plant.thrust_scale=0.5",),
+                                        ("plant.thrust_scale=0.7", "plant.reverse_ratio=0.3")])
+def test_issue_16_targets_beyond_capacity_keep_within_10_cm_of_the_path(departures):
+    from autopilot.experiments.runner import run_closed_loop
+    from autopilot.experiments.scenarios import EXPERIMENTS
+
+    cfg = load_config(REALISTIC, overrides=["controller.type=robust", *departures])
+    setup = EXPERIMENTS["circle"].build(None, None)
+    summary = run_closed_loop(cfg, setup.guidance, setup.eta0, setup.duration_s).summary
+    assert not summary["diverged"] and summary["estimator_rejected_samples"] == 0
+    assert summary["path_error_mean_m"] <= 0.10
+    assert summary["beyond_capacity_fraction"] > 0.0 and summary["governor_active_fraction"] > 0.0
