@@ -116,17 +116,14 @@ class Daemon:
         self.sample_trigger = SampleTrigger()  # a fresh fix or heading starts the tick (loop.sample_trigger_window)
         self.mailboxes = {name: Mailbox(self.sample_trigger.notify if name in SENSORS else None)
                           for name in (*SENSORS, "yaw_rate")}
-        self.sensor_timeout_s = sensor_timeouts_s(cfg)
-        self.intake = SampleIntake(self.mailboxes, self.clock, max_age_s=self.sensor_timeout_s,
-                                   max_future_s=cfg.failsafe.max_future_s)
-        # No accepted sample for this long is an unhealthy estimate (never shorter than a sensor's period).
-        self.estimate_timeout_s = max(cfg.failsafe.estimate_timeout_s, self.sensor_timeout_s["position"],
-                                      self.sensor_timeout_s["heading"])
+        self.intake = SampleIntake(self.mailboxes, self.clock, max_future_s=cfg.failsafe.max_future_s)
+        self._set_timeouts(cfg)
         self.notifier = SystemdNotifier()
         self.pipeline: ControlPipeline | None = None
         self.guidance_t0_s: float | None = None  # when the start mode (or the last mode) began
         self._used = {name: None for name in SENSORS}  # the sample objects already fed in
         self._active_faults: tuple[str, ...] = ()
+        self._announced = False  # the active faults were said (the wait for the first samples is not)
         self._sensor_fault = False  # last tick's sensors were stale or rejected: restart the estimator
         self._dead_reckon_since_s: float | None = None  # when the estimate went unhealthy
         self._dead_reckon_eta: np.ndarray | None = None  # where station keeping holds meanwhile
@@ -488,18 +485,30 @@ class Daemon:
         if mode != previous:
             self._say(6, f"Mode {mode.name} ({why})")
 
+    def _set_timeouts(self, cfg) -> None:
+        """Per sensor, how old is stale (and too old to fuse); and how long without an accepted
+        sample the estimate is unhealthy: never shorter than a sensor's own period."""
+        self.sensor_timeout_s = sensor_timeouts_s(cfg)
+        self.intake.set_max_age(self.sensor_timeout_s)
+        self.estimate_timeout_s = max(cfg.failsafe.estimate_timeout_s, self.sensor_timeout_s["position"],
+                                      self.sensor_timeout_s["heading"])
+
     def _retune(self, cfg, key: str) -> None:
         """A parameter set over MAVLink, between ticks: every running object takes what it uses
         from the new configuration (PX4's updateParams()); the supervisor reads self.cfg each tick."""
         self.cfg = cfg
+        self._set_timeouts(cfg)
         for part in (self.pipeline, self.navigator, self.gcs_failsafe, self.battery_failsafe, self.ground):
             if part is not None:
                 part.update_params(cfg)
 
     def params_in_use(self) -> dict:
         """The live parameters as the running objects hold them (what the parameter test checks)."""
-        used = {"failsafe.sensor_timeout_s": self.cfg.failsafe.sensor_timeout_s,
-                "esc.status_timeout_s": self.cfg.esc.status_timeout_s}
+        f = self.cfg.failsafe
+        used = {"failsafe.sensor_timeout_s": min(self.sensor_timeout_s.values()),
+                "esc.status_timeout_s": self.cfg.esc.status_timeout_s,
+                "failsafe.estimate_timeout_s": f.estimate_timeout_s,  # (the floor of self.estimate_timeout_s)
+                "failsafe.estimate_action": f.estimate_action, "failsafe.dead_reckon_s": f.dead_reckon_s}
         for part in (self.pipeline, self.navigator, self.gcs_failsafe, self.battery_failsafe, self.ground):
             if part is not None:
                 used.update(part.params_in_use())
@@ -620,11 +629,14 @@ class Daemon:
                                else "thrusters stopped")
                 log.error("FAULT: %s: %s", reason, consequence)
                 self.events.put(v.StatusText(2, f"Fault: {reason}: {consequence}"))
-        if self._active_faults and not health.faults and self.pipeline is not None:
-            cleared = ("Estimate healthy again" if all(f.startswith("estimate") for f in self._active_faults)
+        announced = self._active_faults if self._announced else ()
+        if announced and not health.faults:
+            cleared = ("Estimate healthy again" if all(f.startswith("estimate") for f in announced)
                        else "Sensors fresh again")
             log.warning("%s", cleared)
             self.events.put(v.StatusText(5, cleared))
+        # (Waiting for the first samples was never announced, so its end is not news either.)
+        self._announced = bool(health.faults) and (self._announced or self.pipeline is not None)
         self._active_faults = health.faults
         for warning in set(health.warnings) - self.warnings:
             log.warning("%s", warning)
