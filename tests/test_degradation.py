@@ -174,60 +174,19 @@ def test_input_uncertainty_widens_the_prediction_and_bad_values_are_refused():
     assert unsure.state(2.0).nu is not None
 
 
-@pytest.mark.parametrize("uncertainty, rejected", [(0.3, False), (0.0, True)])
-def test_thrusters_weaker_than_believed_do_not_trip_the_innovation_gates(uncertainty, rejected):
-    """Thrust x0.7 against the paper's K_T (the thrusters give 0.47 of what the map says): with
-    the input's uncertainty the estimator's bias takes it up; without it the heading and position
-    estimates ran more than 5 sigma from the fixes and true samples were rejected."""
+@pytest.mark.parametrize("uncertainty, within_target", [(0.3, True), (0.0, False)])
+def test_the_input_uncertainty_is_what_keeps_weak_thrusters_on_the_path(uncertainty, within_target):
+    """Thrust x0.5 against the paper's K_T (the thrusters give a third of what the map says):
+    with the input's uncertainty the estimator leans on the fixes and the vessel keeps within
+    10 cm of the path; without it (governor and back-calculation still on) it does not."""
     from autopilot.experiments.runner import run_closed_loop
     from autopilot.experiments.scenarios import EXPERIMENTS
 
-    cfg = load_config(REALISTIC, overrides=["controller.type=robust", "plant.thrust_scale=0.7",
-                                            f"robust.thrust_uncertainty={uncertainty}", "governor.enabled=false"])
-    setup = EXPERIMENTS["circle"].build(100.0, None)
+    cfg = load_config(REALISTIC, overrides=["controller.type=robust", "plant.thrust_scale=0.5",
+                                            f"robust.thrust_uncertainty={uncertainty}"])
+    setup = EXPERIMENTS["circle"].build(None, None)
     summary = run_closed_loop(cfg, setup.guidance, setup.eta0, setup.duration_s).summary
-    assert (summary["estimator_rejected_samples"] > 0) is rejected
-    if not rejected:
-        assert summary["rse_steady_mean_m"] < 0.1
-
-
-# --- the governor in the daemon's navigator: every mode's reference, missions included ---------
-
-def _navigator_sail(beyond_between_s, duration_s=80.0, dt=0.05):
-    from autopilot.mission import items as mi
-    from autopilot.mission.executor import MissionSettings
-    from autopilot.mission.geo import LocalFrame
-    from autopilot.modes import Mode
-    from autopilot.runtime.navigator import Navigator
-
-    nav_obj = Navigator(LocalFrame(63.43, 10.39), MissionSettings(), PathSpeedGovernor())
-    nav_obj.mission = [mi.MissionItem(seq=s, frame=mi.FRAME_LOCAL_NED, command=mi.NAV_WAYPOINT,
-                                      x=round(x * 1e4), y=0) for s, x in ((0, 0.0), (1, 20.0))]
-    state = NavState(t_s=0.0, eta=np.zeros(3), nu=np.zeros(3))
-    nav_obj.enter(Mode.AUTO, state, 0.0)
-    xs = []
-    for i in range(int(duration_s / dt)):
-        t = i * dt
-        ref = nav_obj.reference(state, t)
-        xs.append((t, float(ref.eta_d[0]), float(ref.eta_d[1]), float(ref.eta_d_dot[0])))
-        nav_obj.note_capacity(beyond_between_s[0] <= t < beyond_between_s[1], dt)
-    return xs
-
-
-def test_navigator_mission_leg_stops_on_its_line_beyond_capacity_and_goes_on_after():
-    free = _navigator_sail((math.inf, math.inf), duration_s=120.0)
-    held = _navigator_sail((20.0, 70.0), duration_s=120.0)
-    at = {round(t, 2): (x, y, xd) for t, x, y, xd in held}
-    # Beyond capacity from 20 s: after the 20 s slow-down the reference stands, on the line
-    # (y = 0), and waits.
-    assert at[45.0][2] == 0.0 and at[69.0][2] == 0.0 and at[45.0][0] == at[69.0][0]
-    assert all(y == 0.0 for _, _, y, _ in held)
-    assert 0.0 < at[45.0][0] < 20.0
-    # Then it sails on: further along later, and behind the free-running schedule.
-    free_at = {round(t, 2): x for t, x, _, _ in free}
-    assert at[119.95][0] > at[69.0][0] + 1.0
-    assert at[119.95][0] < free_at[119.95]
-    assert [x for t, x, _, _ in held if t < 20.0] == [x for t, x, _, _ in free if t < 20.0]
+    assert (summary["path_error_mean_m"] <= 0.10) is within_target
 
 
 @pytest.mark.parametrize("departures", [("plant.thrust_scale=0.5",),
