@@ -162,6 +162,13 @@ class RobustConfig:
                                  "J = (1 - w) V_a / (|n| D)", ge=0, lt=1)
     bias_feedforward: bool = param(True, "", "subtract the estimator's bias force (kalman_input): "
                                    "integral action against current, stream force and thrust error")
+    thrust_uncertainty: float = param(0.3, "", "1-sigma error of the thrust the known map and the learned "
+                                      "gains give, as a fraction: the estimator widens its process noise "
+                                      "by this share of the thrust acceleration, so thrusters weaker than "
+                                      "believed move its bias, not its innovation gates (0: off)", ge=0, le=2)
+    anti_windup_s: float = param(10.0, "s", "while the demand is beyond capacity, the bias the force law "
+                                 "compensates tracks the estimator's only with this time constant "
+                                 "(back-calculation; inf: held; 0: off, it is the estimate)", ge=0, inf_ok=True)
     weathervane_either_end: bool = param(True, "", "heading-free station keeping points the bow or "
                                          "the stern, whichever is nearer, along the demanded force")
     weathervane_min_force_n: float = param(0.05, "N", "heading-free station keeping turns "
@@ -171,6 +178,22 @@ class RobustConfig:
     weathervane_filter_s: float = param(20.0, "s", "time constant of the low-pass on the force "
                                         "direction the bow turns to; the heading approaches it "
                                         "at 0.5 / this per second of the gap, within the rate limit", ge=0)
+
+
+@dataclass(frozen=True)
+class GovernorConfig:
+    """Path-speed governor (autopilot/governor.py): beyond capacity the reference slows along its
+    path instead of running away from the vessel."""
+
+    enabled: bool = param(True, "", "slow the reference along its path while the allocation reports "
+                          "the demand beyond the thrusters' capacity (off: the reference keeps its "
+                          "schedule, as in the paper)")
+    slow_down_s: float = param(20.0, "s", "time the path speed takes from full to a stop while the "
+                               "demand stays beyond capacity", gt=0, le=600)
+    recover_s: float = param(20.0, "s", "time the path speed takes from a stop back to full once the "
+                             "demand is within capacity", gt=0, le=600)
+    min_speed_ratio: float = param(0.0, "", "the slowest the governor lets the reference go, as a "
+                                   "fraction of its scheduled speed", ge=0, le=1)
 
 
 @dataclass(frozen=True)
@@ -229,6 +252,12 @@ class LoopConfig:
     """Control loop timing."""
 
     rate_hz: float = param(100.0, "Hz", "control loop rate", gt=0, le=1000)
+    sample_trigger_window: float = param(1.0, "periods", "the daemon starts a tick early, when a fresh "
+                                         "position sample arrives at most this many loop periods before "
+                                         "its deadline (PX4/ArduPilot run on the sample); 0: the fixed "
+                                         "grid only. Experiments on the simulated clock keep the grid", ge=0, le=1)
+    sample_gather_s: float = param(0.001, "s", "a triggered tick waits this long after the first sample "
+                                   "for the others of the same sensor step (within the window)", ge=0, le=0.01)
 
 
 @dataclass(frozen=True)
@@ -443,6 +472,9 @@ class DaemonConfig:
     telemetry_rate_hz: float = param(10.0, "Hz", "rate of the telemetry samples it publishes",
                                      gt=0, le=100)
     status_log_period_s: float = param(10.0, "s", "how often the log gets a status line", gt=0)
+    gil_switch_interval_s: float = param(0.0005, "s", "sys.setswitchinterval for the daemon: how long a "
+                                         "receive thread may hold the GIL while the control thread waits "
+                                         "for it (Python's default is 0.005)", gt=0, le=0.1)
 
 
 @dataclass(frozen=True)
@@ -556,6 +588,7 @@ class Config:
     controller: ControllerConfig = field(default_factory=ControllerConfig)
     pid: PidConfig = field(default_factory=PidConfig)
     robust: RobustConfig = field(default_factory=RobustConfig)
+    governor: GovernorConfig = field(default_factory=GovernorConfig)
     estimator: EstimatorConfig = field(default_factory=EstimatorConfig)
     loop: LoopConfig = field(default_factory=LoopConfig)
     plant: PlantConfig = field(default_factory=PlantConfig)

@@ -29,7 +29,11 @@ class ControlPipeline:
         if observe is not None:  # guidance that depends on where the vessel is (a mission)
             observe(nav, t_s)
         ref = self.guidance.reference(t_s)
-        return nav, ref, self.control(nav, ref, dt_s)
+        out = self.control(nav, ref, dt_s)
+        on_control = getattr(self.guidance, "on_control", None)
+        if on_control is not None:  # guidance that paces itself by the capacity (the governor)
+            on_control(out, dt_s)
+        return nav, ref, out
 
     def estimate(self, t_s: float) -> NavState:
         self.estimator.predict(t_s)
@@ -38,7 +42,10 @@ class ControlPipeline:
     def control(self, nav: NavState, ref: Reference, dt_s: float) -> ControlOutput:
         out = self.controller.step(nav, ref, dt_s)
         if out.accel_cmd_ned is not None and hasattr(self.estimator, "set_input"):
-            self.estimator.set_input(out.accel_cmd_ned)
+            if out.accel_cmd_std_ned is None:
+                self.estimator.set_input(out.accel_cmd_ned)
+            else:
+                self.estimator.set_input(out.accel_cmd_ned, out.accel_cmd_std_ned)
         return out
 
     def update_params(self, cfg) -> None:

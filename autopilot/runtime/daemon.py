@@ -26,6 +26,7 @@ import math
 import os
 import sys
 import threading
+import time
 from collections import deque
 from dataclasses import replace
 from pathlib import Path
@@ -43,11 +44,12 @@ from autopilot.mission.items import Limits
 from autopilot.messages import Reference
 from autopilot.mission.store import MissionStore
 from autopilot.modes import GcsFailsafe, Mode, VehicleHealth, mode_refusal, prearm_failures
+from autopilot.governor import make_governor
 from autopilot.pipeline import ControlPipeline
 from autopilot.runtime.navigator import Navigator, mission_settings
 from autopilot.runtime.clock import MonotonicClock
 from autopilot.runtime.latency import SensorToCommandLatency
-from autopilot.runtime.loop import FixedRateLoop, Task, divisor_rate
+from autopilot.runtime.loop import FixedRateLoop, SampleTrigger, Task, divisor_rate
 from autopilot.runtime.mailbox import Mailbox
 from autopilot.runtime.process import remove_orphaned_temporaries
 from autopilot.runtime.sdnotify import SystemdNotifier
@@ -112,7 +114,9 @@ class Daemon:
         self.state = WAITING
         self.faults: list[dict] = []  # episodes: {"t_s", "reason"}
         self.warnings: set[str] = set()
-        self.mailboxes = {name: Mailbox() for name in (*SENSORS, "yaw_rate")}
+        self.sample_trigger = SampleTrigger()  # a fresh fix or heading starts the tick (loop.sample_trigger_window)
+        self.mailboxes = {name: Mailbox(self.sample_trigger.notify if name in SENSORS else None)
+                          for name in (*SENSORS, "yaw_rate")}
         self.intake = SampleIntake(self.mailboxes, self.clock, max_future_s=cfg.failsafe.max_future_s)
         self._set_timeouts(cfg)
         self.notifier = SystemdNotifier()
@@ -135,13 +139,16 @@ class Daemon:
         self._capacity_episode_since_s: float | None = None
         self._capacity_last_s = 0.0
         self.latency = SensorToCommandLatency()
+        # The same from the sample's arrival in its mailbox: the daemon's own part of it.
+        self.latency_in_daemon = SensorToCommandLatency("arrival_to_command")
+        self._fresh_arrival_s: list[float] = []
         self._fresh_t_s: list[float] = []  # stamps of the samples this tick's command answers
         self.loop: FixedRateLoop | None = None
         # Vehicle state: armed, mode, home, mission; and the link to ground stations.
         self.frame = LocalFrame(cfg.mavlink.origin_lat_deg, cfg.mavlink.origin_lon_deg,
                                 first_fix=cfg.gnss.origin == "first_fix" and cfg.gnss.source != "zenoh")
         self.mission_store = MissionStore(state_dir(cfg))
-        self.navigator = Navigator(self.frame, mission_settings(cfg))
+        self.navigator = Navigator(self.frame, mission_settings(cfg), make_governor(cfg))
         # Loaded through the upload's checks: a mission an upload would refuse is set aside.
         self.navigator.mission, mission_problem = self.mission_store.load_checked(self._limits(), self.frame.distance_m)
         self.armed = False
@@ -249,7 +256,7 @@ class Daemon:
             fix, heading = samples["position"][0], samples["heading"][0]
             if self.pipeline is None or self._sensor_fault:
                 self._start(now_s, fix, heading)
-            self._feed(fix, heading)
+            self._feed(fix, heading, samples["position"][1], samples["heading"][1])
             nav = self.pipeline.estimate(now_s)
             estimate = self._check_estimate(now_s)
             if not estimate.ok:
@@ -278,6 +285,7 @@ class Daemon:
             self._dead_reckon_since_s = None
             beyond_capacity = self._steer(now_s, nav)
         self._note_capacity(now_s, beyond_capacity)
+        self.navigator.note_capacity(beyond_capacity, self.dt_s)  # the path-speed governor
         self._publish_events()
 
     def _check_estimate(self, now_s: float):
@@ -329,19 +337,25 @@ class Daemon:
             return False
         self._control_fault = False
         self._send(out.n_rps)
-        self.latency.answered(self._fresh_t_s, self.clock.now_s())
+        sent_s = self.clock.now_s()
+        self.latency.answered(self._fresh_t_s, sent_s)
+        self.latency_in_daemon.answered(self._fresh_arrival_s, sent_s)
         return out.beyond_capacity
 
-    def _feed(self, fix, heading) -> None:
-        self._fresh_t_s = []
+    def _feed(self, fix, heading, fix_arrival_s=None, heading_arrival_s=None) -> None:
+        self._fresh_t_s, self._fresh_arrival_s = [], []
         if fix is not self._used["position"]:
             self.pipeline.on_position(fix)
             self._used["position"] = fix
             self._fresh_t_s.append(fix.t_s)
+            if fix_arrival_s is not None:
+                self._fresh_arrival_s.append(fix_arrival_s)
         if heading is not self._used["heading"]:
             self.pipeline.on_heading(heading)
             self._used["heading"] = heading
             self._fresh_t_s.append(heading.t_s)
+            if heading_arrival_s is not None:
+                self._fresh_arrival_s.append(heading_arrival_s)
 
     def _steer(self, now_s: float, nav) -> bool:
         """Armed: the mode's reference through the controller (or the sticks); else zero.
@@ -721,13 +735,23 @@ class Daemon:
             self.wire.start()
         if self.ground is not None:
             self.ground.start()
-        self.loop = FixedRateLoop(self.clock, self.cfg.loop.rate_hz, self.schedule(), stop_event=stop_event)
+        self.loop = FixedRateLoop(self.clock, self.cfg.loop.rate_hz, self.schedule(), stop_event=stop_event,
+                                  trigger=self.sample_trigger,
+                                  trigger_window_s=self.cfg.loop.sample_trigger_window / self.cfg.loop.rate_hz,
+                                  trigger_gather_s=min(self.cfg.loop.sample_gather_s,
+                                                       self.cfg.loop.sample_trigger_window / self.cfg.loop.rate_hz))
         log.info("autopilot running at %g Hz (%s controller, %s estimator, %s); CAN %s/%s; sensors from %s",
                  self.cfg.loop.rate_hz, self.cfg.controller.type, estimator_for(self.cfg), self.guidance_name,
                  self.cfg.can.interface, self.cfg.can.channel, self.cfg.link.sensor_endpoint)
+        # A woken control thread waits for the GIL up to the switch interval while a receive
+        # thread decodes; Python's 5 ms is half a period at 100 Hz.
+        sys.setswitchinterval(self.cfg.autopilot.gil_switch_interval_s)
+        cpu0_s, wall0_s = time.process_time(), self.clock.now_s()  # the process's CPU use while it runs
         try:
             self.loop.run(until_s=None if duration_s is None else self.clock.now_s() + duration_s)
         finally:
+            wall_s = self.clock.now_s() - wall0_s
+            self.cpu_fraction = (time.process_time() - cpu0_s) / wall_s if wall_s > 0 else None
             self.notifier.stopping()
             self.driver.stop()
             if self.ground is not None:
@@ -758,7 +782,9 @@ class Daemon:
             "tasks": stats.get("tasks", {}), "armed": self.armed, "mode": self.navigator.mode.name,
             "modes": list(self.mode_log), "reached": list(self.reached), "mission_items": len(self.navigator.mission),
             "mavlink": None if self.ground is None else self.ground.counters(), **self.latency.summary(),
+            **self.latency_in_daemon.summary(),
             "beyond_capacity_ticks": self.beyond_capacity_ticks, "beyond_capacity_episodes": self.capacity_episodes,
+            "triggered_ticks": stats["triggered_ticks"], "cpu_fraction_of_one_core": getattr(self, "cpu_fraction", None),
             **self._battery_fields(),
             "params_in_use": self.params_in_use(),
         }
