@@ -254,6 +254,20 @@ class CheckedEstimator:
                                   "reset to the last accepted position and heading", 2))
         return self.inner.state(t_s)
 
+    def update_params(self, cfg) -> None:
+        """A parameter change between ticks (PX4's updateParams()): the gate takes its settings
+        anew; the filter keeps its state (its noise parameters are not live)."""
+        self.settings = gate_settings(cfg.estimator)
+        self._gate2 = self.settings.gate_sigma ** 2
+        self._floor_m2, self._floor_rad2 = self.settings.gate_floor_m ** 2, self.settings.gate_floor_rad ** 2
+        self._r_pos_m2, self._r_psi_rad2 = self.settings.position_std_m ** 2, self.settings.heading_std_rad ** 2
+
+    def params_in_use(self) -> dict:
+        s = self.settings
+        return {"estimator.gate_sigma": s.gate_sigma, "estimator.gate_floor_m": s.gate_floor_m,
+                "estimator.gate_floor_rad": s.gate_floor_rad, "estimator.glitch_reset_s": s.glitch_reset_s,
+                "estimator.max_speed_mps": s.max_speed_mps, "estimator.max_yaw_rate_radps": s.max_yaw_rate_radps}
+
     # -- what the daemon reads ---------------------------------------------------------------
     def health(self, now_s: float, timeout_s: float) -> EstimateHealth:
         pos_age_s = now_s - self.position.last_t_s if self.position.last_t_s is not None else math.inf

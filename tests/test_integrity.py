@@ -197,6 +197,18 @@ def test_the_floor_keeps_an_overconfident_filter_from_rejecting_plausible_fixes(
     assert est.update_position(2.0, x + offset_m, y, 0.001) is accepted
 
 
+def test_update_params_changes_the_gate_and_keeps_the_state():
+    est = _checked("kalman")
+    _run(est, 0.0, 2.0)
+    before = est.state(2.0)
+    x, y, _ = _track(2.0)
+    assert not est.update_position(2.0, x + 0.8, y)  # 0.8 m off: a glitch at 5 sigma, floor 0.5 m
+    est.update_params(load_config(overrides=["estimator.gate_floor_m=1.0"]))
+    assert est.params_in_use()["estimator.gate_floor_m"] == 1.0
+    assert np.array_equal(est.state(2.0).eta, before.eta)  # what it estimated stays
+    assert est.update_position(2.0, x + 0.8, y)  # within the new floor
+
+
 def test_health_names_what_is_missing():
     est = _checked()
     _run(est, 0.0, 1.0, heading=lambda t, psi: None if t > 0.5 else psi)
