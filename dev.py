@@ -2,7 +2,7 @@
 """Set-up and the two everyday jobs, with nothing but python3 on the machine.
 
     python3 dev.py demo [ARGS...]   create .venv, install, run the main job
-    python3 dev.py test [ARGS...]   create .venv, install with test extras, run pytest
+    python3 dev.py test [ARGS...]   create .venv, install with test extras, run pytest on both cores
 
 The virtual environment is re-installed only when pyproject.toml changes.
 """
@@ -44,7 +44,10 @@ def main(argv: list[str]) -> int:
     if job == "demo":
         command = [str(BIN / "autopilot"), *(rest or DEMO)]
     else:
-        command = [str(BIN / "python"), "-m", "pytest", *rest]
+        # Both cores (pytest-xdist): most of the suite waits on processes and sockets, so two
+        # workers take it from about 14 to 9 minutes here. `-n 0` (or any -n) overrides.
+        workers = [] if any(a == "-n" or a.startswith(("-n", "--numprocesses")) for a in rest) else ["-n", "2"]
+        command = [str(BIN / "python"), "-m", "pytest", *workers, *rest]
     return subprocess.run(command, cwd=ROOT).returncode
 
 
