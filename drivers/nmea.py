@@ -29,7 +29,7 @@ from operator import xor
 
 import pynmea2
 
-from autopilot.messages import (FIX_3D, FIX_DGPS, FIX_NONE, FIX_RTK_FIXED, FIX_RTK_FLOAT, HeadingSample,
+from autopilot.messages import (FIX_3D, FIX_DGPS, FIX_RTK_FIXED, FIX_RTK_FLOAT, HeadingSample,
                                 PositionFix)
 
 MAX_SENTENCE_CHARS = 82  # NMEA 0183: '$' to <LF> inclusive
