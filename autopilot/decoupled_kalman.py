@@ -32,7 +32,7 @@ import numpy as np
 from autopilot.estimator import (_DT_REL_TOL, _RESET_SPEED_STD_MPS, _RESET_YAW_RATE_STD_RADPS,
                                  _UNKNOWN_HEADING_STD_RAD, _UNKNOWN_POSITION_STD_M, _checked_pose,
                                  _constant_velocity_state, _FilterClock, _quotient_variance,
-                                 wrap_angle_rad)
+                                 measurement_variance, wrap_angle_rad)
 from autopilot.messages import NavState
 
 _X, _Y, _PSI = 0, 1, 2
@@ -52,7 +52,7 @@ class PerAxisFixes(_FilterClock):
             self.rejected_samples += 1
             return
         self.predict(t_s)
-        reported = std_m > 0.0 and std_m < math.inf  # (NaN fails)
+        reported = 0.0 < std_m < math.inf  # (NaN fails)
         r_p = std_m * std_m if reported else self._pos_var_m2
         last = self._last_fix
         dt_fix_s = t_s - last[0] if last is not None else 0.0
@@ -81,8 +81,7 @@ class PerAxisFixes(_FilterClock):
         psi_state_rad = self.p[_PSI]
         # The measurement on the 2*pi branch nearest the state, exactly as the filterpy references.
         z = psi_state_rad + wrap_angle_rad(psi_rad - psi_state_rad)
-        r = std_rad * std_rad if std_rad > 0.0 and std_rad < math.inf else self._psi_var_rad2
-        self._update_position_only(_PSI, z, r)
+        self._update_position_only(_PSI, z, measurement_variance(std_rad, self._psi_var_rad2))
 
     def pose(self) -> tuple[float, float, float]:
         """[x_n_m, y_e_m, psi_rad] at the filter's own time (psi unwrapped)."""

@@ -44,6 +44,12 @@ def wrap_angle_rad(angle_rad: float) -> float:
     return math.pi - (math.pi - angle_rad) % _TWO_PI
 
 
+def measurement_variance(std: float, default_var: float) -> float:
+    """A sample's reported accuracy as a variance, or default_var when it reports none (NaN, not
+    positive, infinite): the one rule every filter and the gate apply."""
+    return std * std if 0.0 < std < math.inf else default_var
+
+
 def _body_velocity(psi_rad: float, x_dot_mps: float, y_dot_mps: float, r_radps: float) -> np.ndarray:
     """nu = [R(psi)^T [x_dot, y_dot], r]: local north-east velocity into surge/sway."""
     c, s = math.cos(psi_rad), math.sin(psi_rad)
@@ -183,7 +189,7 @@ class _PoseFixKalman(_FilterClock):
             self.rejected_samples += 1
             return
         self.predict(t_s)
-        reported = std_m > 0.0 and std_m < math.inf  # the fix's own accuracy (NaN fails)
+        reported = 0.0 < std_m < math.inf  # the fix's own accuracy (NaN fails)
         last = self._last_fix
         dt_fix_s = t_s - last[0] if last is not None else 0.0
         if dt_fix_s > 0.0:
@@ -220,7 +226,7 @@ class _PoseFixKalman(_FilterClock):
         # filterpy forms the residual as z - Hx, so move z to the 2*pi branch nearest the
         # state: the residual is then the wrapped one and psi never jumps across +-pi.
         self._z_psi[0, 0] = psi_state_rad + wrap_angle_rad(psi_rad - psi_state_rad)
-        R = np.array([[std_rad * std_rad]]) if std_rad > 0.0 and std_rad < math.inf else self._R_psi
+        R = self._R_psi if not 0.0 < std_rad < math.inf else np.array([[std_rad * std_rad]])
         self._kf.update(self._z_psi, R=R, H=self._H_psi)
 
     def pose(self) -> tuple[float, float, float]:

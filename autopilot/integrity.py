@@ -30,7 +30,7 @@ import math
 from collections import deque
 from dataclasses import dataclass
 
-from autopilot.estimator import wrap_angle_rad
+from autopilot.estimator import measurement_variance, wrap_angle_rad
 from autopilot.messages import NavState
 
 
@@ -154,12 +154,7 @@ class CheckedEstimator:
 
     def __init__(self, inner, settings: GateSettings):
         self.inner = inner
-        self.settings = settings
-        self._gate2 = settings.gate_sigma ** 2
-        self._floor_m2 = settings.gate_floor_m ** 2
-        self._floor_rad2 = settings.gate_floor_rad ** 2
-        self._r_pos_m2 = settings.position_std_m ** 2
-        self._r_psi_rad2 = settings.heading_std_rad ** 2
+        self._use(settings)
         self._takes_input = hasattr(inner, "set_input")
         self.position = _Channel("position", "m")
         self.heading = _Channel("heading", "rad")
@@ -198,7 +193,7 @@ class CheckedEstimator:
         px, py, _ = self.inner.pose()
         vx, vy, _ = self.inner.pose_variances()
         ix, iy = x_n_m - px, y_e_m - py
-        r = std_m * std_m if std_m > 0.0 and std_m < math.inf else self._r_pos_m2
+        r = measurement_variance(std_m, self._r_pos_m2)
         g2, floor2 = self._gate2, self._floor_m2
         ratio = max(ix * ix / max(g2 * (vx + r), floor2), iy * iy / max(g2 * (vy + r), floor2))
         ch.innovation, ch.test_ratio = (ix, iy), ratio
@@ -223,7 +218,7 @@ class CheckedEstimator:
         self.inner.predict(t_s)
         x, y, psi_state = self.inner.pose()
         innovation = wrap_angle_rad(psi_rad - psi_state)
-        r = std_rad * std_rad if std_rad > 0.0 and std_rad < math.inf else self._r_psi_rad2
+        r = measurement_variance(std_rad, self._r_psi_rad2)
         ratio = innovation * innovation / max(self._gate2 * (self.inner.pose_variances()[2] + r), self._floor_rad2)
         ch.innovation, ch.test_ratio = (innovation,), ratio
         if ratio <= 1.0:
@@ -257,10 +252,14 @@ class CheckedEstimator:
     def update_params(self, cfg) -> None:
         """A parameter change between ticks (PX4's updateParams()): the gate takes its settings
         anew; the filter keeps its state (its noise parameters are not live)."""
-        self.settings = gate_settings(cfg.estimator)
-        self._gate2 = self.settings.gate_sigma ** 2
-        self._floor_m2, self._floor_rad2 = self.settings.gate_floor_m ** 2, self.settings.gate_floor_rad ** 2
-        self._r_pos_m2, self._r_psi_rad2 = self.settings.position_std_m ** 2, self.settings.heading_std_rad ** 2
+        self._use(gate_settings(cfg.estimator))
+
+    def _use(self, settings: GateSettings) -> None:
+        """The settings and the squares the gate compares with, kept together."""
+        self.settings = settings
+        self._gate2 = settings.gate_sigma ** 2
+        self._floor_m2, self._floor_rad2 = settings.gate_floor_m ** 2, settings.gate_floor_rad ** 2
+        self._r_pos_m2, self._r_psi_rad2 = settings.position_std_m ** 2, settings.heading_std_rad ** 2
 
     def params_in_use(self) -> dict:
         s = self.settings

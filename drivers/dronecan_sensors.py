@@ -171,8 +171,8 @@ class CanSensors:
             self.intake.reject("position", NO_FIX)
             return None
         lat_deg, lon_deg = m.latitude_deg_1e8 / 1e8, m.longitude_deg_1e8 / 1e8
-        if kind >= FIX_3D and self.frame.first_fix(lat_deg, lon_deg):  # a 2D fix is refused by the intake
-            log.info("local origin set at the first fix: %.8f, %.8f", lat_deg, lon_deg)
+        if kind >= FIX_3D:  # a 2D fix is refused by the intake: not an origin either
+            self.frame.first_fix(lat_deg, lon_deg)
         x_n_m, y_e_m = self.frame.to_local(lat_deg, lon_deg)
         self.kinds["positions"] += 1
         return PositionFix(t_s, x_n_m, y_e_m, std_m=horizontal_std_m(m.covariance), fix_type=kind,

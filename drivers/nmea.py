@@ -21,7 +21,6 @@ Pure: bytes, arrival times and a LocalFrame in; samples and counters out.
 """
 from __future__ import annotations
 
-import logging
 import math
 from collections import Counter
 from functools import reduce
@@ -36,7 +35,6 @@ MAX_SENTENCE_CHARS = 82  # NMEA 0183: '$' to <LF> inclusive
 # GGA quality indicator -> GPS_FIX_TYPE. 6 (dead reckoning), 7 (manual) and 8 (simulation) are
 # not fixes to steer by; 8 is what a receiver's own simulator mode sends, not ours.
 GGA_FIX = {1: FIX_3D, 2: FIX_DGPS, 3: FIX_3D, 4: FIX_RTK_FIXED, 5: FIX_RTK_FLOAT}
-log = logging.getLogger("autopilot.sensors")
 KINDS = ("sentences", "bad_checksum", "no_checksum", "overlong", "unparseable", "unknown", "no_fix",
          "out_of_range", "superseded", "positions", "headings", "courses")
 RMC_AFTER_GGA_S = 2.0  # RMC gives the position only when no GGA has come for this long
@@ -136,8 +134,7 @@ class NmeaDecoder:
         if not (abs(lat) <= 90.0 and abs(lon) <= 180.0 and msg.lat and msg.lon):
             self.counters["out_of_range"] += 1
             return None
-        if self.frame.first_fix(lat, lon):
-            log.info("local origin set at the first fix: %.7f, %.7f", lat, lon)
+        self.frame.first_fix(lat, lon)  # (the origin, where gnss.origin = first_fix)
         x_n_m, y_e_m = self.frame.to_local(lat, lon)
         self.counters["positions"] += 1
         return "position", PositionFix(t_s, x_n_m, y_e_m, std_m=std_m, fix_type=fix_type, satellites=satellites)

@@ -13,7 +13,6 @@ accuracy is the receiver's own hAcc; the heading's its accHeading. Pure: bytes i
 """
 from __future__ import annotations
 
-import logging
 import math
 from collections import Counter
 
@@ -24,7 +23,6 @@ from autopilot.messages import FIX_3D, FIX_RTK_FIXED, FIX_RTK_FLOAT, HeadingSamp
 SYNC = b"\xb5\x62"
 MAX_PAYLOAD_BYTES = 1024  # every NAV message is far shorter; a longer claim is noise
 NAV_PVT, NAV_RELPOSNED = (0x01, 0x07), (0x01, 0x3C)
-log = logging.getLogger("autopilot.sensors")
 KINDS = ("frames", "garbage", "bad_checksum", "overlong", "unparseable", "unknown", "no_fix", "out_of_range",
          "superseded", "positions", "headings")
 
@@ -112,8 +110,7 @@ class UbxDecoder:
             return None
         fix_type = {1: FIX_RTK_FLOAT, 2: FIX_RTK_FIXED}.get(int(msg.carrSoln), FIX_3D)
         self.satellites = int(msg.numSV)
-        if self.frame.first_fix(lat, lon):
-            log.info("local origin set at the first fix: %.7f, %.7f", lat, lon)
+        self.frame.first_fix(lat, lon)  # (the origin, where gnss.origin = first_fix)
         x_n_m, y_e_m = self.frame.to_local(lat, lon)
         self.counters["positions"] += 1
         return "position", PositionFix(t_s, x_n_m, y_e_m, std_m=h_acc_mm / 1000.0, fix_type=fix_type,

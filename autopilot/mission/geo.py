@@ -5,11 +5,15 @@ estimator work in metres around it. Altitude plays no part on a boat.
 """
 from __future__ import annotations
 
+import logging
 import math
 
 import pymap3d
 
 from autopilot.mission.items import FRAME_LOCAL_NED, GLOBAL_FRAMES, MissionItem
+
+
+log = logging.getLogger("autopilot")
 
 
 class LocalFrame:
@@ -28,6 +32,7 @@ class LocalFrame:
             return False
         self.lat0_deg, self.lon0_deg = float(lat_deg), float(lon_deg)
         self.awaiting_first_fix = False
+        log.info("local origin set at the first fix: %.7f, %.7f", self.lat0_deg, self.lon0_deg)
         return True
 
     def to_local(self, lat_deg: float, lon_deg: float) -> tuple[float, float]:
