@@ -161,10 +161,10 @@ def test_a_non_finite_demand_is_a_fault_with_zero_thrust_not_an_exception():
         controller = d.pipeline.controller
         controller.tau_filtered = np.array([math.nan, 0.0, 0.0])  # what a broken learned state would give
         vessel.tick()
-        assert not any(d._last["n_rps"]) and d._control_fault
+        assert not any(d._last["n_rps"]) and d.commander.control_fault
         assert [f["reason"] for f in d.faults] == ["control: non-finite demand"]
         assert controller.tau_filtered is None or np.all(np.isfinite(controller.tau_filtered))
         vessel.run(1.0)
-        assert not d._control_fault and any(d._last["n_rps"]) and d.state == "active"
+        assert not d.commander.control_fault and any(d._last["n_rps"]) and d.state == "active"
     finally:
         vessel.close()

@@ -9,7 +9,8 @@ import pytest
 from autopilot.mavlink.link import mavlink as mv
 from autopilot.mavlink.prearm import PREARM_TEXT_PERIOD_S, PrearmTexts
 from autopilot.mavlink.telemetry import sensor_health, sys_status
-from autopilot.modes import Mode, VehicleHealth, prearm_failures
+from autopilot.modes import Mode, VehicleHealth
+from autopilot.runtime.commander import prearm_failures
 from autopilot.vehicle import VehicleSnapshot
 
 GOOD = VehicleHealth(sensors_fresh=True, escs_alive=True, position_ok=True, heading_ok=True, estimate_ok=True,

@@ -184,22 +184,22 @@ def test_the_daemon_says_when_the_demand_is_beyond_the_thrusters(caplog):
     episode_on = []
 
     def probe(d):
-        episode_on.append(d._capacity_episode_since_s is not None)
+        episode_on.append(d.commander.capacity_since_s is not None)
         if len(episode_on) == 400:  # 4 s in: disarm; thrusters off, so no demand at all
             d.requests.put(Arm(False))
 
     # 2 rps: the circle's start is far beyond what the thrusters have.
     _, daemon = run_ticks(7.0, ["plant.max_shaft_speed_rps=2"], on_tick=probe)
-    assert daemon.beyond_capacity_ticks > 0 and daemon.capacity_episodes >= 1
+    assert daemon.commander.beyond_capacity_ticks > 0 and daemon.commander.capacity_episodes >= 1
     assert any(episode_on[:400])
     # The episode ends once the demand has been gone for CAPACITY_CLEAR_S (1 s), disarmed or not.
     assert not any(episode_on[-100:]) and not daemon.armed
     assert "Thrust: demand beyond thruster capacity" in caplog.text
     # Said once per episode, not once per tick.
-    assert caplog.text.count("demand beyond thruster capacity") == daemon.capacity_episodes
+    assert caplog.text.count("demand beyond thruster capacity") == daemon.commander.capacity_episodes
     # Without a shaft-speed limit the demand always fits.
     _, calm = run_ticks(2.0)
-    assert calm.beyond_capacity_ticks == 0 and calm.capacity_episodes == 0
+    assert calm.commander.beyond_capacity_ticks == 0 and calm.commander.capacity_episodes == 0
 
 
 def test_experiments_report_the_share_of_ticks_beyond_capacity(claims):

@@ -11,7 +11,8 @@ from dataclasses import dataclass, field
 
 from autopilot.mavlink.link import mavlink as mv
 from autopilot.mission.geo import LocalFrame
-from autopilot.modes import Mode, mode_refusal, prearm_failures
+from autopilot.modes import Mode
+from autopilot.runtime.commander import mode_refusal, prearm_failures
 from autopilot.vehicle import Arm, ChangeSpeed, GuidedTarget, SetMissionCurrent, SetMode, VehicleSnapshot
 
 ARM_FORCE_MAGIC = 21196  # param2 of COMPONENT_ARM_DISARM: arm or disarm whatever the checks say

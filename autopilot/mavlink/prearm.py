@@ -7,7 +7,7 @@ ground station has been heard, then every `period_s` (ArduPilot's 30 s).
 """
 from __future__ import annotations
 
-from autopilot.modes import prearm_failures
+from autopilot.runtime.commander import prearm_failures
 from autopilot.vehicle import VehicleSnapshot
 
 PREARM_TEXT_PERIOD_S = 30.0

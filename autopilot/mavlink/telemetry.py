@@ -16,7 +16,8 @@ from autopilot.mavlink.fields import (INT16_MAX, INT16_MIN, INT32_MAX, INT32_MIN
                                       scaled)
 from autopilot.mavlink.link import mavlink as mv
 from autopilot.mission.geo import LocalFrame
-from autopilot.modes import Mode, prearm_failures
+from autopilot.modes import Mode
+from autopilot.runtime.commander import prearm_failures
 from autopilot.vehicle import MISSION_STATE_ACTIVE, VehicleSnapshot
 
 VERSION = (0, 1, 0)

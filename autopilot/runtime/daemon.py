@@ -34,8 +34,8 @@ from pathlib import Path
 import numpy as np
 
 from autopilot import vehicle as v
-from autopilot.allocation import NonFiniteDemand, PseudoInverseAllocator, saturate, thrust_to_shaft_speed
-from autopilot.battery import BatteryFailsafe, battery_reading
+from autopilot.allocation import NonFiniteDemand
+from autopilot.battery import battery_reading
 from autopilot.controllers import ESTIMATORS, estimator_for, make_controller
 from autopilot.integrity import make_checked_estimator
 from autopilot.mavlink.params import ParamStore, apply_stored
@@ -43,11 +43,13 @@ from autopilot.mission.geo import LocalFrame
 from autopilot.mission.items import Limits
 from autopilot.messages import Reference
 from autopilot.mission.store import MissionStore
-from autopilot.modes import GcsFailsafe, Mode, VehicleHealth, mode_refusal, prearm_failures
+from autopilot.modes import Mode, VehicleHealth
 from autopilot.governor import make_governor
 from autopilot.pipeline import ControlPipeline
-from autopilot.runtime.navigator import Navigator, mission_settings
+from autopilot.runtime.navigator import ManualMap, Navigator, OpenLoop, mission_settings
+from autopilot.runtime import commander as cmd
 from autopilot.runtime.clock import MonotonicClock
+from autopilot.runtime.commander import Commander
 from autopilot.runtime.latency import SensorToCommandLatency
 from autopilot.runtime.loop import FixedRateLoop, SampleTrigger, Task, divisor_rate
 from autopilot.runtime.mailbox import Mailbox
@@ -65,35 +67,15 @@ from drivers.zenoh_session import open_session
 
 log = logging.getLogger("autopilot")
 
-WAITING, ACTIVE, FAULT = "waiting", "active", "fault"
+WAITING, ACTIVE, FAULT = cmd.WAITING, cmd.ACTIVE, cmd.FAULT
 SENSORS = ("position", "heading")
-CAN_FAULT = "can: send failed"
-CONTROL_FAULT = "control: non-finite demand"
+CAN_FAULT, CONTROL_FAULT = cmd.CAN_FAULT, cmd.CONTROL_FAULT
 
 
 STATE_FILES = ("mission.json", "params.json", "signing.json")
 LINK_SWITCH_INTERVAL_S = 0.0005
 START_MODES = {"hold": None, "station_keeping": Mode.LOITER, "circle": Mode.CIRCLE}
-MANUAL_TIMEOUT_S = 1.0  # sticks older than this count as released
-CAPACITY_CLEAR_S = 1.0  # a beyond-capacity episode ends after this long within capacity
-
-
-class _ManualMap:
-    """MANUAL mode: stick fractions -> force demand -> shaft speeds, open loop, through the
-    pseudo-inverse and the nominal thruster map (the paper's K_T): no controller, no learning."""
-
-    def __init__(self, cfg):
-        self.max_force = np.array(cfg.mavlink.manual_max_force_n)
-        self.allocator = PseudoInverseAllocator(np.array(cfg.thrusters.configuration))
-        self.gain = np.array(cfg.pid.k_t_assumed) * cfg.vessel.rho_kgpm3 * np.asarray(cfg.thrusters.diameter_m) ** 4
-        self.limit_rps = min(cfg.plant.max_shaft_speed_rps, cfg.esc.full_scale_rps)
-
-    def shaft_speeds(self, sticks) -> np.ndarray:
-        if sticks is None:
-            return np.zeros(len(self.gain))
-        tau = self.max_force * np.array([sticks.surge, sticks.sway, sticks.yaw])
-        n_rps, _ = saturate(thrust_to_shaft_speed(self.allocator.allocate(tau), self.gain), self.limit_rps)
-        return n_rps
+_LOG_LEVEL = {0: logging.CRITICAL, 1: logging.CRITICAL, 2: logging.ERROR, 3: logging.ERROR, 4: logging.WARNING}
 
 
 def state_dir(cfg) -> Path:
@@ -111,9 +93,7 @@ class Daemon:
         self.boot_t_s = self.clock.now_s()
         self.guidance_name = guidance or cfg.autopilot.guidance
         self.dt_s = 1.0 / cfg.loop.rate_hz
-        self.state = WAITING
-        self.faults: list[dict] = []  # episodes: {"t_s", "reason"}
-        self.warnings: set[str] = set()
+        self.commander = Commander(cfg)  # armed, mode, state, fault episodes and failsafes
         self.sample_trigger = SampleTrigger()  # a fresh fix or heading starts the tick (loop.sample_trigger_window)
         self.mailboxes = {name: Mailbox(self.sample_trigger.notify if name in SENSORS else None)
                           for name in (*SENSORS, "yaw_rate")}
@@ -123,21 +103,11 @@ class Daemon:
         self.pipeline: ControlPipeline | None = None
         self.guidance_t0_s: float | None = None  # when the start mode (or the last mode) began
         self._used = {name: None for name in SENSORS}  # the sample objects already fed in
-        self._active_faults: tuple[str, ...] = ()
-        self._announced = False  # the active faults were said (the wait for the first samples is not)
         self._sensor_fault = False  # last tick's sensors were stale or rejected: restart the estimator
-        self._dead_reckon_since_s: float | None = None  # when the estimate went unhealthy
         self._dead_reckon_eta: np.ndarray | None = None  # where station keeping holds meanwhile
-        self._control_fault = False
         self.estimator_events: deque[dict] = deque(maxlen=1000)  # glitches and resets, for the report
-        self._can_fault = False
-        self._can_errors_before = 0  # the driver's send_errors when the bus last worked
         self._last = {"nav": None, "ref": None, "n_rps": np.zeros(len(cfg.thrusters.names))}
         self.commands_sent = 0
-        self.beyond_capacity_ticks = 0  # ticks whose force demand was more than the thrusters have
-        self.capacity_episodes = 0
-        self._capacity_episode_since_s: float | None = None
-        self._capacity_last_s = 0.0
         self.latency = SensorToCommandLatency()
         # The same from the sample's arrival in its mailbox: the daemon's own part of it.
         self.latency_in_daemon = SensorToCommandLatency("arrival_to_command")
@@ -148,20 +118,13 @@ class Daemon:
         self.frame = LocalFrame(cfg.mavlink.origin_lat_deg, cfg.mavlink.origin_lon_deg,
                                 first_fix=cfg.gnss.origin == "first_fix" and cfg.gnss.source != "zenoh")
         self.mission_store = MissionStore(state_dir(cfg))
-        self.navigator = Navigator(self.frame, mission_settings(cfg), make_governor(cfg))
+        self.navigator = Navigator(self.frame, mission_settings(cfg), make_governor(cfg), stick_map=ManualMap(cfg))
         # Loaded through the upload's checks: a mission an upload would refuse is set aside.
         self.navigator.mission, mission_problem = self.mission_store.load_checked(self._limits(), self.frame.distance_m)
-        self.armed = False
-        self.mode_log: deque[dict] = deque(maxlen=1000)  # {"t_s", "mode", "armed", "why"}
         self.reached: deque[int] = deque(maxlen=1000)  # mission items reached, in order (the latest 1000)
-        self.gcs_failsafe = GcsFailsafe(cfg.mavlink.gcs_timeout_s, cfg.mavlink.gcs_failsafe_action)
-        self.battery_failsafe = BatteryFailsafe(cfg.failsafe.batt_voltage_v, cfg.failsafe.batt_timer_s,
-                                                cfg.failsafe.batt_action)
         self._battery = None  # this tick's BatteryReading (None: unknown)
         self._health = VehicleHealth(sensors_fresh=False, escs_alive=False)
-        self._sticks: v.ManualSticks | None = None
-        self._start_mode: Mode | None = None  # autopilot.guidance's mode, until it could arm
-        self._manual = _ManualMap(cfg)
+        self._zero = np.zeros(len(cfg.thrusters.names))
         self.snapshots: Mailbox = Mailbox()
         self.requests, self.events = v.Inbox(), v.Inbox()
         if mission_problem:
@@ -188,6 +151,13 @@ class Daemon:
             raise
         if self.navigator.mission:
             log.info("stored mission: %d items (%s)", len(self.navigator.mission), self.mission_store.path)
+
+    # What the commander decided, as the daemon's own (the report, the link and tests read these).
+    state = property(lambda self: self.commander.state)
+    armed = property(lambda self: self.commander.armed)
+    faults = property(lambda self: self.commander.faults)
+    warnings = property(lambda self: self.commander.warnings)
+    mode_log = property(lambda self: self.commander.mode_log)
 
     def _limits(self) -> Limits:
         mc = self.cfg.mission
@@ -263,28 +233,42 @@ class Daemon:
                 health = replace(health, faults=(f"estimate: {estimate.reason}",))
             self._last["nav"] = nav
         self._sensor_fault = estimate is None and self.pipeline is not None
-        self._note_health(now_s, health)
+        c = self.commander
+        c.note_health(now_s, tuple(health.faults), tuple(health.warnings), started=self.pipeline is not None)
         self._health = VehicleHealth(sensors_fresh=nav is not None, escs_alive=not health.warnings,
                                      faults=tuple(health.faults), warnings=tuple(health.warnings),
                                      position_ok=estimate is not None and not estimate.position_glitch,
                                      heading_ok=estimate is not None and not estimate.heading_glitch,
                                      estimate_ok=estimate is not None and estimate.ok,
-                                     battery_ok=not self.battery_failsafe.triggered)
+                                     battery_ok=not c.battery_failsafe.triggered)
         self._apply_requests(now_s, nav)
-        self._auto_start(now_s, nav)
-        self._check_gcs(now_s, nav)
+        c.auto_start(now_s, self._live_health(), f"autopilot.guidance = {self.guidance_name}")
+        self._enter_modes(now_s, nav)
+        if self.ground is not None:
+            c.check_gcs(now_s, self.ground.gcs_last_heard_s, self._live_health())
+            self._enter_modes(now_s, nav)
         self._check_battery(now_s, nav)
-        beyond_capacity = False
-        if estimate is None:
-            self._command_zero(FAULT if self.state != WAITING else WAITING)
-        elif not estimate.ok:
-            self.state = FAULT
-            beyond_capacity = self._dead_reckon(now_s, nav)
-        else:
-            self.state = ACTIVE
-            self._dead_reckon_since_s = None
-            beyond_capacity = self._steer(now_s, nav)
-        self._note_capacity(now_s, beyond_capacity)
+        controlling = c.armed and self._last["ref"] is not None and c.mode != Mode.MANUAL
+        action = c.action(now_s, estimate is not None, estimate is not None and estimate.ok, controlling)
+        # update: the mode's output (or the failsafe's reference) -> shaft speeds
+        out = None
+        if action == cmd.STEER:
+            self._dead_reckon_eta = None
+            out = self.navigator.update(nav, now_s) if c.armed else None  # the mode's update(), once a tick
+            self._last["ref"] = out if isinstance(out, Reference) else None
+        elif action != cmd.ZERO:
+            out = self._dead_reckon(now_s, nav, action)
+        n_rps, by, beyond_capacity = None, None, False
+        if isinstance(out, Reference):
+            n_rps, beyond_capacity = self._control(nav, out)
+            by = None if n_rps is None else "control"
+        elif isinstance(out, OpenLoop):
+            n_rps, by = out.n_rps, "open_loop"
+        if by != "control" and self.pipeline is not None:
+            self.pipeline.coast()  # the controller does not drive the thrusters: the estimator's input is zero
+        # write: once a tick, whatever was decided
+        self._write(n_rps, by)
+        c.note_capacity(now_s, beyond_capacity)
         self.navigator.note_capacity(beyond_capacity, self.dt_s)  # the path-speed governor
         self._publish_events()
 
@@ -298,49 +282,32 @@ class Daemon:
                                               "text": event.text})
         return estimator.health(now_s, self.estimate_timeout_s)
 
-    def _dead_reckon(self, now_s: float, nav) -> bool:
-        """FS_EKF_ACTION while the estimate is unhealthy: hold the position where it went bad on
-        the prediction for at most failsafe.dead_reckon_s (only where the mode was controlling),
-        else zero thrust. True when the demand was beyond capacity."""
-        fs = self.cfg.failsafe
-        if self._dead_reckon_since_s is None:
-            self._dead_reckon_since_s, self._dead_reckon_eta = now_s, np.array(nav.eta, dtype=float)
-        controlling = (self.armed and self._last["ref"] is not None and self.navigator.mode != Mode.MANUAL)
-        if not (fs.estimate_action == "dead_reckon" and controlling
-                and now_s - self._dead_reckon_since_s <= fs.dead_reckon_s):
+    def _dead_reckon(self, now_s: float, nav, action: str):
+        """FS_EKF_ACTION while the estimate is unhealthy (the commander decides how long): hold the
+        position where it went bad on the prediction, else zero thrust."""
+        if self._dead_reckon_eta is None:
+            self._dead_reckon_eta = np.array(nav.eta, dtype=float)
+        if action == cmd.STOP:
             self._last["ref"] = None
-            self.pipeline.coast()
-            self._command_zero(FAULT)
-            return False
+            return None
         ref = Reference(t_s=now_s, eta_d=self._dead_reckon_eta, eta_d_dot=np.zeros(3))
         self._last["ref"] = ref
-        return self._control(nav, ref)
+        return ref
 
-    def _control(self, nav, ref) -> bool:
-        """Controller -> thrusters. A non-finite demand or command is a fault with zero thrust
-        and a fresh controller (what it learned may be what went non-finite), never thrust and
-        never an exception. True when the demand was beyond capacity."""
+    def _control(self, nav, ref) -> tuple[np.ndarray | None, bool]:
+        """Controller -> shaft speeds and whether the demand was beyond capacity. A non-finite
+        demand or command is a fault with zero thrust and a fresh controller (what it learned may
+        be what went non-finite), never thrust and never an exception."""
         try:
             out = self.pipeline.control(nav, ref, self.dt_s)
             finite = all(math.isfinite(x) for x in out.n_rps.tolist())
         except NonFiniteDemand:
             finite = False
+        self.commander.note_control(self.clock.now_s(), finite)
         if not finite:
-            if not self._control_fault:
-                self.faults.append({"t_s": self.clock.now_s(), "reason": CONTROL_FAULT})
-                log.error("FAULT: %s: thrusters stopped, controller reset", CONTROL_FAULT)
-                self.events.put(v.StatusText(2, f"Fault: {CONTROL_FAULT}: thrusters stopped"))
-            self._control_fault = True
             self.pipeline.controller.reset()
-            self.pipeline.coast()
-            self._command_zero(self.state)
-            return False
-        self._control_fault = False
-        self._send(out.n_rps)
-        sent_s = self.clock.now_s()
-        self.latency.answered(self._fresh_t_s, sent_s)
-        self.latency_in_daemon.answered(self._fresh_arrival_s, sent_s)
-        return out.beyond_capacity
+            return None, False
+        return out.n_rps, out.beyond_capacity
 
     def _feed(self, fix, heading, fix_arrival_s=None, heading_arrival_s=None) -> None:
         self._fresh_t_s, self._fresh_arrival_s = [], []
@@ -357,43 +324,19 @@ class Daemon:
             if heading_arrival_s is not None:
                 self._fresh_arrival_s.append(heading_arrival_s)
 
-    def _steer(self, now_s: float, nav) -> bool:
-        """Armed: the mode's reference through the controller (or the sticks); else zero.
-        True when the controller ran and asked for more force than the thrusters have."""
-        ref = self.navigator.reference(nav, now_s) if self.armed else None
-        self._last["ref"] = ref
-        if self.armed and self.navigator.mode == Mode.MANUAL:
-            sticks = self._sticks if self._sticks and now_s - self._sticks.t_s <= MANUAL_TIMEOUT_S else None
-            n_rps = self._manual.shaft_speeds(sticks)
-            self._send(n_rps)
-            self.pipeline.coast()
-            return False
-        if ref is None:
-            self.pipeline.coast()
-            self._command_zero(ACTIVE)
-            return False
-        return self._control(nav, ref)
-
-    def _note_capacity(self, now_s: float, beyond: bool) -> None:
-        """An episode of demand beyond the thrusters' capacity: said once when it starts and once
-        when it has been over for CAPACITY_CLEAR_S (a demand hovering at the edge would flap)."""
-        if beyond:
-            self.beyond_capacity_ticks += 1
-            if self._capacity_episode_since_s is None:
-                self._capacity_episode_since_s = now_s
-                self.capacity_episodes += 1
-                self._say(4, "Thrust: demand beyond thruster capacity, allocating the nearest")
-            self._capacity_last_s = now_s
-        elif (self._capacity_episode_since_s is not None
-              and now_s - self._capacity_last_s >= CAPACITY_CLEAR_S):
-            log.info("thrust: demand within capacity again after %.1f s",
-                     self._capacity_last_s - self._capacity_episode_since_s)
-            self._capacity_episode_since_s = None
-
-    def _send(self, n_rps) -> None:
+    def _write(self, n_rps, by: str | None) -> None:
+        """The one write of the thrusters, at the end of every tick. by: what decided it, "control"
+        (the controller), "open_loop" (MANUAL's sticks) or None (zero: disarmed, HOLD, a fault)."""
+        if by is None:
+            n_rps = self._zero
         self._last["n_rps"] = n_rps
         self.driver.send(n_rps)
-        self.commands_sent += 1
+        if by is not None:
+            self.commands_sent += 1
+        if by == "control":
+            sent_s = self.clock.now_s()
+            self.latency.answered(self._fresh_t_s, sent_s)
+            self.latency_in_daemon.answered(self._fresh_arrival_s, sent_s)
 
     def _start(self, now_s: float, fix, heading) -> None:
         """(Re)start estimation from the fresh samples; the controller keeps what it learned."""
@@ -406,7 +349,7 @@ class Daemon:
             log.info("sensors fresh at [%.3f, %.3f, %.3f]; home set", *eta)
             self.notifier.ready(f"{self.guidance_name}")
             # autopilot.guidance may ask to go without a ground station: as soon as the checks pass
-            self._start_mode = START_MODES[self.guidance_name]
+            self.commander.begin(START_MODES[self.guidance_name])
         else:
             self.pipeline.estimator = estimator
             log.warning("fresh data again: leaving fault state")
@@ -422,18 +365,22 @@ class Daemon:
                 self._say(3, f"{type(request).__name__} failed")
 
     def _apply(self, r, now_s: float, nav) -> None:
+        c = self.commander
         if isinstance(r, v.Arm):
-            self._arm(r, now_s, nav)
+            if c.request_arm(now_s, r.armed, self._live_health(), r.why, r.force) and r.armed and nav is not None:
+                self.navigator.home_xy = (float(nav.eta[0]), float(nav.eta[1]))
         elif isinstance(r, v.SetMode):
-            self._set_mode(r.mode, now_s, nav, r.why)
+            c.request_mode(now_s, r.mode, self._live_health(), r.why)
         elif isinstance(r, v.NewMission):
-            self.navigator.set_mission(list(r.items), nav, now_s)
+            self.navigator.set_mission(list(r.items))
+            if c.mode == Mode.AUTO:  # in AUTO the new mission starts over from item 1 at once
+                c.switch_silently(Mode.AUTO if len(r.items) > 1 else Mode.LOITER)
             log.info("mission replaced: %d items", len(r.items))
         elif isinstance(r, v.SetMissionCurrent):
             if self.navigator.set_current(r.seq, nav, now_s):  # the running item again: nothing to do
                 self._say(6, f"mission: current item {r.seq}")
         elif isinstance(r, v.GuidedTarget):
-            if self.navigator.mode == Mode.GUIDED and nav is not None:
+            if c.mode == Mode.GUIDED and nav is not None:
                 self.navigator.guided_target(r.x_n_m, r.y_e_m, r.psi_rad, nav, now_s)
                 log.info("GUIDED target [%.2f, %.2f]", r.x_n_m, r.y_e_m)
         elif isinstance(r, v.ChangeSpeed):
@@ -441,52 +388,21 @@ class Daemon:
         elif isinstance(r, v.NewConfig):
             self._retune(r.cfg, r.key)
         elif isinstance(r, v.ManualSticks):
-            self._sticks = r
+            self.navigator.modes[Mode.MANUAL].sticks = r
+        self._enter_modes(now_s, nav)
+
+    def _enter_modes(self, now_s: float, nav) -> None:
+        """Start the reference of each mode the commander entered (armed: from where the vessel is;
+        disarmed: none until it arms)."""
+        for mode in self.commander.entries():
+            self.navigator.enter(mode, nav if self.commander.armed else None, now_s)
+            self.guidance_t0_s = now_s
 
     def _live_health(self) -> VehicleHealth:
         """This tick's sensor and ESC health with the mission and home as they are now (a request
         earlier in the same tick may just have changed them)."""
         return replace(self._health, mission_items=len(self.navigator.mission),
                        home_set=self.navigator.home_xy is not None)
-
-    def _auto_start(self, now_s: float, nav) -> None:
-        if self._start_mode is None or self.armed or prearm_failures(self._live_health(), self._start_mode):
-            return
-        why = f"autopilot.guidance = {self.guidance_name}"
-        self._set_mode(self._start_mode, now_s, nav, why)
-        self._arm(v.Arm(True, why=why), now_s, nav)
-        self._start_mode = None
-
-    def _arm(self, r: v.Arm, now_s: float, nav) -> None:
-        if r.armed == self.armed:
-            return
-        if r.armed:
-            failures = [] if r.force else prearm_failures(self._live_health(), self.navigator.mode)
-            if failures:
-                self._say(4, "PreArm: " + "; ".join(failures))
-                return
-            if nav is not None:
-                self.navigator.home_xy = (float(nav.eta[0]), float(nav.eta[1]))
-        self.armed = r.armed
-        self.mode_log.append({"t_s": now_s, "mode": self.navigator.mode.name, "armed": self.armed, "why": r.why})
-        self._say(6 if r.armed else 5, f"{'Armed' if r.armed else 'Disarmed'} ({r.why})")
-        if r.armed:  # the mode starts afresh from where the vessel is now
-            self.navigator.enter(self.navigator.mode, nav, now_s)
-            self.guidance_t0_s = now_s
-
-    def _set_mode(self, mode: Mode, now_s: float, nav, why: str) -> None:
-        refusal = mode_refusal(mode, self._live_health())
-        if refusal:
-            self._say(4, f"Mode {mode.name} refused: {refusal}")
-            return
-        previous = self.navigator.mode
-        self.navigator.enter(mode, nav if self.armed else None, now_s)
-        if not self.armed:
-            self.navigator.guidance = None  # (re)entered when armed
-        self.guidance_t0_s = now_s
-        self.mode_log.append({"t_s": now_s, "mode": mode.name, "armed": self.armed, "why": why})
-        if mode != previous:
-            self._say(6, f"Mode {mode.name} ({why})")
 
     def _set_timeouts(self, cfg) -> None:
         """Per sensor, how old is stale (and too old to fuse); and how long without an accepted
@@ -501,53 +417,29 @@ class Daemon:
         from the new configuration (PX4's updateParams()); the supervisor reads self.cfg each tick."""
         self.cfg = cfg
         self._set_timeouts(cfg)
-        for part in (self.pipeline, self.navigator, self.gcs_failsafe, self.battery_failsafe, self.ground):
+        for part in (self.pipeline, self.navigator, self.commander, self.ground):
             if part is not None:
                 part.update_params(cfg)
 
     def params_in_use(self) -> dict:
         """The live parameters as the running objects hold them (what the parameter test checks)."""
-        f = self.cfg.failsafe
         used = {"failsafe.sensor_timeout_s": min(self.sensor_timeout_s.values()),
                 "esc.status_timeout_s": self.cfg.esc.status_timeout_s,
-                "failsafe.estimate_timeout_s": f.estimate_timeout_s,  # (the floor of self.estimate_timeout_s)
-                "failsafe.estimate_action": f.estimate_action, "failsafe.dead_reckon_s": f.dead_reckon_s}
-        for part in (self.pipeline, self.navigator, self.gcs_failsafe, self.battery_failsafe, self.ground):
+                # (the floor of self.estimate_timeout_s)
+                "failsafe.estimate_timeout_s": self.cfg.failsafe.estimate_timeout_s}
+        for part in (self.pipeline, self.navigator, self.commander, self.ground):
             if part is not None:
                 used.update(part.params_in_use())
         return used
-
-    def _check_gcs(self, now_s: float, nav) -> None:
-        if self.ground is None:
-            return
-        if self.ground.gcs_last_heard_s is not None:
-            self.gcs_failsafe.heard(self.ground.gcs_last_heard_s)
-        mode = self.gcs_failsafe.check(now_s, self.armed, self.navigator.mode)
-        if mode is None:
-            return
-        self.faults.append({"t_s": now_s, "reason": "ground station lost"})
-        log.error("FAILSAFE: no ground-station heartbeat for %.1f s: %s", self.cfg.mavlink.gcs_timeout_s,
-                  self.cfg.mavlink.gcs_failsafe_action)
-        self._say(2, f"Failsafe: GCS lost, {self.cfg.mavlink.gcs_failsafe_action}")
-        if mode != self.navigator.mode:
-            self._set_mode(mode, now_s, nav, "GCS failsafe")
 
     def _check_battery(self, now_s: float, nav) -> None:
         """The battery from this tick's ESC status (or monitor), and its failsafe (autopilot/battery.py)."""
         self._battery = battery_reading([m.get() for m in self.driver.esc_status], self.driver.battery.get(), now_s,
                                         self.cfg.esc.status_timeout_s)
         voltage_v = math.nan if self._battery is None else self._battery.voltage_v
-        if not self.battery_failsafe.check(now_s, voltage_v):
-            return
-        action = self.battery_failsafe.action
-        self._health = replace(self._health, battery_ok=False)
-        self.faults.append({"t_s": now_s, "reason": "battery low"})
-        log.error("FAILSAFE: battery %.2f V below %.2f V for %.1f s: %s", voltage_v,
-                  self.battery_failsafe.threshold_v, self.battery_failsafe.timer_s, action)
-        self._say(2, f"Failsafe: battery low {voltage_v:.2f} V, {action}")
-        mode = self.battery_failsafe.mode()
-        if self.armed and mode is not None and mode != self.navigator.mode:
-            self._set_mode(mode, now_s, nav, "battery failsafe")
+        if self.commander.check_battery(now_s, voltage_v, self._live_health()):
+            self._health = replace(self._health, battery_ok=False)
+            self._enter_modes(now_s, nav)
 
     # -- what the link sees ------------------------------------------------------------------
     def _say(self, severity: int, text: str) -> None:
@@ -555,6 +447,10 @@ class Daemon:
         self.events.put(v.StatusText(severity, text))
 
     def _publish_events(self) -> None:
+        for event in self.commander.events():
+            log.log(_LOG_LEVEL.get(event.severity, logging.INFO), "%s", event.log_text or event.text)
+            if event.status:
+                self.events.put(v.StatusText(event.severity, event.text))
         for kind, seq in self.navigator.events():
             if kind == "reached":
                 self.reached.append(seq)
@@ -578,10 +474,10 @@ class Daemon:
         nav_ = self.navigator
         total = len(nav_.mission)
         state = (v.MISSION_STATE_NO_MISSION if total < 2 else v.MISSION_STATE_COMPLETE if nav_.mission_finished
-                 else v.MISSION_STATE_ACTIVE if nav_.mode == Mode.AUTO and self.armed
+                 else v.MISSION_STATE_ACTIVE if self.commander.mode == Mode.AUTO and self.armed
                  else v.MISSION_STATE_PAUSED if nav_.mission_seq > 1 else v.MISSION_STATE_NOT_STARTED)
         self.snapshots.put(v.VehicleSnapshot(
-            t_s=now_s, boot_t_s=self.boot_t_s, armed=self.armed, mode=nav_.mode, state=self.state,
+            t_s=now_s, boot_t_s=self.boot_t_s, armed=self.armed, mode=self.commander.mode, state=self.state,
             health=self._live_health(), eta=eta, eta_dot=eta_dot, eta_d=None if ref is None else tuple(map(float, ref.eta_d)),
             home_xy=nav_.home_xy, mission_seq=nav_.mission_seq if total else 0, mission_total=total,
             mission_state=state, n_cmd_rps=tuple(float(x) for x in self._last["n_rps"]),
@@ -615,52 +511,9 @@ class Daemon:
         stats = self.loop.stats if self.loop else None
         return stats.work_total_s / stats.ticks / self.dt_s if stats and stats.ticks else 0.0
 
-    def _command_zero(self, state: str) -> None:
-        self.state = state
-        self.driver.send([0.0] * len(self.cfg.thrusters.names))
-        self._last["n_rps"] = np.zeros(len(self.cfg.thrusters.names))
-
-    def _note_health(self, now_s: float, health) -> None:
-        new_faults = [f for f in health.faults if f not in self._active_faults]
-        # Waiting for the first samples is not a fault episode; losing them later is.
-        if new_faults and self.pipeline is not None:
-            for reason in new_faults:
-                self.faults.append({"t_s": now_s, "reason": reason})
-                consequence = ("dead reckoning, station keeping for at most "
-                               f"{self.cfg.failsafe.dead_reckon_s:g} s, then thrusters stopped"
-                               if reason.startswith("estimate") and self.cfg.failsafe.estimate_action == "dead_reckon"
-                               else "thrusters stopped")
-                log.error("FAULT: %s: %s", reason, consequence)
-                self.events.put(v.StatusText(2, f"Fault: {reason}: {consequence}"))
-        announced = self._active_faults if self._announced else ()
-        if announced and not health.faults:
-            cleared = ("Estimate healthy again" if all(f.startswith("estimate") for f in announced)
-                       else "Sensors fresh again")
-            log.warning("%s", cleared)
-            self.events.put(v.StatusText(5, cleared))
-        # (Waiting for the first samples was never announced, so its end is not news either.)
-        self._announced = bool(health.faults) and (self._announced or self.pipeline is not None)
-        self._active_faults = health.faults
-        for warning in set(health.warnings) - self.warnings:
-            log.warning("%s", warning)
-            if self.pipeline is not None:
-                self.events.put(v.StatusText(4, warning))
-        for warning in self.warnings - set(health.warnings):
-            log.info("%s: recovered", warning.split(":")[0])
-        self.warnings = set(health.warnings)
-
     def _note_can(self, now_s: float) -> None:
-        """Start or end a CAN fault episode as the driver's last send failed or went through."""
-        faulted = self.driver.state == DRIVER_FAULTED
-        if faulted and not self._can_fault:
-            self.faults.append({"t_s": now_s, "reason": CAN_FAULT})
-            log.error("FAULT: %s: %s", CAN_FAULT, self.driver.last_error)
-            self.events.put(v.StatusText(2, f"Fault: {CAN_FAULT}"))
-        elif self._can_fault and not faulted:
-            log.warning("can: recovered (%d failed sends)", self.driver.send_errors - self._can_errors_before)
-        if not faulted:
-            self._can_errors_before = self.driver.send_errors
-        self._can_fault = faulted
+        d = self.driver
+        self.commander.note_can(now_s, d.state == DRIVER_FAULTED, d.send_errors, d.last_error)
 
     # -- slower tasks ------------------------------------------------------------------------
     def publish_telemetry(self, now_s: float) -> None:
@@ -671,7 +524,7 @@ class Daemon:
             "eta": None if nav is None else nav.eta.tolist(), "eta_d": None if ref is None else ref.eta_d.tolist(),
             "n_cmd_rps": np.asarray(self._last["n_rps"]).tolist(),
             "faults": self._current_faults(),
-            "warnings": sorted(self.warnings), "beyond_capacity": self._capacity_episode_since_s is not None,
+            "warnings": sorted(self.warnings), "beyond_capacity": self.commander.capacity_since_s is not None,
             "sensor_samples_rx": self.intake.samples_received,
             "sensor_samples_malformed": self.subscriber.malformed,
             "sensor_samples_rejected": self.intake.rejected_by_kind(),
@@ -679,7 +532,7 @@ class Daemon:
             "estimator": self._estimator_summary(now_s), "can_frames_rx": self.driver.frames_rx,
             "can_bad_frames": self.driver.bad_frames, "can_send_errors": self.driver.send_errors,
             "esc_foreign_status": sum(dict(self.driver.foreign_esc_status).values()),
-            **self._battery_fields(), "armed": self.armed, "mode": self.navigator.mode.name, "mission_seq": self.navigator.mission_seq,
+            **self._battery_fields(), "armed": self.armed, "mode": self.commander.mode.name, "mission_seq": self.navigator.mission_seq,
             "mission_items": len(self.navigator.mission), "mission_finished": self.navigator.mission_finished,
             "reached": list(self.reached)[-20:], "leg": type(leg).__name__ if leg is not None else None,
             "leg_t0_s": getattr(leg, "t0_s", None)})
@@ -688,8 +541,7 @@ class Daemon:
         return None if self.can_sensors is None else self.can_sensors.counters()
 
     def _current_faults(self) -> list[str]:
-        return (list(self._active_faults) + ([CAN_FAULT] if self._can_fault else [])
-                + ([CONTROL_FAULT] if self._control_fault else []))
+        return self.commander.current_faults()
 
     def _wire_counters(self) -> dict | None:
         """The position's wire: a serial or UDP source, the CAN receiver, or the ground link's
@@ -779,11 +631,12 @@ class Daemon:
             "estimator_events": list(self.estimator_events), "faults": self.faults,
             "warnings": sorted(self.warnings), "state": self.state, "guidance": self.guidance_name,
             "guidance_t0_s": self.guidance_t0_s, "commands_sent": self.commands_sent,
-            "tasks": stats.get("tasks", {}), "armed": self.armed, "mode": self.navigator.mode.name,
+            "tasks": stats.get("tasks", {}), "armed": self.armed, "mode": self.commander.mode.name,
             "modes": list(self.mode_log), "reached": list(self.reached), "mission_items": len(self.navigator.mission),
             "mavlink": None if self.ground is None else self.ground.counters(), **self.latency.summary(),
             **self.latency_in_daemon.summary(),
-            "beyond_capacity_ticks": self.beyond_capacity_ticks, "beyond_capacity_episodes": self.capacity_episodes,
+            "beyond_capacity_ticks": self.commander.beyond_capacity_ticks,
+            "beyond_capacity_episodes": self.commander.capacity_episodes,
             "triggered_ticks": stats["triggered_ticks"], "cpu_fraction_of_one_core": getattr(self, "cpu_fraction", None),
             **self._battery_fields(),
             "params_in_use": self.params_in_use(),
@@ -793,7 +646,7 @@ class Daemon:
         b = self._battery
         return {"battery_v": None if b is None else b.voltage_v, "battery_a": None if b is None else b.current_a,
                 "battery_source": None if b is None else b.source,
-                "battery_failsafe": self.battery_failsafe.triggered}
+                "battery_failsafe": self.commander.battery_failsafe.triggered}
 
     def close(self) -> None:
         """Close whatever is open (also a half-opened start)."""
