@@ -53,7 +53,7 @@ def _format_summary(name: str, controller: str, summary: dict) -> str:
 
 
 def _run_experiment(args) -> int:
-    from autopilot.controllers import estimator_for
+    from autopilot.estimation.registry import estimator_for
     from autopilot.experiments.runner import run_closed_loop
     from autopilot.experiments.scenarios import EXPERIMENTS, K_SWEEP_VALUES
 

@@ -8,12 +8,14 @@ from __future__ import annotations
 import numpy as np
 
 from autopilot.controllers.base import ControlOutput, Controller
+from autopilot.estimation.protocol import InputEstimator
 from autopilot.messages import HeadingSample, NavState, PositionFix, Reference
 
 
 class ControlPipeline:
     def __init__(self, estimator, guidance, controller: Controller):
         self.estimator = estimator
+        self._takes_input = isinstance(estimator, InputEstimator)
         self.guidance = guidance
         self.controller = controller
 
@@ -41,7 +43,7 @@ class ControlPipeline:
 
     def control(self, nav: NavState, ref: Reference, dt_s: float) -> ControlOutput:
         out = self.controller.step(nav, ref, dt_s)
-        if out.accel_cmd_ned is not None and hasattr(self.estimator, "set_input"):
+        if out.accel_cmd_ned is not None and self._takes_input:
             if out.accel_cmd_std_ned is None:
                 self.estimator.set_input(out.accel_cmd_ned)
             else:
@@ -63,5 +65,5 @@ class ControlPipeline:
 
     def coast(self) -> None:
         """The thrusters are off (disarmed, HOLD, a fault): the estimator's input is zero."""
-        if hasattr(self.estimator, "set_input"):
+        if self._takes_input:
             self.estimator.set_input(np.zeros(3))

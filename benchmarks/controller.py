@@ -19,9 +19,11 @@ import time
 import numpy as np
 
 from autopilot.config import load_config
-from autopilot.controllers import ESTIMATORS, make_controller
-from autopilot.decoupled_input_kalman import DecoupledInputKalmanEstimator
-from autopilot.estimator import InputKalmanEstimator, KalmanEstimator, make_estimator
+from autopilot.controllers import make_controller
+from autopilot.estimation.registry import ESTIMATORS
+from autopilot.estimation.decoupled_input import DecoupledInputKalmanEstimator
+from autopilot.estimation.filterpy_reference import InputKalmanEstimator, KalmanEstimator
+from autopilot.estimation.registry import make_estimator
 from autopilot.experiments.scenarios import EXPERIMENTS
 from benchmarks.common import Context, Figure, median, percentile
 from simulator.plant import Plant

@@ -13,8 +13,9 @@ import math
 import numpy as np
 import pytest
 
-from autopilot.decoupled_input_kalman import DecoupledInputKalmanEstimator
-from autopilot.estimator import InputKalmanEstimator, wrap_angle_rad
+from autopilot.estimation.decoupled_input import DecoupledInputKalmanEstimator
+from autopilot.estimation.filterpy_reference import InputKalmanEstimator
+from autopilot.model import wrap_angle
 from tests.test_decoupled_kalman import reported_std
 
 # (position_std_m, heading_std_rad, accel_std_mps2, yaw_accel_std_radps2, velocity_meas_std_mps,
@@ -84,7 +85,7 @@ def test_matches_filterpy_on_a_long_random_sequence(settings):
             for est in both:
                 est.update_position(t_call, zx, zy, std_m)
         if rng.random() < 0.9:  # a heading, any wrapping, sometimes NaN
-            z_psi = wrap_angle_rad(psi_rad + rng.normal(0.0, hdg_std_rad))
+            z_psi = wrap_angle(psi_rad + rng.normal(0.0, hdg_std_rad))
             if rng.random() < 0.02:
                 z_psi = math.nan
             elif rng.random() < 0.05:
@@ -127,7 +128,7 @@ def test_off_axis_covariance_of_filterpy_stays_exactly_zero():
         ref.predict(t_s)
         if k % 10 == 0:
             ref.update_position(t_s, 10.0 + rng.normal(0.0, 0.01), 0.003 * k)
-        ref.update_heading(t_s, wrap_angle_rad(1.57 + 0.001 * k))
+        ref.update_heading(t_s, wrap_angle(1.57 + 0.001 * k))
         ref.set_input(rng.normal(0.0, 0.05, 3))
     cov = ref.covariance
     axis_of = np.arange(9) % 3

@@ -12,8 +12,9 @@ import math
 import numpy as np
 import pytest
 
-from autopilot.decoupled_kalman import DecoupledKalmanEstimator
-from autopilot.estimator import KalmanEstimator, wrap_angle_rad
+from autopilot.estimation.decoupled import DecoupledKalmanEstimator
+from autopilot.estimation.filterpy_reference import KalmanEstimator
+from autopilot.model import wrap_angle
 
 # (position_std_m, heading_std_rad, accel_std_mps2, yaw_accel_std_radps2, velocity_meas_std_mps)
 SETTINGS = [(0.01, 0.005, 0.2, 0.2, 0.05),          # the defaults (configs/cybership2.toml)
@@ -80,7 +81,7 @@ def test_matches_filterpy_on_a_long_random_sequence(settings):
             for est in both:
                 est.update_position(t_call, zx, zy, std_m)
         if rng.random() < 0.9:  # a heading, any wrapping, sometimes NaN
-            z_psi = wrap_angle_rad(psi_rad + rng.normal(0.0, settings[1]))
+            z_psi = wrap_angle(psi_rad + rng.normal(0.0, settings[1]))
             if rng.random() < 0.02:
                 z_psi = math.nan
             elif rng.random() < 0.05:
@@ -111,7 +112,7 @@ def test_off_axis_covariance_of_filterpy_stays_exactly_zero():
         t_s = 0.01 * k
         ref.predict(t_s)
         ref.update_position(t_s, 10.0 + rng.normal(0.0, 0.01), 0.003 * k)
-        ref.update_heading(t_s, wrap_angle_rad(1.57 + 0.001 * k))
+        ref.update_heading(t_s, wrap_angle(1.57 + 0.001 * k))
     cov = ref.covariance
     axis_of = np.array([0, 1, 2, 0, 1, 2])
     off_axis = axis_of[:, None] != axis_of[None, :]

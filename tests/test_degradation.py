@@ -129,8 +129,8 @@ def test_path_error_is_the_distance_to_the_path_and_lag_the_schedule_lost():
 # --- the commanded acceleration's own uncertainty -----------------------------------------------
 
 def _input_filters():
-    from autopilot.decoupled_input_kalman import DecoupledInputKalmanEstimator
-    from autopilot.estimator import InputKalmanEstimator
+    from autopilot.estimation.decoupled_input import DecoupledInputKalmanEstimator
+    from autopilot.estimation.filterpy_reference import InputKalmanEstimator
 
     args = (0.02, 0.008727, 0.005, 0.005, 0.05, 0.0005, 0.0005)
     return InputKalmanEstimator(*args), DecoupledInputKalmanEstimator(*args)

@@ -8,9 +8,11 @@ import numpy as np
 import pytest
 from filterpy.common import Q_continuous_white_noise
 
-from autopilot.decoupled_kalman import DecoupledKalmanEstimator
-from autopilot.estimator import (DifferenceEstimator, KalmanEstimator, make_estimator,
-                                 wrap_angle_rad)
+from autopilot.estimation.decoupled import DecoupledKalmanEstimator
+from autopilot.estimation.difference import DifferenceEstimator
+from autopilot.estimation.filterpy_reference import KalmanEstimator
+from autopilot.estimation.registry import make_estimator
+from autopilot.model import wrap_angle
 
 POS_STD_M = 0.02
 HDG_STD_RAD = math.radians(0.5)
@@ -61,14 +63,14 @@ def test_converges_on_noisy_circle(make):
             zx, zy = x_m + rng.normal(0.0, POS_STD_M), y_m + rng.normal(0.0, POS_STD_M)
             kalman.update_position(t_s, zx, zy)
             diff.update_position(t_s, zx, zy)
-        z_psi = wrap_angle_rad(psi_rad + rng.normal(0.0, HDG_STD_RAD))
+        z_psi = wrap_angle(psi_rad + rng.normal(0.0, HDG_STD_RAD))
         kalman.update_heading(t_s, z_psi)
         diff.update_heading(t_s, z_psi)
         if t_s <= 20.0:  # convergence allowance
             continue
         s = kalman.state(t_s)
         pos_err.append(math.hypot(s.eta[0] - x_m, s.eta[1] - y_m))
-        hdg_err.append(wrap_angle_rad(s.eta[2] - psi_rad))
+        hdg_err.append(wrap_angle(s.eta[2] - psi_rad))
         speed_err.append(math.hypot(s.nu[0] - speed_mps, s.nu[1]))
         yaw_rate_err.append(s.nu[2] - yaw_rate_radps)
         if k % 10 == 0:
@@ -107,22 +109,22 @@ def test_heading_wrap_has_no_jump(yaw_rate_radps, make):
         kalman.predict(t_s)
         if k % 10 == 0:
             kalman.update_position(t_s, 1.0, 2.0)
-        kalman.update_heading(t_s, wrap_angle_rad(true_psi_rad + rng.normal(0.0, HDG_STD_RAD)))
+        kalman.update_heading(t_s, wrap_angle(true_psi_rad + rng.normal(0.0, HDG_STD_RAD)))
         psi_rad = kalman.state(t_s).eta[2]
         assert -math.pi < psi_rad <= math.pi
         # true step is 0.002 rad; a wrap bug shows up as a ~2*pi or ~pi step
-        assert abs(wrap_angle_rad(psi_rad - prev_psi_rad)) < 0.05
-        assert abs(wrap_angle_rad(psi_rad - true_psi_rad)) < math.radians(3.0)
+        assert abs(wrap_angle(psi_rad - prev_psi_rad)) < 0.05
+        assert abs(wrap_angle(psi_rad - true_psi_rad)) < math.radians(3.0)
         prev_psi_rad = psi_rad
     assert abs(kalman.state(5.0).nu[2] - yaw_rate_radps) < 0.02
     assert abs(kalman.state_vector[2] - (psi0_rad + 5.0 * yaw_rate_radps)) < 0.05  # unwrapped inside
 
 
 def test_wrap_angle_range():
-    assert wrap_angle_rad(math.pi) == pytest.approx(math.pi)
-    assert wrap_angle_rad(-math.pi) == pytest.approx(math.pi)
-    assert wrap_angle_rad(3 * math.pi / 2) == pytest.approx(-math.pi / 2)
-    assert wrap_angle_rad(-7.0) == pytest.approx(-7.0 + 2 * math.pi)
+    assert wrap_angle(math.pi) == pytest.approx(math.pi)
+    assert wrap_angle(-math.pi) == pytest.approx(math.pi)
+    assert wrap_angle(3 * math.pi / 2) == pytest.approx(-math.pi / 2)
+    assert wrap_angle(-7.0) == pytest.approx(-7.0 + 2 * math.pi)
 
 
 @pytest.mark.parametrize("factory", [*KALMANS, DifferenceEstimator])
@@ -179,7 +181,7 @@ def test_difference_exact_on_turn_across_pi():
         x_m = (radius_m * math.copysign(1, yaw_rate_radps)) * (math.sin(psi_rad) - math.sin(psi0_rad))
         y_m = (radius_m * math.copysign(1, yaw_rate_radps)) * (math.cos(psi0_rad) - math.cos(psi_rad))
         est.update_position(t_s, x_m, y_m)
-        est.update_heading(t_s, wrap_angle_rad(psi_rad))
+        est.update_heading(t_s, wrap_angle(psi_rad))
     nu = est.state(0.3).nu
     half_step_rad = yaw_rate_radps * dt_s / 2.0
     chord_speed_mps = 2.0 * radius_m * abs(math.sin(half_step_rad)) / dt_s

@@ -10,8 +10,9 @@ import numpy as np
 import pytest
 from filterpy.common import Q_continuous_white_noise
 
-from autopilot.estimator import (InputKalmanEstimator, KalmanEstimator, make_estimator,
-                                 wrap_angle_rad)
+from autopilot.estimation.filterpy_reference import InputKalmanEstimator, KalmanEstimator
+from autopilot.estimation.registry import make_estimator
+from autopilot.model import wrap_angle
 
 # Sensors as in tests/test_estimator.py (realistic: 0.02 m fixes at 10 Hz, 0.5 deg compass at
 # 100 Hz); the loop runs predict/state/set_input at 20 Hz.
@@ -75,7 +76,7 @@ def test_known_input_beats_constant_velocity_filter_on_circle(cv_accel_std_mps2)
             zx, zy = p + rng.normal(0.0, POS_STD_M, 2)
             inp.update_position(t_s, zx, zy)
             cv.update_position(t_s, zx, zy)
-        z_psi = wrap_angle_rad(psi_rad + rng.normal(0.0, HDG_STD_RAD))
+        z_psi = wrap_angle(psi_rad + rng.normal(0.0, HDG_STD_RAD))
         inp.update_heading(t_s, z_psi)
         cv.update_heading(t_s, z_psi)
         if k % LOOP_EVERY:
@@ -232,12 +233,12 @@ def test_heading_wrap_has_no_jump(yaw_rate_radps, yaw_accel_radps2):
         est.predict(t_s)
         if k % FIX_EVERY == 0:
             est.update_position(t_s, 1.0, 2.0)
-        est.update_heading(t_s, wrap_angle_rad(true_psi(t_s) + rng.normal(0.0, HDG_STD_RAD)))
+        est.update_heading(t_s, wrap_angle(true_psi(t_s) + rng.normal(0.0, HDG_STD_RAD)))
         psi_rad = est.state(t_s).eta[2]
         assert -math.pi < psi_rad <= math.pi
         # true step is at most 0.004 rad; a wrap bug shows up as a ~2*pi or ~pi step
-        assert abs(wrap_angle_rad(psi_rad - prev_psi_rad)) < 0.05
-        assert abs(wrap_angle_rad(psi_rad - true_psi(t_s))) < math.radians(3.0)
+        assert abs(wrap_angle(psi_rad - prev_psi_rad)) < 0.05
+        assert abs(wrap_angle(psi_rad - true_psi(t_s))) < math.radians(3.0)
         prev_psi_rad = psi_rad
     true_rate_radps = yaw_rate_radps + yaw_accel_radps2 * 5.0
     assert abs(est.state(5.0).nu[2] - true_rate_radps) < 0.02
@@ -246,7 +247,7 @@ def test_heading_wrap_has_no_jump(yaw_rate_radps, yaw_accel_radps2):
 
 def test_make_estimator_picks_input_kalman():
     """Type "kalman_input" is the per-axis scalar filter, "kalman_input_filterpy" its filterpy reference."""
-    from autopilot.decoupled_input_kalman import DecoupledInputKalmanEstimator
+    from autopilot.estimation.decoupled_input import DecoupledInputKalmanEstimator
 
     sensors = dict(position_std_m=POS_STD_M, heading_std_rad=HDG_STD_RAD, accel_std_mps2=IN_ACCEL_STD_MPS2,
                    yaw_accel_std_radps2=YAW_ACCEL_STD_RADPS2, velocity_meas_std_mps=VEL_MEAS_STD_MPS)
@@ -268,9 +269,10 @@ def test_auto_estimator_is_the_controllers_own():
     """`estimator.type = "auto"` (the default): the robust controller gets the bias filter its
     integral action needs; the paper's controller and the PID keep the constant-velocity one."""
     from autopilot.config import load_config
-    from autopilot.controllers import CONTROLLERS, ESTIMATORS, estimator_for
-    from autopilot.decoupled_input_kalman import DecoupledInputKalmanEstimator
-    from autopilot.decoupled_kalman import DecoupledKalmanEstimator
+    from autopilot.controllers import CONTROLLERS
+    from autopilot.estimation.registry import ESTIMATORS, estimator_for
+    from autopilot.estimation.decoupled_input import DecoupledInputKalmanEstimator
+    from autopilot.estimation.decoupled import DecoupledKalmanEstimator
 
     assert load_config().estimator.type == "auto" and set(ESTIMATORS) == set(CONTROLLERS)
     for controller, expected in (("robust", DecoupledInputKalmanEstimator),

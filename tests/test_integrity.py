@@ -10,10 +10,17 @@ import numpy as np
 import pytest
 
 from autopilot.config import load_config
-from autopilot.estimator import make_estimator
-from autopilot.integrity import CheckedEstimator, gate_settings, make_checked_estimator
+from autopilot.estimation.integrity import CheckedEstimator, gate_settings
+from autopilot.estimation.registry import make_checked_estimator, make_estimator
 from autopilot.messages import HeadingSample, PositionFix
-from drivers.sensor_intake import FUTURE, NO_FIX, NOT_FINITE, OUT_OF_ORDER, TOO_OLD, stamp_rejection
+from drivers.sensor_intake import (
+    FUTURE,
+    NO_FIX,
+    NOT_FINITE,
+    OUT_OF_ORDER,
+    TOO_OLD,
+    stamp_rejection,
+)
 
 TYPES = ("kalman", "kalman_filterpy", "kalman_input", "kalman_input_filterpy", "difference")
 DT_S = 0.01
@@ -242,3 +249,14 @@ NOW_S = 1000.0
 ])
 def test_stamp_rejection(sample, last_t_s, expected):
     assert stamp_rejection(sample, NOW_S, last_t_s, max_age_s=0.5, max_future_s=0.05) == expected
+
+
+@pytest.mark.parametrize("kind", ["kalman", "kalman_filterpy", "kalman_input", "kalman_input_filterpy", "difference"])
+def test_every_registered_estimator_and_its_gate_satisfy_the_protocol(kind):
+    from autopilot.estimation.protocol import Estimator, InputEstimator
+
+    cfg = load_config(overrides=[f"estimator.type={kind}"])
+    bare = make_estimator(cfg.estimator)
+    assert isinstance(bare, Estimator)
+    assert isinstance(bare, InputEstimator) == kind.startswith("kalman_input")
+    assert isinstance(make_checked_estimator(cfg.estimator), InputEstimator)

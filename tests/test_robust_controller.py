@@ -449,8 +449,8 @@ def test_realistic_river_voyage_completes_within_10_cm(claims):
 
 
 def test_only_the_input_kalman_filter_hands_the_controller_a_bias():
-    from autopilot.controllers import ESTIMATORS
-    from autopilot.estimator import make_estimator
+    from autopilot.estimation.registry import ESTIMATORS
+    from autopilot.estimation.registry import make_estimator
 
     # The defaults (robust, estimator "auto") and the realistic preset get the bias; the paper's
     # controller keeps its constant-velocity filter.

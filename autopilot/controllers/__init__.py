@@ -42,22 +42,9 @@ def _robust(cfg, dt_s: float) -> Controller:
 CONTROLLERS: dict[str, Callable[[object, float], Controller]] = {"adaptive": _adaptive, "pid": _pid, "robust": _robust}
 
 
-# The estimator a controller is built around, for `estimator.type = "auto"`. The robust
-# controller's integral action is the bias of kalman_input; without one the learned thruster
-# gains are the only integrator, wind up against a standing force and, at the river's top speed
-# in the ideal plant, drive the loop unstable (docs/robust_controller.md).
-ESTIMATORS: dict[str, str] = {"adaptive": "kalman", "pid": "kalman", "robust": "kalman_input"}
-
-
-def estimator_for(cfg) -> str:
-    """The estimator type `cfg.estimator.type` resolves to for the configured controller."""
-    kind = cfg.estimator.type
-    return ESTIMATORS[cfg.controller.type] if kind == "auto" else kind
-
-
 def make_controller(cfg, dt_s: float) -> Controller:
     """The controller `cfg.controller.type` names, built for a loop period of dt_s."""
     return CONTROLLERS[cfg.controller.type](cfg, dt_s)
 
 
-__all__ = ["CONTROLLERS", "ControlOutput", "Controller", "ESTIMATORS", "estimator_for", "make_controller"]
+__all__ = ["CONTROLLERS", "ControlOutput", "Controller", "make_controller"]

@@ -9,8 +9,8 @@ from typing import Callable
 
 import numpy as np
 
-from autopilot.controllers import ESTIMATORS, make_controller
-from autopilot.integrity import make_checked_estimator
+from autopilot.controllers import make_controller
+from autopilot.estimation.registry import ESTIMATORS, make_checked_estimator
 from autopilot.experiments.metrics import TrackingMetrics
 from autopilot.experiments.path_metrics import PathMetrics, PathProjector
 from autopilot.governor import GovernedGuidance, make_governor

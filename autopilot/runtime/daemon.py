@@ -34,23 +34,38 @@ from pathlib import Path
 import numpy as np
 
 from autopilot import vehicle as v
-from autopilot.allocation import NonFiniteDemand, PseudoInverseAllocator, saturate, thrust_to_shaft_speed
+from autopilot.allocation import (
+    NonFiniteDemand,
+    PseudoInverseAllocator,
+    saturate,
+    thrust_to_shaft_speed,
+)
 from autopilot.battery import BatteryFailsafe, battery_reading
-from autopilot.controllers import ESTIMATORS, estimator_for, make_controller
-from autopilot.integrity import make_checked_estimator
+from autopilot.controllers import make_controller
+from autopilot.estimation.registry import (
+    ESTIMATORS,
+    estimator_for,
+    make_checked_estimator,
+)
+from autopilot.governor import make_governor
 from autopilot.mavlink.params import ParamStore, apply_stored
+from autopilot.messages import Reference
 from autopilot.mission.geo import LocalFrame
 from autopilot.mission.items import Limits
-from autopilot.messages import Reference
 from autopilot.mission.store import MissionStore
-from autopilot.modes import GcsFailsafe, Mode, VehicleHealth, mode_refusal, prearm_failures
-from autopilot.governor import make_governor
+from autopilot.modes import (
+    GcsFailsafe,
+    Mode,
+    VehicleHealth,
+    mode_refusal,
+    prearm_failures,
+)
 from autopilot.pipeline import ControlPipeline
-from autopilot.runtime.navigator import Navigator, mission_settings
 from autopilot.runtime.clock import MonotonicClock
 from autopilot.runtime.latency import SensorToCommandLatency
 from autopilot.runtime.loop import FixedRateLoop, SampleTrigger, Task, divisor_rate
 from autopilot.runtime.mailbox import Mailbox
+from autopilot.runtime.navigator import Navigator, mission_settings
 from autopilot.runtime.process import remove_orphaned_temporaries
 from autopilot.runtime.sdnotify import SystemdNotifier
 from autopilot.runtime.supervisor import assess

@@ -31,10 +31,20 @@ import math
 
 import numpy as np
 
-from autopilot.estimator import (_DEFAULT_BIAS_STD_MPS2, _DEFAULT_YAW_BIAS_STD_RADPS2, _RESET_BIAS_STD_MPS2, _input_variance,
-                                 _RESET_SPEED_STD_MPS, _RESET_YAW_BIAS_STD_RADPS2, _RESET_YAW_RATE_STD_RADPS,
-                                 _UNKNOWN_HEADING_STD_RAD, _UNKNOWN_POSITION_STD_M, _checked_pose, _input_state)
-from autopilot.decoupled_kalman import PerAxisFixes
+from autopilot.estimation.common import (
+    DEFAULT_BIAS_STD_MPS2,
+    DEFAULT_YAW_BIAS_STD_RADPS2,
+    RESET_BIAS_STD_MPS2,
+    RESET_SPEED_STD_MPS,
+    RESET_YAW_BIAS_STD_RADPS2,
+    RESET_YAW_RATE_STD_RADPS,
+    UNKNOWN_HEADING_STD_RAD,
+    UNKNOWN_POSITION_STD_M,
+    checked_pose,
+    input_state,
+    input_variance,
+)
+from autopilot.estimation.decoupled import PerAxisFixes
 from autopilot.messages import NavState
 
 _X, _Y, _PSI = 0, 1, 2
@@ -51,8 +61,8 @@ class DecoupledInputKalmanEstimator(PerAxisFixes):
 
     def __init__(self, position_std_m: float, heading_std_rad: float, accel_std_mps2: float,
                  yaw_accel_std_radps2: float, velocity_meas_std_mps: float,
-                 bias_std_mps2_per_sqrt_s: float = _DEFAULT_BIAS_STD_MPS2,
-                 yaw_bias_std: float = _DEFAULT_YAW_BIAS_STD_RADPS2) -> None:
+                 bias_std_mps2_per_sqrt_s: float = DEFAULT_BIAS_STD_MPS2,
+                 yaw_bias_std: float = DEFAULT_YAW_BIAS_STD_RADPS2) -> None:
         self.position_std_m = float(position_std_m)
         self.heading_std_rad = float(heading_std_rad)
         self.velocity_meas_std_mps = float(velocity_meas_std_mps)
@@ -64,7 +74,7 @@ class DecoupledInputKalmanEstimator(PerAxisFixes):
         self._q_b = [self.bias_std_mps2_per_sqrt_s ** 2] * 2 + [self.yaw_bias_std ** 2]
         self._pos_var_m2 = self.position_std_m ** 2
         self._psi_var_rad2 = self.heading_std_rad ** 2
-        # Cached model for one step T (rebuilt beyond _DT_REL_TOL, as InputKalmanEstimator does):
+        # Cached model for one step T (rebuilt beyond DT_REL_TOL, as InputKalmanEstimator does):
         # the step, T^2/2 (F's and B's second-order entries) and per axis the six entries of Q.
         self._dt_model_s = math.nan
         self._f_dt_s = 0.0
@@ -81,7 +91,7 @@ class DecoupledInputKalmanEstimator(PerAxisFixes):
         self._last_fix: tuple[float, float, float] | None = None  # (t_s, x_n_m, y_e_m)
         self._u = [0.0, 0.0, 0.0]   # commanded acceleration, zero-order hold
         self._u_var = None          # its variance per axis ((m/s^2)^2 * 1 s), None: exact
-        self._set_prior((0.0, 0.0, 0.0), [_UNKNOWN_POSITION_STD_M ** 2] * 2 + [_UNKNOWN_HEADING_STD_RAD ** 2])
+        self._set_prior((0.0, 0.0, 0.0), [UNKNOWN_POSITION_STD_M ** 2] * 2 + [UNKNOWN_HEADING_STD_RAD ** 2])
 
     def _set_prior(self, pose, pose_var) -> None:
         """Pose with the given variances; zero rate and bias with the reset variances."""
@@ -91,14 +101,14 @@ class DecoupledInputKalmanEstimator(PerAxisFixes):
         self.paa = list(pose_var)
         self.pab = [0.0, 0.0, 0.0]
         self.pac = [0.0, 0.0, 0.0]
-        self.pbb = [_RESET_SPEED_STD_MPS ** 2] * 2 + [_RESET_YAW_RATE_STD_RADPS ** 2]
+        self.pbb = [RESET_SPEED_STD_MPS ** 2] * 2 + [RESET_YAW_RATE_STD_RADPS ** 2]
         self.pbc = [0.0, 0.0, 0.0]
-        self.pcc = [_RESET_BIAS_STD_MPS2 ** 2] * 2 + [_RESET_YAW_BIAS_STD_RADPS2 ** 2]
+        self.pcc = [RESET_BIAS_STD_MPS2 ** 2] * 2 + [RESET_YAW_BIAS_STD_RADPS2 ** 2]
 
     def reset(self, t_s: float, eta) -> None:
         """Start at a known pose [x_n_m, y_e_m, psi_rad] with zero velocity, bias and input
         (see `InputKalmanEstimator.reset` for why the input is cleared)."""
-        self._set_prior(_checked_pose(t_s, eta), [self._pos_var_m2, self._pos_var_m2, self._psi_var_rad2])
+        self._set_prior(checked_pose(t_s, eta), [self._pos_var_m2, self._pos_var_m2, self._psi_var_rad2])
         self._u = [0.0, 0.0, 0.0]
         self._u_var = None
         self._t_s = float(t_s)
@@ -112,7 +122,7 @@ class DecoupledInputKalmanEstimator(PerAxisFixes):
         if not (math.isfinite(a_x) and math.isfinite(a_y) and math.isfinite(a_psi)):
             self.rejected_samples += 1
             return
-        var = _input_variance(accel_std_ned)
+        var = input_variance(accel_std_ned)
         if var is False:
             self.rejected_samples += 1
             return
@@ -217,7 +227,7 @@ class DecoupledInputKalmanEstimator(PerAxisFixes):
     # -- output ------------------------------------------------------------------------------------
     def state(self, t_s: float) -> NavState:
         """The estimate at t_s, extrapolated under input plus bias (never backwards); no mutation."""
-        return _input_state(self._t_s, t_s, self.p, self.v, self.b, self._u)
+        return input_state(self._t_s, t_s, self.p, self.v, self.b, self._u)
 
     @property
     def state_vector(self) -> np.ndarray:

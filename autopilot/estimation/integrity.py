@@ -1,6 +1,6 @@
 """The estimator's measurement front end: no sample is believed until it agrees with the estimate.
 
-`CheckedEstimator` wraps any estimator of autopilot/estimator.py (same methods, so the pipeline,
+`CheckedEstimator` wraps any estimator of the registry (registry.py) (same methods, so the pipeline,
 the experiments and the daemon drive it unchanged) and does what PX4 EKF2's innovation gates and
 ArduPilot's GPS glitch handling do:
 
@@ -30,8 +30,10 @@ import math
 from collections import deque
 from dataclasses import dataclass
 
-from autopilot.estimator import measurement_variance, wrap_angle_rad
+from autopilot.estimation.common import measurement_variance
+from autopilot.estimation.protocol import InputEstimator
 from autopilot.messages import NavState
+from autopilot.model import wrap_angle
 
 
 @dataclass(frozen=True)
@@ -155,7 +157,7 @@ class CheckedEstimator:
     def __init__(self, inner, settings: GateSettings):
         self.inner = inner
         self._use(settings)
-        self._takes_input = hasattr(inner, "set_input")
+        self._takes_input = isinstance(inner, InputEstimator)
         self.position = _Channel("position", "m")
         self.heading = _Channel("heading", "rad")
         self.inconsistent_resets = 0
@@ -217,7 +219,7 @@ class CheckedEstimator:
             return False
         self.inner.predict(t_s)
         x, y, psi_state = self.inner.pose()
-        innovation = wrap_angle_rad(psi_rad - psi_state)
+        innovation = wrap_angle(psi_rad - psi_state)
         r = measurement_variance(std_rad, self._r_psi_rad2)
         ratio = innovation * innovation / max(self._gate2 * (self.inner.pose_variances()[2] + r), self._floor_rad2)
         ch.innovation, ch.test_ratio = (innovation,), ratio
@@ -230,6 +232,12 @@ class CheckedEstimator:
             self._reset_channel(ch, t_s, (x, y, psi_rad), abs(innovation), "rad")
             return True
         return False
+
+    def pose(self) -> tuple[float, float, float]:
+        return self.inner.pose()
+
+    def pose_variances(self) -> tuple[float, float, float]:
+        return self.inner.pose_variances()
 
     def state(self, t_s: float) -> NavState:
         """The inner estimate at t_s, never non-finite: an inconsistent one is reset first."""
@@ -321,10 +329,3 @@ class CheckedEstimator:
     def _note(self, event: EstimatorEvent | None) -> None:
         if event is not None:
             self._events.append(event)
-
-
-def make_checked_estimator(estimator_cfg, auto: str = "kalman") -> CheckedEstimator:
-    """The configured estimator (autopilot.estimator.make_estimator) behind its gates."""
-    from autopilot.estimator import make_estimator
-
-    return CheckedEstimator(make_estimator(estimator_cfg, auto=auto), gate_settings(estimator_cfg))

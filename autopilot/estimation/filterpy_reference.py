@@ -1,16 +1,6 @@
-"""State estimation: pose and body-frame velocity from position fixes and compass headings.
-
-The controller needs eta and nu; the paper's Remark 2 derives speed by the difference quotient
-of position. `KalmanEstimator` fuses that quotient into a constant-velocity Kalman filter
-(filterpy); `InputKalmanEstimator` does the same with the controller's commanded acceleration
-as a known input and a slowly varying bias acceleration in the state; `DifferenceEstimator` is
-the raw quotient, kept as a baseline and fallback. Both filters also run per axis in plain
-floats (autopilot/decoupled_kalman.py, autopilot/decoupled_input_kalman.py): those are what
-"kalman" and "kalman_input" build; the filterpy classes here are their tested references.
-
-Pure algorithm: no clocks, time arrives as arguments (seconds, monotonic). Non-finite inputs
-are dropped and counted in `rejected_samples`; deciding what a dropout means is the
-runtime's failsafe's job, the estimator only guarantees that NaN never enters its state.
+"""The filterpy references: the constant-velocity and known-input Kalman filters on filterpy's
+general `KalmanFilter`, which the per-axis filters (decoupled.py, decoupled_input.py) are tested
+against to 1e-12. Selected as "kalman_filterpy" and "kalman_input_filterpy"; several times slower.
 """
 from __future__ import annotations
 
@@ -18,123 +8,28 @@ import math
 
 import numpy as np
 
+from autopilot.estimation.common import (
+    DEFAULT_BIAS_STD_MPS2,
+    DEFAULT_YAW_BIAS_STD_RADPS2,
+    DT_REL_TOL,
+    RESET_BIAS_STD_MPS2,
+    RESET_SPEED_STD_MPS,
+    RESET_YAW_BIAS_STD_RADPS2,
+    RESET_YAW_RATE_STD_RADPS,
+    UNKNOWN_HEADING_STD_RAD,
+    UNKNOWN_POSITION_STD_M,
+    FilterClock,
+    checked_pose,
+    constant_velocity_state,
+    input_state,
+    input_variance,
+    quotient_variance,
+)
 from autopilot.messages import NavState
-
-_TWO_PI = 2.0 * math.pi
-# F/Q/R are reused while dt stays within this relative tolerance: timestamps formed as k*0.01
-# differ by a few ulp tick to tick, and exact float equality would rebuild every call.
-_DT_REL_TOL = 1e-6
-# Covariance of a "known pose" reset: the vessel is assumed roughly at rest, not exactly.
-_RESET_SPEED_STD_MPS = 0.5
-_RESET_YAW_RATE_STD_RADPS = 0.2
-# InputKalmanEstimator's prior on the bias accelerations (at reset and before it): zero mean,
-# wide enough that the fixes, not the prior, set the estimate within a minute or so.
-_RESET_BIAS_STD_MPS2 = 0.02
-_RESET_YAW_BIAS_STD_RADPS2 = 0.02
-# InputKalmanEstimator's bias random-walk rates when the configuration names none (per sqrt(s)).
-_DEFAULT_BIAS_STD_MPS2 = 0.01
-_DEFAULT_YAW_BIAS_STD_RADPS2 = 0.01
-# Before any reset the pose is unknown; a wide prior lets the first measurements take over.
-_UNKNOWN_POSITION_STD_M = 1.0e3
-_UNKNOWN_HEADING_STD_RAD = math.pi
+from autopilot.model import wrap_angle
 
 
-def wrap_angle_rad(angle_rad: float) -> float:
-    """Wrap to (-pi, pi] (pi maps to pi, -pi maps to pi)."""
-    return math.pi - (math.pi - angle_rad) % _TWO_PI
-
-
-def measurement_variance(std: float, default_var: float) -> float:
-    """A sample's reported accuracy as a variance, or default_var when it reports none (NaN, not
-    positive, infinite): the one rule every filter and the gate apply."""
-    return std * std if 0.0 < std < math.inf else default_var
-
-
-def _body_velocity(psi_rad: float, x_dot_mps: float, y_dot_mps: float, r_radps: float) -> np.ndarray:
-    """nu = [R(psi)^T [x_dot, y_dot], r]: local north-east velocity into surge/sway."""
-    c, s = math.cos(psi_rad), math.sin(psi_rad)
-    return np.array([c * x_dot_mps + s * y_dot_mps, -s * x_dot_mps + c * y_dot_mps, r_radps])
-
-
-def _quotient_variance(velocity_meas_std_mps: float, position_std_m: float, dt_fix_s: float) -> float:
-    """Variance of the Remark 2 quotient over a fix interval: at least twice the fixes' variance
-    over dt^2 (see `_PoseFixKalman.update_position`)."""
-    return max(velocity_meas_std_mps ** 2, 2.0 * position_std_m ** 2 / dt_fix_s ** 2)
-
-
-def _checked_pose(t_s: float, eta) -> tuple[float, float, float]:
-    """A reset's pose [x_n_m, y_e_m, psi_rad] as floats; ValueError unless time and pose are finite."""
-    x_n_m, y_e_m, psi_rad = (float(v) for v in eta)
-    if not all(math.isfinite(v) for v in (t_s, x_n_m, y_e_m, psi_rad)):
-        raise ValueError(f"reset needs a finite time and pose, got t={t_s}, eta={eta}")
-    return x_n_m, y_e_m, psi_rad
-
-
-def _constant_velocity_state(t_state_s: float | None, t_s: float, x_n_m: float, y_e_m: float, psi_rad: float,
-                             x_dot: float, y_dot: float, psi_dot: float) -> NavState:
-    """The NavState at t_s of a state held at t_state_s, extrapolated at constant velocity
-    (never backwards)."""
-    t_state_s = t_state_s if t_state_s is not None else t_s
-    if math.isfinite(t_s) and t_s > t_state_s:
-        dt_s = t_s - t_state_s
-        x_n_m += x_dot * dt_s
-        y_e_m += y_dot * dt_s
-        psi_rad += psi_dot * dt_s
-        t_state_s = t_s
-    return NavState(t_s=t_state_s, eta=np.array([x_n_m, y_e_m, wrap_angle_rad(psi_rad)]),
-                    nu=_body_velocity(psi_rad, x_dot, y_dot, psi_dot))
-
-
-def _input_state(t_state_s: float | None, t_s: float, pose, rate, bias, accel) -> NavState:
-    """The NavState at t_s of a known-input filter's state [pose, rate, bias] held at t_state_s,
-    extrapolated under the held input plus the bias (never backwards)."""
-    x_n_m, y_e_m, psi_rad = pose
-    x_dot, y_dot, psi_dot = rate
-    b_x, b_y, b_psi = bias
-    t_state_s = t_state_s if t_state_s is not None else t_s
-    if math.isfinite(t_s) and t_s > t_state_s:
-        dt_s = t_s - t_state_s
-        a_x, a_y, a_psi = accel
-        a_x, a_y, a_psi = a_x + b_x, a_y + b_y, a_psi + b_psi
-        half_dt2 = 0.5 * dt_s * dt_s
-        x_n_m += x_dot * dt_s + a_x * half_dt2
-        y_e_m += y_dot * dt_s + a_y * half_dt2
-        psi_rad += psi_dot * dt_s + a_psi * half_dt2
-        x_dot += a_x * dt_s
-        y_dot += a_y * dt_s
-        psi_dot += a_psi * dt_s
-        t_state_s = t_s
-    return NavState(t_s=t_state_s, eta=np.array([x_n_m, y_e_m, wrap_angle_rad(psi_rad)]),
-                    nu=_body_velocity(psi_rad, x_dot, y_dot, psi_dot), accel_bias_ned=np.array([b_x, b_y, b_psi]))
-
-
-class _FilterClock:
-    """The time bookkeeping every Kalman estimator shares (filterpy-backed or not): `_t_s` is
-    the time the state is at, `_dt_model_s` the step the cached model matrices were built for."""
-
-    rejected_samples: int
-    _t_s: float | None
-    _dt_model_s: float
-
-    def _step_s(self, t_s: float) -> float | None:
-        """The step to propagate to t_s, or None: a non-finite time is rejected and counted,
-        the first time only starts the clock, and a non-positive step (stale or repeated
-        time) is a no-op."""
-        if not math.isfinite(t_s):
-            self.rejected_samples += 1
-            return None
-        if self._t_s is None:
-            self._t_s = t_s
-            return None
-        dt_s = t_s - self._t_s
-        return dt_s if dt_s > 0.0 else None
-
-    def _model_changed(self, dt_s: float) -> bool:
-        """F/Q (and B) are rebuilt only when dt moves beyond the tolerance (nan at the start)."""
-        return not abs(dt_s - self._dt_model_s) <= _DT_REL_TOL * dt_s
-
-
-class _PoseFixKalman(_FilterClock):
+class _PoseFixKalman(FilterClock):
     """What the filterpy Kalman estimators share: the measurement side.
 
     The state vector starts with [x, y, psi, x_dot, y_dot, psi_dot] (local frame); what follows
@@ -195,11 +90,11 @@ class _PoseFixKalman(_FilterClock):
         if dt_fix_s > 0.0:
             if reported:
                 var = std_m * std_m
-                vel_var = _quotient_variance(self.velocity_meas_std_mps, std_m, dt_fix_s)
+                vel_var = quotient_variance(self.velocity_meas_std_mps, std_m, dt_fix_s)
                 R = np.diag([var, var, vel_var, vel_var])
             else:
-                if not abs(dt_fix_s - self._dt_R_s) <= _DT_REL_TOL * dt_fix_s:
-                    vel_var = _quotient_variance(self.velocity_meas_std_mps, self.position_std_m, dt_fix_s)
+                if not abs(dt_fix_s - self._dt_R_s) <= DT_REL_TOL * dt_fix_s:
+                    vel_var = quotient_variance(self.velocity_meas_std_mps, self.position_std_m, dt_fix_s)
                     self._R_pos_vel[2, 2] = self._R_pos_vel[3, 3] = vel_var
                     self._dt_R_s = dt_fix_s
                 R = self._R_pos_vel
@@ -225,7 +120,7 @@ class _PoseFixKalman(_FilterClock):
         psi_state_rad = self._kf.x[2, 0]
         # filterpy forms the residual as z - Hx, so move z to the 2*pi branch nearest the
         # state: the residual is then the wrapped one and psi never jumps across +-pi.
-        self._z_psi[0, 0] = psi_state_rad + wrap_angle_rad(psi_rad - psi_state_rad)
+        self._z_psi[0, 0] = psi_state_rad + wrap_angle(psi_rad - psi_state_rad)
         R = self._R_psi if not 0.0 < std_rad < math.inf else np.array([[std_rad * std_rad]])
         self._kf.update(self._z_psi, R=R, H=self._H_psi)
 
@@ -278,15 +173,15 @@ class KalmanEstimator(_PoseFixKalman):
         self._kf.Q = np.zeros((6, 6))
         self._dt_model_s = math.nan  # dt that F/Q currently hold
         self._kf.x = np.zeros((6, 1))
-        self._kf.P = np.diag([_UNKNOWN_POSITION_STD_M ** 2] * 2 + [_UNKNOWN_HEADING_STD_RAD ** 2]
-                             + [_RESET_SPEED_STD_MPS ** 2] * 2 + [_RESET_YAW_RATE_STD_RADPS ** 2])
+        self._kf.P = np.diag([UNKNOWN_POSITION_STD_M ** 2] * 2 + [UNKNOWN_HEADING_STD_RAD ** 2]
+                             + [RESET_SPEED_STD_MPS ** 2] * 2 + [RESET_YAW_RATE_STD_RADPS ** 2])
 
     def reset(self, t_s: float, eta) -> None:
         """Start at a known pose [x_n_m, y_e_m, psi_rad] with zero velocity."""
-        x_n_m, y_e_m, psi_rad = _checked_pose(t_s, eta)
+        x_n_m, y_e_m, psi_rad = checked_pose(t_s, eta)
         self._kf.x = np.array([[x_n_m], [y_e_m], [psi_rad], [0.0], [0.0], [0.0]])
         self._kf.P = np.diag([self.position_std_m ** 2] * 2 + [self.heading_std_rad ** 2]
-                             + [_RESET_SPEED_STD_MPS ** 2] * 2 + [_RESET_YAW_RATE_STD_RADPS ** 2])
+                             + [RESET_SPEED_STD_MPS ** 2] * 2 + [RESET_YAW_RATE_STD_RADPS ** 2])
         self._t_s = float(t_s)
         self._last_fix = None
 
@@ -307,18 +202,8 @@ class KalmanEstimator(_PoseFixKalman):
 
     def state(self, t_s: float) -> NavState:
         """The estimate at t_s, extrapolated at constant velocity (never backwards); no mutation."""
-        return _constant_velocity_state(self._t_s, t_s, *self._kf.x[:, 0].tolist())
+        return constant_velocity_state(self._t_s, t_s, *self._kf.x[:, 0].tolist())
 
-
-def _input_variance(accel_std_ned):
-    """(var_x, var_y, var_psi) of a 1-sigma input error, None for none (or all zero), False if
-    it is not three finite numbers >= 0."""
-    if accel_std_ned is None:
-        return None
-    s = [float(v) for v in accel_std_ned]
-    if len(s) != 3 or not all(math.isfinite(v) and v >= 0.0 for v in s):
-        return False
-    return None if s == [0.0, 0.0, 0.0] else (s[0] * s[0], s[1] * s[1], s[2] * s[2])
 
 
 class InputKalmanEstimator(_PoseFixKalman):
@@ -343,8 +228,8 @@ class InputKalmanEstimator(_PoseFixKalman):
 
     def __init__(self, position_std_m: float, heading_std_rad: float, accel_std_mps2: float,
                  yaw_accel_std_radps2: float, velocity_meas_std_mps: float,
-                 bias_std_mps2_per_sqrt_s: float = _DEFAULT_BIAS_STD_MPS2,
-                 yaw_bias_std: float = _DEFAULT_YAW_BIAS_STD_RADPS2) -> None:
+                 bias_std_mps2_per_sqrt_s: float = DEFAULT_BIAS_STD_MPS2,
+                 yaw_bias_std: float = DEFAULT_YAW_BIAS_STD_RADPS2) -> None:
         super().__init__(9, position_std_m, heading_std_rad, velocity_meas_std_mps)
         self.bias_std_mps2_per_sqrt_s = float(bias_std_mps2_per_sqrt_s)
         self.yaw_bias_std = float(yaw_bias_std)
@@ -379,13 +264,13 @@ class InputKalmanEstimator(_PoseFixKalman):
         self._u = np.zeros((3, 1))  # commanded acceleration, zero-order hold
         self._u_var = None  # its variance per axis, None: exact
         self._kf.x = np.zeros((9, 1))
-        self._kf.P = np.diag([_UNKNOWN_POSITION_STD_M ** 2] * 2 + [_UNKNOWN_HEADING_STD_RAD ** 2]
+        self._kf.P = np.diag([UNKNOWN_POSITION_STD_M ** 2] * 2 + [UNKNOWN_HEADING_STD_RAD ** 2]
                              + self._reset_velocity_bias_variances())
 
     @staticmethod
     def _reset_velocity_bias_variances() -> list[float]:
-        return ([_RESET_SPEED_STD_MPS ** 2] * 2 + [_RESET_YAW_RATE_STD_RADPS ** 2]
-                + [_RESET_BIAS_STD_MPS2 ** 2] * 2 + [_RESET_YAW_BIAS_STD_RADPS2 ** 2])
+        return ([RESET_SPEED_STD_MPS ** 2] * 2 + [RESET_YAW_RATE_STD_RADPS ** 2]
+                + [RESET_BIAS_STD_MPS2 ** 2] * 2 + [RESET_YAW_BIAS_STD_RADPS2 ** 2])
 
     def reset(self, t_s: float, eta) -> None:
         """Start at a known pose [x_n_m, y_e_m, psi_rad] with zero velocity, bias and input.
@@ -418,7 +303,7 @@ class InputKalmanEstimator(_PoseFixKalman):
         if not (math.isfinite(a_x) and math.isfinite(a_y) and math.isfinite(a_psi)):
             self.rejected_samples += 1
             return
-        var = _input_variance(accel_std_ned)
+        var = input_variance(accel_std_ned)
         if var is False:
             self.rejected_samples += 1
             return
@@ -460,104 +345,6 @@ class InputKalmanEstimator(_PoseFixKalman):
     def state(self, t_s: float) -> NavState:
         """The estimate at t_s, extrapolated under input plus bias (never backwards); no mutation."""
         x = self._kf.x[:, 0].tolist()
-        return _input_state(self._t_s, t_s, x[0:3], x[3:6], x[6:9], self._u[:, 0].tolist())
+        return input_state(self._t_s, t_s, x[0:3], x[3:6], x[6:9], self._u[:, 0].tolist())
 
 
-class DifferenceEstimator:
-    """Raw Remark 2: latest measurements for pose, difference quotients for speed."""
-
-    def __init__(self) -> None:
-        self.rejected_samples = 0
-        self.reset(0.0, (0.0, 0.0, 0.0))
-        self._t_s = None
-
-    def reset(self, t_s: float, eta) -> None:
-        """Start at a pose with zero velocity; quotients need two fresh samples after this."""
-        x_n_m, y_e_m, psi_rad = (float(v) for v in eta)
-        if not all(math.isfinite(v) for v in (t_s, x_n_m, y_e_m, psi_rad)):
-            raise ValueError(f"reset needs a finite time and pose, got t={t_s}, eta={eta}")
-        self._t_s: float | None = float(t_s)
-        self._x_n_m, self._y_e_m, self._psi_rad = x_n_m, y_e_m, wrap_angle_rad(psi_rad)
-        self._x_dot_mps = self._y_dot_mps = self._r_radps = 0.0
-        self._t_fix_s: float | None = None
-        self._t_psi_s: float | None = None
-
-    def predict(self, t_s: float) -> None:
-        """Nothing to propagate; only tracks time and rejects non-finite stamps."""
-        if not math.isfinite(t_s):
-            self.rejected_samples += 1
-        elif self._t_s is None or t_s > self._t_s:
-            self._t_s = t_s
-
-    def update_position(self, t_s: float, x_n_m: float, y_e_m: float, std_m: float = math.nan) -> None:
-        """The latest fix is the position (its accuracy has nowhere to go)."""
-        if not (math.isfinite(t_s) and math.isfinite(x_n_m) and math.isfinite(y_e_m)):
-            self.rejected_samples += 1
-            return
-        if self._t_fix_s is not None and t_s > self._t_fix_s:
-            dt_s = t_s - self._t_fix_s
-            self._x_dot_mps = (x_n_m - self._x_n_m) / dt_s
-            self._y_dot_mps = (y_e_m - self._y_e_m) / dt_s
-        self._x_n_m, self._y_e_m, self._t_fix_s = x_n_m, y_e_m, t_s
-        self.predict(t_s)
-
-    def update_heading(self, t_s: float, psi_rad: float, std_rad: float = math.nan) -> None:
-        if not (math.isfinite(t_s) and math.isfinite(psi_rad)):
-            self.rejected_samples += 1
-            return
-        if self._t_psi_s is not None and t_s > self._t_psi_s:
-            self._r_radps = wrap_angle_rad(psi_rad - self._psi_rad) / (t_s - self._t_psi_s)
-        self._psi_rad, self._t_psi_s = wrap_angle_rad(psi_rad), t_s
-        self.predict(t_s)
-
-    def pose(self) -> tuple[float, float, float]:
-        return self._x_n_m, self._y_e_m, self._psi_rad
-
-    def pose_variances(self) -> tuple[float, float, float]:
-        """No covariance: the latest measurements are taken as exact (a gate then uses the
-        measurement noise alone)."""
-        return 0.0, 0.0, 0.0
-
-    def state(self, t_s: float) -> NavState:
-        return NavState(t_s=t_s, eta=np.array([self._x_n_m, self._y_e_m, self._psi_rad]),
-                        nu=_body_velocity(self._psi_rad, self._x_dot_mps, self._y_dot_mps,
-                                          self._r_radps))
-
-
-def make_estimator(cfg, auto: str = "kalman"):
-    """Build the estimator named by cfg.type: "kalman", "kalman_filterpy", "kalman_input",
-    "kalman_input_filterpy" or "difference"; "auto" builds the one named by `auto` (the
-    controller's choice: autopilot.controllers.estimator_for).
-
-    "kalman" is the constant-velocity filter run per axis in scalars
-    (autopilot/decoupled_kalman.py); "kalman_filterpy" is the same filter on filterpy's
-    KalmanFilter, the reference it is tested against (agreement to 1e-12), several times
-    slower. Likewise "kalman_input" is the known-input filter with bias run per axis
-    (autopilot/decoupled_input_kalman.py) and "kalman_input_filterpy" its filterpy reference
-    (InputKalmanEstimator). Attribute access only; the kalman_input types also read the optional
-    bias_std_mps2 and yaw_bias_std_radps2 (random-walk rates of the bias, per sqrt(s)).
-    """
-    kind = str(cfg.type).strip().lower()
-    if kind == "auto":
-        kind = auto
-    if kind in ("kalman", "kalman_filterpy"):
-        from autopilot.decoupled_kalman import DecoupledKalmanEstimator  # imports this module
-
-        cls = DecoupledKalmanEstimator if kind == "kalman" else KalmanEstimator
-        return cls(position_std_m=cfg.position_std_m, heading_std_rad=cfg.heading_std_rad,
-                   accel_std_mps2=cfg.accel_std_mps2, yaw_accel_std_radps2=cfg.yaw_accel_std_radps2,
-                   velocity_meas_std_mps=cfg.velocity_meas_std_mps)
-    if kind in ("kalman_input", "kalman_input_filterpy"):
-        from autopilot.decoupled_input_kalman import DecoupledInputKalmanEstimator  # imports this module
-
-        cls = DecoupledInputKalmanEstimator if kind == "kalman_input" else InputKalmanEstimator
-        return cls(
-            position_std_m=cfg.position_std_m, heading_std_rad=cfg.heading_std_rad,
-            accel_std_mps2=cfg.accel_std_mps2, yaw_accel_std_radps2=cfg.yaw_accel_std_radps2,
-            velocity_meas_std_mps=cfg.velocity_meas_std_mps,
-            bias_std_mps2_per_sqrt_s=getattr(cfg, "bias_std_mps2", _DEFAULT_BIAS_STD_MPS2),
-            yaw_bias_std=getattr(cfg, "yaw_bias_std_radps2", _DEFAULT_YAW_BIAS_STD_RADPS2))
-    if kind == "difference":
-        return DifferenceEstimator()
-    raise ValueError(f"unknown estimator type {cfg.type!r}; expected 'auto', 'kalman', 'kalman_filterpy', "
-                     "'kalman_input', 'kalman_input_filterpy' or 'difference'")

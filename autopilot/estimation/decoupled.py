@@ -29,16 +29,25 @@ import math
 
 import numpy as np
 
-from autopilot.estimator import (_DT_REL_TOL, _RESET_SPEED_STD_MPS, _RESET_YAW_RATE_STD_RADPS,
-                                 _UNKNOWN_HEADING_STD_RAD, _UNKNOWN_POSITION_STD_M, _checked_pose,
-                                 _constant_velocity_state, _FilterClock, _quotient_variance,
-                                 measurement_variance, wrap_angle_rad)
+from autopilot.estimation.common import (
+    DT_REL_TOL,
+    RESET_SPEED_STD_MPS,
+    RESET_YAW_RATE_STD_RADPS,
+    UNKNOWN_HEADING_STD_RAD,
+    UNKNOWN_POSITION_STD_M,
+    FilterClock,
+    checked_pose,
+    constant_velocity_state,
+    measurement_variance,
+    quotient_variance,
+)
 from autopilot.messages import NavState
+from autopilot.model import wrap_angle
 
 _X, _Y, _PSI = 0, 1, 2
 
 
-class PerAxisFixes(_FilterClock):
+class PerAxisFixes(FilterClock):
     """What both per-axis filters do with a sample: reject it if not finite, predict to its
     stamp, and fuse it axis by axis through the subclass's `_update_position_rate(i, z_p, z_v,
     r_p, r_v)` (a fix and its difference quotient) and `_update_position_only(i, z, r)` (a first
@@ -58,10 +67,10 @@ class PerAxisFixes(_FilterClock):
         dt_fix_s = t_s - last[0] if last is not None else 0.0
         if dt_fix_s > 0.0:
             if reported:  # its own quotient variance; the cached one is for the configured noise
-                r_v = _quotient_variance(self.velocity_meas_std_mps, std_m, dt_fix_s)
+                r_v = quotient_variance(self.velocity_meas_std_mps, std_m, dt_fix_s)
             else:
-                if not abs(dt_fix_s - self._dt_R_s) <= _DT_REL_TOL * dt_fix_s:
-                    self._vel_var = _quotient_variance(self.velocity_meas_std_mps, self.position_std_m, dt_fix_s)
+                if not abs(dt_fix_s - self._dt_R_s) <= DT_REL_TOL * dt_fix_s:
+                    self._vel_var = quotient_variance(self.velocity_meas_std_mps, self.position_std_m, dt_fix_s)
                     self._dt_R_s = dt_fix_s
                 r_v = self._vel_var
             self._update_position_rate(_X, x_n_m, (x_n_m - last[1]) / dt_fix_s, r_p, r_v)
@@ -80,7 +89,7 @@ class PerAxisFixes(_FilterClock):
         self.predict(t_s)
         psi_state_rad = self.p[_PSI]
         # The measurement on the 2*pi branch nearest the state, exactly as the filterpy references.
-        z = psi_state_rad + wrap_angle_rad(psi_rad - psi_state_rad)
+        z = psi_state_rad + wrap_angle(psi_rad - psi_state_rad)
         self._update_position_only(_PSI, z, measurement_variance(std_rad, self._psi_var_rad2))
 
     def pose(self) -> tuple[float, float, float]:
@@ -110,7 +119,7 @@ class DecoupledKalmanEstimator(PerAxisFixes):
         self._q = [float(accel_std_mps2) ** 2, float(accel_std_mps2) ** 2, float(yaw_accel_std_radps2) ** 2]
         self._pos_var_m2 = self.position_std_m ** 2
         self._psi_var_rad2 = self.heading_std_rad ** 2
-        # Cached model for one step dt (rebuilt beyond _DT_REL_TOL, as KalmanEstimator does):
+        # Cached model for one step dt (rebuilt beyond DT_REL_TOL, as KalmanEstimator does):
         # the step itself and per axis Q = [[q dt^3/3, q dt^2/2], [q dt^2/2, q dt]].
         self._dt_model_s = math.nan
         self._f_dt_s = 0.0
@@ -123,17 +132,17 @@ class DecoupledKalmanEstimator(PerAxisFixes):
         self._last_fix: tuple[float, float, float] | None = None  # (t_s, x_n_m, y_e_m)
         self.p = [0.0, 0.0, 0.0]
         self.v = [0.0, 0.0, 0.0]
-        self.paa = [_UNKNOWN_POSITION_STD_M ** 2, _UNKNOWN_POSITION_STD_M ** 2, _UNKNOWN_HEADING_STD_RAD ** 2]
+        self.paa = [UNKNOWN_POSITION_STD_M ** 2, UNKNOWN_POSITION_STD_M ** 2, UNKNOWN_HEADING_STD_RAD ** 2]
         self.pab = [0.0, 0.0, 0.0]
-        self.pbb = [_RESET_SPEED_STD_MPS ** 2, _RESET_SPEED_STD_MPS ** 2, _RESET_YAW_RATE_STD_RADPS ** 2]
+        self.pbb = [RESET_SPEED_STD_MPS ** 2, RESET_SPEED_STD_MPS ** 2, RESET_YAW_RATE_STD_RADPS ** 2]
 
     def reset(self, t_s: float, eta) -> None:
         """Start at a known pose [x_n_m, y_e_m, psi_rad] with zero velocity."""
-        self.p = list(_checked_pose(t_s, eta))
+        self.p = list(checked_pose(t_s, eta))
         self.v = [0.0, 0.0, 0.0]
         self.paa = [self._pos_var_m2, self._pos_var_m2, self._psi_var_rad2]
         self.pab = [0.0, 0.0, 0.0]
-        self.pbb = [_RESET_SPEED_STD_MPS ** 2, _RESET_SPEED_STD_MPS ** 2, _RESET_YAW_RATE_STD_RADPS ** 2]
+        self.pbb = [RESET_SPEED_STD_MPS ** 2, RESET_SPEED_STD_MPS ** 2, RESET_YAW_RATE_STD_RADPS ** 2]
         self._t_s = float(t_s)
         self._last_fix = None
 
@@ -191,7 +200,7 @@ class DecoupledKalmanEstimator(PerAxisFixes):
     # -- output ------------------------------------------------------------------------------------
     def state(self, t_s: float) -> NavState:
         """The estimate at t_s, extrapolated at constant velocity (never backwards); no mutation."""
-        return _constant_velocity_state(self._t_s, t_s, *self.p, *self.v)
+        return constant_velocity_state(self._t_s, t_s, *self.p, *self.v)
 
     @property
     def state_vector(self) -> np.ndarray:
