@@ -20,8 +20,8 @@ import pymap3d
 from pyais import decode
 from pyais.exceptions import AISBaseException
 
-from autopilot import tracks as _tracks
-from autopilot.tracks import Track, TrackError, save_track_csv
+from autopilot.guidance import track as _tracks
+from autopilot.guidance.track import Track, TrackError, save_track_csv
 
 Sample = tuple[float, float, float]  # (t_s, lat_deg, lon_deg)
 

@@ -182,7 +182,7 @@ class RobustConfig:
 
 @dataclass(frozen=True)
 class GovernorConfig:
-    """Path-speed governor (autopilot/governor.py): beyond capacity the reference slows along its
+    """Path-speed governor (autopilot/guidance/governor.py): beyond capacity the reference slows along its
     path instead of running away from the vessel."""
 
     enabled: bool = param(True, "", "slow the reference along its path while the allocation reports "

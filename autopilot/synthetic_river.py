@@ -19,7 +19,7 @@ from typing import Sequence
 
 import numpy as np
 
-from autopilot.tracks import Track, froude_scale, save_track_csv
+from autopilot.guidance.track import Track, froude_scale, save_track_csv
 
 SCALE = 70.0
 DURATION_MODEL_S = 6400.0

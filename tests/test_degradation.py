@@ -11,8 +11,8 @@ from autopilot.config import load_config
 from autopilot.controllers import make_controller
 from autopilot.experiments.path_metrics import PathMetrics, PathProjector
 from autopilot.experiments.scenarios import REPO_CONFIGS
-from autopilot.governor import GovernedGuidance, GovernorSettings, PathSpeedGovernor
-from autopilot.guidance import CircleGuidance
+from autopilot.guidance.governor import GovernedGuidance, GovernorSettings, PathSpeedGovernor
+from autopilot.guidance.legs import Arc
 from autopilot.messages import NavState, Reference
 
 REALISTIC = REPO_CONFIGS / "realistic.toml"
@@ -79,7 +79,7 @@ def test_back_calculation_tracks_the_bias_only_slowly_beyond_capacity_and_exactl
 
 def test_governor_is_exact_while_never_beyond_capacity():
     g = PathSpeedGovernor()
-    circle = CircleGuidance(10.0, 0.2)
+    circle = Arc.circle(10.0, 0.2)
     governed = GovernedGuidance(circle, g)
     for i in range(1000):
         t = i * 0.01
@@ -92,7 +92,7 @@ def test_governor_is_exact_while_never_beyond_capacity():
 def test_governor_slows_to_a_stop_beyond_capacity_and_recovers():
     settings = GovernorSettings(slow_down_s=4.0, recover_s=20.0)
     g = PathSpeedGovernor(settings)
-    governed = GovernedGuidance(CircleGuidance(10.0, 0.2), g)
+    governed = GovernedGuidance(Arc.circle(10.0, 0.2), g)
     t, dt = 0.0, 0.05
     taus = []
     for _ in range(int(30 / dt)):  # 30 s beyond capacity
@@ -114,7 +114,7 @@ def test_governor_slows_to_a_stop_beyond_capacity_and_recovers():
 
 
 def test_path_error_is_the_distance_to_the_path_and_lag_the_schedule_lost():
-    circle = CircleGuidance(10.0, 0.2)
+    circle = Arc.circle(10.0, 0.2)
     metrics = PathMetrics(PathProjector(circle, 0.0, 400.0), 400.0)
     # A vessel 0.3 m outside the circle and 20 s behind its schedule (4 m of arc).
     for i in range(4000):

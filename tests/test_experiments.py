@@ -235,7 +235,7 @@ def test_cli_config_bad_key(capsys):
 
 def test_cli_track_import_writes_a_scaled_local_track(tmp_path, capsys):
     from autopilot.cli import main
-    from autopilot.tracks import load_track_csv
+    from autopilot.guidance.track import load_track_csv
 
     ais = tmp_path / "ais.csv"
     # Two fixes 700 m apart due north, 70 s apart: at 1:70, 10 m and 70 / sqrt(70) s.

@@ -9,8 +9,8 @@ import pytest
 from autopilot.experiments.metrics import (SETTLED_ERROR_M, STEADY_START_S, TrackingMetrics,
                                            steady_start_s)
 from autopilot.experiments.scenarios import EXPERIMENTS
-from autopilot.guidance import CircleGuidance, StationKeepingGuidance, TrackGuidance
-from autopilot.tracks import Track, TrackReference
+from autopilot.guidance.legs import Arc, Hold
+from autopilot.guidance.track import Track, TrackReference
 
 # ---------------------------------------------------------------------------------------------
 # Circle, Experiment I
@@ -20,7 +20,7 @@ TIMES = np.linspace(0.0, 700.0, 1401)  # more than two laps (one lap is 2 pi a /
 
 @pytest.fixture
 def circle():
-    return CircleGuidance(radius_m=10.0, speed_mps=0.2)
+    return Arc.circle(radius_m=10.0, speed_mps=0.2)
 
 
 def test_circle_starts_at_the_papers_initial_pose(circle):
@@ -57,7 +57,7 @@ def test_circle_rate_is_the_derivative_of_the_pose(circle):
 
 @pytest.mark.parametrize("radius, speed, center", [(5.0, 0.5, (1.0, -2.0)), (20.0, 0.1, (0.0, 0.0))])
 def test_circle_other_parameters(radius, speed, center):
-    g = CircleGuidance(radius, speed, center)
+    g = Arc.circle(radius, speed, center)
     for t in np.linspace(0, 500, 101):
         r = g.reference(float(t))
         assert math.hypot(r.eta_d[0] - center[0], r.eta_d[1] - center[1]) == pytest.approx(radius)
@@ -67,7 +67,7 @@ def test_circle_other_parameters(radius, speed, center):
 
 def test_station_keeping_is_constant():
     pose = (0.0, 0.0, 1.57)
-    g = StationKeepingGuidance(pose)
+    g = Hold(pose)
     for t in (0.0, 1.0, 123.4, 1e5):
         r = g.reference(t)
         np.testing.assert_array_equal(r.eta_d, pose)
@@ -81,7 +81,7 @@ def test_track_guidance_wraps_track_reference():
     t = np.arange(0.0, 121.0, 5.0)
     a = 2 * math.pi * t / 120.0
     track = Track(t, 4.0 * np.sin(a), 4.0 * (1 - np.cos(a)), "loop")
-    guidance, reference = TrackGuidance(TrackReference(track)), TrackReference(track)
+    guidance, reference = TrackReference(track), TrackReference(track)
     for ts in np.concatenate([[-5.0], np.linspace(0.0, 120.0, 241), [130.0]]):
         r = guidance.reference(float(ts))
         eta_d, eta_d_dot = reference.sample(float(ts))

@@ -9,7 +9,7 @@ import time
 import can
 import pytest
 
-from autopilot.guidance import CircleGuidance
+from autopilot.guidance.legs import Arc
 from drivers.dronecan_codec import DATA_TYPE_IDS, RawCommand, TransferReassembler, encode_frames
 from drivers.sensor_link import key, sensor_key
 from drivers.zenoh_session import wait_for_subscribers
@@ -87,7 +87,7 @@ def raw_commands(frames) -> list[tuple[float, tuple[int, ...]]]:
 def test_the_bench_tracks_the_circle_and_stops_cleanly(bench):
     start = bench.wait_active()
     t0 = start["guidance_t0_s"]
-    guidance = CircleGuidance(radius_m=10.0, speed_mps=0.2)
+    guidance = Arc.circle(radius_m=10.0, speed_mps=0.2)
     assert bench.truth.wait_for(lambda s: s["t_s"] >= t0 + 20.0, 60.0) is not None, bench.logs()
     errors = []
     for s in bench.truth.samples:

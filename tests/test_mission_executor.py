@@ -7,12 +7,12 @@ import math
 import numpy as np
 import pytest
 
-from autopilot.guidance import CircleGuidance
+from autopilot.guidance.legs import Arc
 from autopilot.messages import NavState
 from autopilot.mission import items as mi
-from autopilot.mission.executor import MissionExecutor, MissionSettings
+from autopilot.guidance.executor import MissionExecutor, MissionSettings
 from autopilot.mission.geo import LocalFrame
-from autopilot.mission.legs import Arc, Hold, Line, Turn
+from autopilot.guidance.legs import Hold, Line, Turn
 from autopilot.model import wrap_angle
 
 FRAME = LocalFrame(63.43, 10.39)
@@ -167,7 +167,7 @@ def test_hold_is_constant_and_ends_after_its_duration():
 @pytest.mark.parametrize("turns", [math.inf, 3.0])
 def test_arc_equals_the_experiment_circle(turns):
     # The HIL demo compares its circle with the in-process Experiment I circle.
-    circle = CircleGuidance(radius_m=10.0, speed_mps=0.2)
+    circle = Arc.circle(radius_m=10.0, speed_mps=0.2)
     t0 = 7.3
     arc = Arc((0.0, 0.0), 10.0, 0.2, 0.0, turns, clockwise=True, t0_s=t0)
     for t in np.linspace(t0, t0 + 600.0, 2001):

@@ -15,7 +15,7 @@ from autopilot.controllers import make_controller
 from autopilot.mavlink.params import PARAMS, to_float
 from autopilot.messages import NavState, Reference
 from autopilot.mission import items as mi
-from autopilot.mission.executor import MissionExecutor, MissionSettings
+from autopilot.guidance.executor import MissionExecutor, MissionSettings
 from autopilot.mission.geo import LocalFrame
 from autopilot.runtime.navigator import Navigator, mission_settings
 from autopilot.modes import Mode

@@ -10,7 +10,7 @@ import signal
 
 import pytest
 
-from autopilot.guidance import CircleGuidance
+from autopilot.guidance.legs import Arc
 from tests.hil_support import free_udp_port, stop
 from tests.test_hil import Bench
 
@@ -48,7 +48,7 @@ def test_the_circle_over_a_sensor_wire(tmp_path, case):
     try:
         start = bench.wait_active()
         t0 = start["guidance_t0_s"]
-        guidance = CircleGuidance(radius_m=10.0, speed_mps=0.2)
+        guidance = Arc.circle(radius_m=10.0, speed_mps=0.2)
         assert bench.truth.wait_for(lambda s: s["t_s"] >= t0 + 20.0, 60.0) is not None, bench.logs()
         errors = [math.hypot(s["eta"][0] - guidance.reference(s["t_s"] - t0).eta_d[0],
                              s["eta"][1] - guidance.reference(s["t_s"] - t0).eta_d[1])

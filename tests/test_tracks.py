@@ -13,7 +13,7 @@ from pyais import encode_dict
 
 from autopilot import ais_import, synthetic_river
 from autopilot.ais_import import read_ais_csv, read_ais_nmea, to_local_track
-from autopilot.tracks import (Track, TrackError, TrackReference, froude_scale, load_track_csv,
+from autopilot.guidance.track import (Track, TrackError, TrackReference, froude_scale, load_track_csv,
                               save_track_csv)
 
 REPO = Path(__file__).resolve().parents[1]

@@ -13,7 +13,7 @@ from autopilot.controllers import make_controller
 from autopilot.estimation.registry import ESTIMATORS, make_checked_estimator
 from autopilot.experiments.metrics import TrackingMetrics
 from autopilot.experiments.path_metrics import PathMetrics, PathProjector
-from autopilot.governor import GovernedGuidance, make_governor
+from autopilot.guidance.governor import GovernedGuidance, make_governor
 from autopilot.pipeline import ControlPipeline
 from autopilot.runtime.clock import SimulatedClock
 from autopilot.runtime.loop import FixedRateLoop, Task

@@ -9,7 +9,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Callable
 
-from autopilot.guidance import CircleGuidance, StationKeepingGuidance, TrackGuidance
+from autopilot.guidance.legs import Arc, Hold
 
 REPO_CONFIGS = Path(__file__).resolve().parents[2] / "configs"
 DEFAULT_RIVER_TRACK = REPO_CONFIGS / "river_synthetic_c70.csv"
@@ -32,27 +32,27 @@ class Experiment:
 
 def _circle(duration_s, _track):
     # Experiment I: a = 10 m, b = 0.2 m/s, eta(0) = [10, 0, 1.57], V(0) = 0.
-    return Setup(CircleGuidance(radius_m=10.0, speed_mps=0.2), (10.0, 0.0, 1.57), duration_s or 400.0)
+    return Setup(Arc.circle(radius_m=10.0, speed_mps=0.2), (10.0, 0.0, 1.57), duration_s or 400.0)
 
 
 def _station_keeping(duration_s, _track):
     # Experiment II: hold [0, 0, 1.57] in a current of [0.1, 0.1] m/s, starting on the spot.
-    return Setup(StationKeepingGuidance((0.0, 0.0, 1.57)), (0.0, 0.0, 1.57), duration_s or 400.0)
+    return Setup(Hold((0.0, 0.0, 1.57)), (0.0, 0.0, 1.57), duration_s or 400.0)
 
 
 def _station_keeping_heading_free(duration_s, _track):
     # Experiment II's station, but the bow may turn into the current (weathervaning).
-    return Setup(StationKeepingGuidance((0.0, 0.0, 1.57), heading_free=True), (0.0, 0.0, 1.57), duration_s or 400.0)
+    return Setup(Hold((0.0, 0.0, 1.57), heading_free=True), (0.0, 0.0, 1.57), duration_s or 400.0)
 
 
 def _river(duration_s, track_path):
-    from autopilot.tracks import TrackReference, load_track_csv
+    from autopilot.guidance.track import TrackReference, load_track_csv
 
     track = load_track_csv(track_path or DEFAULT_RIVER_TRACK)
     reference = TrackReference(track)
     eta_d, _ = reference.sample(float(track.t_s[0]))
     full = float(track.t_s[-1] - track.t_s[0])
-    return Setup(TrackGuidance(reference), tuple(float(x) for x in eta_d), duration_s or full)
+    return Setup(reference, tuple(float(x) for x in eta_d), duration_s or full)
 
 
 EXPERIMENTS: dict[str, Experiment] = {

@@ -47,7 +47,7 @@ from autopilot.estimation.registry import (
     estimator_for,
     make_checked_estimator,
 )
-from autopilot.governor import make_governor
+from autopilot.guidance.governor import make_governor
 from autopilot.mavlink.params import ParamStore, apply_stored
 from autopilot.messages import Reference
 from autopilot.mission.geo import LocalFrame

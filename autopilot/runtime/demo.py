@@ -23,7 +23,7 @@ from autopilot.config import load_config
 from autopilot.experiments.metrics import TrackingMetrics
 from autopilot.experiments.runner import Recording, run_closed_loop
 from autopilot.experiments.scenarios import EXPERIMENTS
-from autopilot.guidance import CircleGuidance
+from autopilot.guidance.legs import Arc
 from autopilot.mavlink.client import ClientError, GroundClient
 from autopilot.mission import items as mi
 from autopilot.mission.items import MissionItem
@@ -198,7 +198,7 @@ def _circle_start(watcher) -> float:
 
 
 def _errors(cfg, watcher, t0_s, arc_s):
-    guidance = CircleGuidance(radius_m=CIRCLE_RADIUS_M, speed_mps=CIRCLE_SPEED_MPS)
+    guidance = Arc.circle(radius_m=CIRCLE_RADIUS_M, speed_mps=CIRCLE_SPEED_MPS)
     rows = []
     for sample in watcher.truth:
         t = sample["t_s"] - t0_s

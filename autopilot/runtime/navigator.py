@@ -5,12 +5,12 @@
     CIRCLE        Experiment I's circle (radius 10 m, 0.2 m/s, clockwise around the local origin),
                   joined at the point nearest the vessel: from Experiment I's start pose it is
                   exactly the paper's reference
-    AUTO          the mission (autopilot.mission.executor), resumed at its current item
+    AUTO          the mission (autopilot.guidance.executor), resumed at its current item
     RTL           a mission of one NAV_RETURN_TO_LAUNCH: to home, then station keeping there
     GUIDED        station keeping until a target comes, then to the target and station keeping there
 
 Pure: the daemon passes the estimated state and the time. With a path-speed governor
-(autopilot/governor.py) every reference runs on its path time: beyond capacity the mode's
+(autopilot/guidance/governor.py) every reference runs on its path time: beyond capacity the mode's
 reference slows along its path, and the daemon reports the capacity after each tick.
 """
 from __future__ import annotations
@@ -18,12 +18,12 @@ from __future__ import annotations
 import math
 from dataclasses import replace
 
-from autopilot.governor import PathSpeedGovernor
+from autopilot.guidance.governor import PathSpeedGovernor
 from autopilot.messages import NavState, Reference
 from autopilot.mission import items as mi
-from autopilot.mission.executor import MissionExecutor, MissionSettings
+from autopilot.guidance.executor import MissionExecutor, MissionSettings
 from autopilot.mission.geo import LocalFrame
-from autopilot.mission.legs import Arc, Hold
+from autopilot.guidance.legs import Arc, Hold
 from autopilot.modes import Mode
 
 CIRCLE_RADIUS_M, CIRCLE_SPEED_MPS = 10.0, 0.2  # Experiment I

@@ -111,8 +111,8 @@ class Line:
 
 
 class Hold:
-    """Station keeping at pose for duration_s (like StationKeepingGuidance); heading_free lets
-    the controller weathervane."""
+    """Station keeping at pose for duration_s (for ever by default: experiment II); heading_free
+    holds the position and lets the controller turn the bow into the weather."""
 
     def __init__(self, pose, duration_s: float = math.inf, heading_free: bool = False, t0_s: float = 0.0):
         self.end_pose = _pose(pose)
@@ -130,7 +130,7 @@ class Hold:
 
 
 class Arc:
-    """A circle at speed_mps, like CircleGuidance: phase from north towards east,
+    """A circle at speed_mps: phase from north towards east,
     x = cx + R cos(phase), y = cy + R sin(phase); clockwise (as seen on a north-up chart) is
     increasing phase. The heading is the tangent atan2(y_dot, x_dot). Done after `turns` turns
     (fractional allowed, inf for ever)."""
@@ -146,10 +146,16 @@ class Arc:
             raise ValueError(f"turns must be >= 0, got {turns}")
         self.direction = 1.0 if clockwise else -1.0
         self.t0_s = float(t0_s)
-        # Same expression as CircleGuidance, so that the two agree to the last bit or two.
         self.rate_radps = self.speed_mps / self.radius_m
         self.duration_s = self.turns * 2.0 * math.pi / self.rate_radps
         self.end_pose = self._moving(self.duration_s).eta_d if math.isfinite(self.duration_s) else None
+
+    @classmethod
+    def circle(cls, radius_m: float, speed_mps: float, center_m=(0.0, 0.0)) -> Arc:
+        """Experiment I, eqs. (71)-(72): a circle of radius a (m) sailed at speed b (m/s) for ever,
+        from phase 0 at t = 0. The printed heading atan2(x_dot, y_dot) starts at 0 rad, not the
+        stated 1.57 rad; the tangent heading atan2(y_dot, x_dot) does, so that is used."""
+        return cls(center_m, radius_m, speed_mps, start_phase_rad=0.0, turns=math.inf)
 
     def _moving(self, tau_s: float, t_s: float = 0.0) -> Reference:
         phase = self.start_phase_rad + self.direction * (self.rate_radps * tau_s)

@@ -14,6 +14,8 @@ from typing import Iterable
 
 import numpy as np
 
+from autopilot.messages import Reference
+
 TRACK_COLUMNS = ("t_s", "x_n_m", "y_e_m")
 # Below this reference speed the heading of the velocity vector is numerical noise.
 HEADING_HOLD_SPEED_MPS = 1e-3
@@ -281,6 +283,11 @@ class TrackReference:
             ydd = 2.0 * y2 + s * (6.0 * y3 + s * (12.0 * y4 + s * 20.0 * y5))
             r = (xd * ydd - yd * xdd) / v2
         return (x, y, psi), (xd, yd, r)
+
+    def reference(self, t_s: float) -> Reference:
+        """Experiment III: the track followed along its schedule."""
+        eta_d, eta_d_dot = self.sample(t_s)
+        return Reference(t_s=t_s, eta_d=eta_d, eta_d_dot=eta_d_dot)
 
     def sample(self, t_s: float) -> tuple[np.ndarray, np.ndarray]:
         """Reference pose [x_n_m, y_e_m, psi_rad] and its rate [m/s, m/s, rad/s] at time t_s."""

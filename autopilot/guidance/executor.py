@@ -1,4 +1,4 @@
-"""AUTO mode: sail a MAVLink mission as a chain of legs (autopilot.mission.legs). Pure: no I/O,
+"""AUTO mode: sail a MAVLink mission as a chain of legs (autopilot.guidance.legs). Pure: no I/O,
 no clocks; the caller passes the estimated state and the time on every tick.
 
 Each item becomes a short queue of steps (legs to sail, a wait for arrival, an event) when it
@@ -35,7 +35,7 @@ import numpy as np
 from autopilot.messages import NavState, Reference
 from autopilot.mission import items as mi
 from autopilot.mission.geo import LocalFrame
-from autopilot.mission.legs import Arc, Hold, Line, Turn
+from autopilot.guidance.legs import Arc, Hold, Line, Turn
 from autopilot.model import wrap_angle
 
 DONE_ACTIONS = ("loiter", "hold")
