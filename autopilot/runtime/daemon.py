@@ -36,18 +36,18 @@ import numpy as np
 from autopilot import vehicle as v
 from autopilot.allocation import NonFiniteDemand
 from autopilot.battery import battery_reading
-from autopilot.controllers import ESTIMATORS, estimator_for, make_controller
-from autopilot.integrity import make_checked_estimator
+from autopilot.controllers import make_controller
+from autopilot.estimation.registry import ESTIMATORS, estimator_for, make_checked_estimator
+from autopilot.guidance.governor import make_governor
 from autopilot.mavlink.params import ParamStore, apply_stored
+from autopilot.messages import Reference
 from autopilot.mission.geo import LocalFrame
 from autopilot.mission.items import Limits
-from autopilot.messages import Reference
 from autopilot.mission.store import MissionStore
 from autopilot.modes import Mode, VehicleHealth
-from autopilot.governor import make_governor
 from autopilot.pipeline import ControlPipeline
-from autopilot.runtime.navigator import ManualMap, Navigator, OpenLoop, mission_settings
 from autopilot.runtime import commander as cmd
+from autopilot.guidance.navigator import ManualMap, Navigator, OpenLoop, mission_settings
 from autopilot.runtime.clock import MonotonicClock
 from autopilot.runtime.commander import Commander
 from autopilot.runtime.latency import SensorToCommandLatency

@@ -7,15 +7,15 @@
     CIRCLE        Experiment I's circle (radius 10 m, 0.2 m/s, clockwise around the local origin),
                   joined at the point nearest the vessel: from Experiment I's start pose it is
                   exactly the paper's reference
-    AUTO          the mission (autopilot.mission.executor), resumed at its current item
+    AUTO          the mission (autopilot.guidance.executor), resumed at its current item
     RTL           a mission of one NAV_RETURN_TO_LAUNCH: to home, then station keeping there
     GUIDED        station keeping until a target comes, then to the target and station keeping there
 
 The commander (autopilot/runtime/commander.py) decides which mode runs; the navigator enters it
 and calls its `update()` once a tick. Pure: the daemon passes the estimated state and the time.
-With a path-speed governor (autopilot/governor.py) every reference runs on its path time: beyond
-capacity the mode's reference slows along its path, and the daemon reports the capacity after
-each tick.
+With a path-speed governor (autopilot/guidance/governor.py) every reference runs on its path
+time: beyond capacity the mode's reference slows along its path, and the daemon reports the
+capacity after each tick.
 """
 from __future__ import annotations
 
@@ -25,12 +25,12 @@ from dataclasses import dataclass, replace
 import numpy as np
 
 from autopilot.allocation import PseudoInverseAllocator, saturate, thrust_to_shaft_speed
-from autopilot.governor import PathSpeedGovernor
+from autopilot.guidance.governor import PathSpeedGovernor
 from autopilot.messages import NavState, Reference
 from autopilot.mission import items as mi
-from autopilot.mission.executor import MissionExecutor, MissionSettings
+from autopilot.guidance.executor import MissionExecutor, MissionSettings
 from autopilot.mission.geo import LocalFrame
-from autopilot.mission.legs import Arc, Hold
+from autopilot.guidance.legs import Arc, Hold
 from autopilot.modes import Mode
 
 CIRCLE_RADIUS_M, CIRCLE_SPEED_MPS = 10.0, 0.2  # Experiment I
