@@ -1,12 +1,13 @@
-"""One full control tick of the daemon: `Daemon.control`, the body of its 100 Hz task, minus
-real I/O.
+"""One full control tick of the daemon: `Daemon.control`, the body of its 100 Hz task, on its
+in-process ports (simulator/inprocess.py): no socket, no free port, no thread.
 
-A real `Daemon` is built (its Zenoh session listens on a free loopback port nobody talks to)
-with `can.interface = virtual` and a simulated clock. Each tick the in-process plant's sensor
-samples and fresh esc.Status are put into the daemon's mailboxes as its receive threads
-would, then `control(now)` is timed: read mailboxes, supervise (failsafe assessment), fuse the
-fresh samples, estimate, guide, control, allocate, encode esc.RawCommand and hand the frame to
-python-can's virtual bus. The plant follows the daemon's command, so the loop is closed.
+A real `Daemon` is built on a simulated clock with the in-process plant, and the simulated ESCs on
+a python-can `virtual` bus. Each tick the plant steps by one period under the shaft speeds the
+ESCs decoded from the daemon's last esc.RawCommand, its sensor samples go through the daemon's
+intake checks into the mailboxes, the ESCs send esc.Status at 20 Hz; then `control(now)` is
+timed: read (take the ESCs' frames off the bus), supervise, fuse the fresh samples, estimate,
+command, guide, control, allocate, encode esc.RawCommand and hand it to the virtual bus. The
+world's part of the tick (plant, sensors, ESCs) is timed apart.
 """
 from __future__ import annotations
 
@@ -15,70 +16,58 @@ import tempfile
 import time
 
 from autopilot.config import load_config
-from autopilot.runtime.clock import SimulatedClock
-from autopilot.runtime.daemon import Daemon
 from benchmarks.common import Context, Figure, median, percentile
-from drivers.dronecan_codec import EscStatus
-from simulator.plant import Plant
-from simulator.sensors import SensorSuite
-from tests.hil_support import free_port
+from simulator.inprocess import InProcessVessel
 
 SECONDS = {"full": 120.0, "quick": 30.0, "smoke": 5.0}
 WARMUP_S = 2.0
 
 
 def tick_overrides() -> list[str]:
-    # No ground-station endpoint (the link's thread is not what is timed) and a state folder of
-    # its own, so no stored mission or parameters of the user's come in.
-    return [f"link.sensor_endpoint=tcp/127.0.0.1:{free_port()}",
-            f"link.telemetry_endpoint=tcp/127.0.0.1:{free_port()}",
-            "can.interface=virtual", "can.channel=bench-tick", "link.vessel_id=bench-tick",
-            "mavlink.endpoints=[]", f"storage.state_dir={tempfile.mkdtemp(prefix='bench-tick-')}"]
+    # A state folder of its own, so no stored mission or parameters of the user's come in.
+    return [f"storage.state_dir={tempfile.mkdtemp(prefix='bench-tick-')}"]
 
 
-def run_ticks(seconds: float, extra=(), on_tick=None) -> tuple[list[float], Daemon]:
+def run_ticks(seconds: float, extra=(), on_tick=None, world_us=None):
     """Closed-loop ticks through a real Daemon's control(); returns (tick durations in us, the daemon).
-    `extra`: more --set overrides; `on_tick(daemon)` runs after each tick (a test's probe)."""
+    `extra`: more --set overrides; `on_tick(daemon)` runs after each tick (a test's probe);
+    `world_us`: a list that gets the plant's, sensors' and ESCs' part of each tick."""
     cfg = load_config(overrides=[*tick_overrides(), *extra])
-    clock = SimulatedClock(100.0)
     logging.getLogger("autopilot").setLevel(logging.WARNING)
-    daemon = Daemon(cfg, clock=clock, guidance="circle")
-    plant, sensors = Plant(cfg, eta0=cfg.simulator.initial_pose), SensorSuite(cfg.sensors)
-    dt_s = daemon.dt_s
+    vessel = InProcessVessel(cfg, guidance="circle", ground=False)
+    daemon, clock, dt_s = vessel.daemon, vessel.clock, vessel.dt_s
     perf = time.perf_counter
     durations_us = []
     try:
         for k in range(int(round(seconds / dt_s))):
             now_s = clock.now_s()
-            fix, heading = sensors.sample(plant.t_s, plant.state[:3])
-            if fix is not None:
-                daemon.mailboxes["position"].put(type(fix)(now_s, fix.x_n_m, fix.y_e_m), now_s)
-            if heading is not None:
-                daemon.mailboxes["heading"].put(type(heading)(now_s, heading.psi_rad), now_s)
-            if k % 5 == 0:  # esc.Status at 20 Hz, as the ESCs send it
-                for i, mailbox in enumerate(daemon.driver.esc_status):
-                    mailbox.put(EscStatus(0, 12.0, 0.0, 293.15, 0, 0, i), now_s)
             start = perf()
+            vessel.world(now_s)
+            middle = perf()
             daemon.control(now_s)
-            elapsed_us = (perf() - start) * 1e6
+            end = perf()
             if k * dt_s >= WARMUP_S:
-                durations_us.append(elapsed_us)
+                durations_us.append((end - middle) * 1e6)
+                if world_us is not None:
+                    world_us.append((middle - start) * 1e6)
             if on_tick is not None:
                 on_tick(daemon)
-            plant.command(daemon._last["n_rps"])
-            plant.step(dt_s)
             clock.advance(dt_s)
     finally:
-        daemon.close()
+        vessel.close()
     return durations_us, daemon
 
 
 def run(ctx: Context) -> list[Figure]:
-    durations_us, daemon = run_ticks(SECONDS[ctx.mode])
+    world_us: list[float] = []
+    durations_us, daemon = run_ticks(SECONDS[ctx.mode], world_us=world_us)
     assert daemon.state == "active", f"the daemon never became active (state {daemon.state})"
     n = len(durations_us)
-    how = (f"Daemon.control() with a virtual CAN bus: supervise, estimate, guide, control, encode and send "
-           f"esc.RawCommand; {n} closed-loop ticks at 100 Hz")
+    how = (f"Daemon.control() on its in-process ports (virtual CAN bus, simulated ESCs): read, supervise, "
+           f"estimate, command, guide, control, encode and send esc.RawCommand; {n} closed-loop ticks at 100 Hz")
     return [Figure("tick_us_median", median(durations_us), "us", f"median of {how}"),
             Figure("tick_us_p99", percentile(durations_us, 0.99), "us", "99th percentile of the same ticks"),
-            Figure("tick_us_max", max(durations_us), "us", "largest of the same ticks (a preemption shows here)")]
+            Figure("tick_us_max", max(durations_us), "us", "largest of the same ticks (a preemption shows here)"),
+            Figure("tick_world_us_median", median(world_us), "us",
+                   "median of the in-process world's part of the same ticks: the ESCs take the command, "
+                   "the plant steps (RK4), the sensors are offered to the intake, esc.Status at 20 Hz")]

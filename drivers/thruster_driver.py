@@ -102,12 +102,22 @@ class ThrusterDriver:
                 self.last_error = str(exc)
                 self._stop.wait(0.05)  # no busy loop should an error repeat
                 continue
-            if msg is None:
-                continue
-            self.frames_rx += 1
-            decoded = self.reassembler.feed(msg.arbitration_id, bytes(msg.data), msg.is_extended_id, self.clock.now_s())
-            if decoded is None:
-                continue
+            if msg is not None:
+                self._frame(msg)
+
+    def receive_pending(self, now_s: float | None = None) -> int:
+        """Take every frame already waiting on the bus, on the caller's thread, without blocking
+        (in-process, instead of the receive thread); how many there were."""
+        n = 0
+        while (msg := self.bus.recv(timeout=0.0)) is not None:
+            self._frame(msg)
+            n += 1
+        return n
+
+    def _frame(self, msg) -> None:
+        self.frames_rx += 1
+        decoded = self.reassembler.feed(msg.arbitration_id, bytes(msg.data), msg.is_extended_id, self.clock.now_s())
+        if decoded is not None:
             self._take(decoded, self.clock.now_s())
 
     def _take(self, decoded, now_s: float) -> None:

@@ -1,11 +1,20 @@
 """`autopilot run`: the onboard daemon.
 
-One fixed-rate loop (autopilot/runtime/loop.py) runs the schedule table below. Sensor samples
-arrive on Zenoh and ESC status on CAN, each into a latest-value mailbox on its own thread; the
-ground-station link (autopilot/mavlink/server.py) runs on a thread of its own and queues requests
-(arm, mode, mission, parameters, targets) that the control task applies between ticks. The control
-task reads the mailboxes, supervises, estimates, and, armed in a mode with a reference, runs
-guide -> control and writes esc.RawCommand; otherwise it commands zero. States:
+One fixed-rate loop (autopilot/runtime/loop.py) runs the schedule table below. The daemon is
+given its ports (autopilot/runtime/ports.py): on the vessel and in hardware-in-the-loop sensor
+samples arrive on Zenoh (or a serial, UDP or CAN wire) and ESC status on CAN, each into a
+latest-value mailbox on its own thread, and the ground-station link (autopilot/mavlink/server.py)
+runs on a thread of its own and queues requests (arm, mode, mission, parameters, targets); in
+process (simulator/inprocess.py) the plant, the simulated ESCs on a virtual CAN bus and a
+ground-station queue stand in, on the simulated clock. Each control tick is read -> update -> write:
+
+    read     the ports, the mailboxes; supervise (runtime/supervisor.py), estimate
+    update   the commander (runtime/commander.py: arming, modes, failsafes, fault episodes)
+             decides; the running mode's update() (guidance/navigator.py) gives a reference for
+             the controller, MANUAL's open-loop command, or nothing
+    write    the thrusters, once: esc.RawCommand of the shaft speeds, or of zeros
+
+States:
 
     waiting  no fresh position and heading yet: thrusters at zero
     active   estimating (and controlling when armed)
@@ -14,16 +23,14 @@ guide -> control and writes esc.RawCommand; otherwise it commands zero. States:
              gates for failsafe.estimate_timeout_s, or an inconsistent state): FS_EKF_ACTION,
              station keeping on dead reckoning for failsafe.dead_reckon_s, or zero thrust
 
-Modes and arming are autopilot/modes.py's (ArduPilot Rover's numbers). A CAN send failure (the bus
-refused a frame, e.g. its interface is down) is a fault episode of its own, "can: send failed",
-reported while it lasts (log, telemetry `faults`, the report's `faults`, STATUSTEXT); it ends at
-the next frame the bus takes.
+A CAN send failure (the bus refused a frame, e.g. its interface is down) is a fault episode of
+its own, "can: send failed", reported while it lasts (log, telemetry `faults`, the report's
+`faults`, STATUSTEXT); it ends at the next frame the bus takes.
 """
 from __future__ import annotations
 
 import logging
 import math
-import os
 import sys
 import threading
 import time
@@ -53,17 +60,13 @@ from autopilot.runtime.commander import Commander
 from autopilot.runtime.latency import SensorToCommandLatency
 from autopilot.runtime.loop import FixedRateLoop, SampleTrigger, Task, divisor_rate
 from autopilot.runtime.mailbox import Mailbox
+from autopilot.runtime.ports import socket_ports
 from autopilot.runtime.process import remove_orphaned_temporaries
 from autopilot.runtime.sdnotify import SystemdNotifier
 from autopilot.runtime.supervisor import assess
-from drivers.can_bus import open_bus
-from drivers.dronecan_sensors import open_can_sensors
 from drivers.sensor_intake import SampleIntake
-from drivers.sensor_link import Publisher, SensorSubscriber
-from drivers.sensor_sources import open_wire_source, sensor_timeouts_s, zenoh_sensors
+from drivers.sensor_sources import sensor_timeouts_s
 from drivers.thruster_driver import FAULTED as DRIVER_FAULTED
-from drivers.thruster_driver import ThrusterDriver
-from drivers.zenoh_session import open_session
 
 log = logging.getLogger("autopilot")
 
@@ -73,7 +76,6 @@ CAN_FAULT, CONTROL_FAULT = cmd.CAN_FAULT, cmd.CONTROL_FAULT
 
 
 STATE_FILES = ("mission.json", "params.json", "signing.json")
-LINK_SWITCH_INTERVAL_S = 0.0005
 START_MODES = {"hold": None, "station_keeping": Mode.LOITER, "circle": Mode.CIRCLE}
 _LOG_LEVEL = {0: logging.CRITICAL, 1: logging.CRITICAL, 2: logging.ERROR, 3: logging.ERROR, 4: logging.WARNING}
 
@@ -83,7 +85,8 @@ def state_dir(cfg) -> Path:
 
 
 class Daemon:
-    def __init__(self, cfg, clock=None, guidance: str | None = None):
+    def __init__(self, cfg, clock=None, guidance: str | None = None, ports=None):
+        """ports: a factory, called with the daemon, that returns its Ports (default: sockets)."""
         for name in STATE_FILES:  # a kill during a save leaves its temporary file behind
             remove_orphaned_temporaries(state_dir(cfg) / name)
         self.params_store = ParamStore(state_dir(cfg))
@@ -120,7 +123,7 @@ class Daemon:
         self.mission_store = MissionStore(state_dir(cfg))
         self.navigator = Navigator(self.frame, mission_settings(cfg), make_governor(cfg), stick_map=ManualMap(cfg))
         # Loaded through the upload's checks: a mission an upload would refuse is set aside.
-        self.navigator.mission, mission_problem = self.mission_store.load_checked(self._limits(), self.frame.distance_m)
+        self.navigator.mission, mission_problem = self.mission_store.load_checked(self.limits(), self.frame.distance_m)
         self.reached: deque[int] = deque(maxlen=1000)  # mission items reached, in order (the latest 1000)
         self._battery = None  # this tick's BatteryReading (None: unknown)
         self._health = VehicleHealth(sensors_fresh=False, escs_alive=False)
@@ -129,26 +132,12 @@ class Daemon:
         self.requests, self.events = v.Inbox(), v.Inbox()
         if mission_problem:
             self._say(4, mission_problem)
-        # The ground link first: a bad endpoint or signing key fails here with a clear error,
-        # before Zenoh and CAN threads exist that would keep a failed start from exiting.
-        self.ground = self._open_ground_link() if cfg.mavlink.endpoints else None
-        self.session = self.subscriber = self.telemetry = self.driver = self.wire = self.can_sensors = None
-        try:
-            self.session = open_session(connect=[cfg.link.sensor_endpoint], listen=[cfg.link.telemetry_endpoint])
-            self.subscriber = SensorSubscriber(self.session, cfg.link.vessel_id, self.intake,
-                                               max_payload_bytes=cfg.link.max_payload_bytes,
-                                               sensors=zenoh_sensors(cfg))
-            self.wire = open_wire_source(cfg, self.frame, self.intake, self.clock)
-            self.can_sensors = open_can_sensors(cfg, self.frame, self.intake, self.clock)  # a CAN GNSS/compass
-            self.telemetry = Publisher(self.session, cfg.link.vessel_id)
-            self.driver = ThrusterDriver(open_bus(cfg.can, role="autopilot"), cfg.can.node_id, cfg.esc.indices,
-                                         cfg.esc.full_scale_rps, self.clock, esc_node_ids=cfg.esc.node_ids,
-                                         battery_node_id=cfg.esc.battery_node_id,
-                                         on_sensor=None if self.can_sensors is None else self.can_sensors.take)
-        except BaseException:
-            # Whatever opened must close, or its threads keep a failed start from exiting.
-            self.close()
-            raise
+        # The ports: sensors, thrusters, ground link (sockets by default; in-process ones in
+        # simulator/inprocess.py). A factory that fails closes what it opened.
+        self.ports = (ports or socket_ports)(self)
+        p = self.ports
+        self.driver, self.telemetry, self.ground = p.driver, p.telemetry, p.ground
+        self.wire, self.can_sensors = p.wire, p.can_sensors
         if self.navigator.mission:
             log.info("stored mission: %d items (%s)", len(self.navigator.mission), self.mission_store.path)
 
@@ -159,53 +148,11 @@ class Daemon:
     warnings = property(lambda self: self.commander.warnings)
     mode_log = property(lambda self: self.commander.mode_log)
 
-    def _limits(self) -> Limits:
+    def limits(self) -> Limits:
         mc = self.cfg.mission
         return Limits(mc.max_items, mc.max_range_m, mc.max_speed_mps)
 
-    def _open_ground_link(self):
-        from autopilot.mavlink.link import MavlinkLink, RxBudget, load_signing_key
-        from autopilot.mavlink.mission_protocol import MissionServer
-        from autopilot.mavlink.params import ParamServer
-        from autopilot.mavlink.server import GroundLink
-        from autopilot.mavlink.signing import SigningStore
-
-        m = self.cfg.mavlink
-        # A busy link thread keeps the interpreter until the switch interval (5 ms by default) when
-        # the loop wakes: under a flood that was the loop's lateness. 0.5 ms bounds that wait.
-        sys.setswitchinterval(LINK_SWITCH_INTERVAL_S)
-        key = load_signing_key(os.path.expanduser(m.signing_key_file)) if m.signing_key_file else None
-        signing_store = SigningStore(state_dir(self.cfg)) if key else None
-        link = MavlinkLink(list(m.endpoints), m.system_id, m.component_id, signing_key=key,
-                           signing_streams=signing_store.load() if signing_store else None,
-                           rx_budget=RxBudget(m.peer_rx_per_s, m.rx_total_per_s), gcs_system_id=m.gcs_system_id)
-        mc = self.cfg.mission
-        mission = MissionServer(self.navigator.mission, self._limits(),
-                                save=self.mission_store.save, distance_m=self.frame.distance_m,
-                                home_item=self._home_item, on_change=lambda items: self.requests.put(v.NewMission(tuple(items))),
-                                item_timeout_s=mc.item_timeout_s, retries=mc.item_retries)
-        params = ParamServer(self.cfg, self.params_store.load(), save=self.params_store.save,
-                             on_change=lambda cfg, key: self.requests.put(v.NewConfig(cfg, key)))
-        log.info("MAVLink: system %d component %d, %s%s", m.system_id, m.component_id, ", ".join(m.endpoints),
-                 ", signing on" if key else "")
-        ground = GroundLink(self.cfg, link, self.frame, mission, params, self.snapshots, self.requests,
-                            self.events, self.clock, signing_store=signing_store)
-        ground.external_nav = self._external_nav(key is not None)
-        return ground
-
-    def _external_nav(self, signing: bool):
-        """Position and heading from MAVLink (motion capture, a companion computer), where configured."""
-        sensors = tuple(s for s, source in (("position", self.cfg.gnss.source), ("heading", self.cfg.heading.source))
-                        if source == "mavlink")
-        if not sensors:
-            return None
-        from autopilot.mavlink.external_nav import ExternalNavDecoder, ExternalNavSource
-
-        decoder = ExternalNavDecoder(self.frame, delay_s=self.cfg.gnss.delay_s)
-        return ExternalNavSource(decoder, self.intake, sensors, system_id=self.cfg.gnss.mavlink_system_id,
-                                 signing=signing)
-
-    def _home_item(self):
+    def home_item(self):
         home = self.navigator.home_xy
         if home is None:
             return None
@@ -216,6 +163,10 @@ class Daemon:
 
     # -- the control task --------------------------------------------------------------------
     def control(self, now_s: float) -> None:
+        """One tick: read (ports, mailboxes, supervise, estimate) -> update (commander, the mode's
+        update(), controller) -> write (the thrusters, once)."""
+        if self.ports.read is not None:
+            self.ports.read(now_s)
         self._note_can(now_s)
         samples = {name: self.mailboxes[name].get() for name in SENSORS}
         health = assess(now_s, samples, self.driver.status_times(), sensor_timeout_s=self.sensor_timeout_s,
@@ -526,7 +477,7 @@ class Daemon:
             "faults": self._current_faults(),
             "warnings": sorted(self.warnings), "beyond_capacity": self.commander.capacity_since_s is not None,
             "sensor_samples_rx": self.intake.samples_received,
-            "sensor_samples_malformed": self.subscriber.malformed,
+            "sensor_samples_malformed": self.ports.malformed,
             "sensor_samples_rejected": self.intake.rejected_by_kind(),
             "sensor_wire": self._wire_counters(), "can_sensors": self._can_sensor_counters(),
             "estimator": self._estimator_summary(now_s), "can_frames_rx": self.driver.frames_rx,
@@ -565,12 +516,12 @@ class Daemon:
         log.info("state %s | ticks %s overruns %s lateness p99 %.3f ms | CAN tx %d rx %d bad %d | sensor samples %d bad %d",
                  self.state, stats.get("ticks"), stats.get("overruns"), stats.get("lateness_ms_p99", math.nan),
                  self.driver.frames_tx, self.driver.frames_rx, self.driver.bad_frames,
-                 self.intake.samples_received, self.subscriber.malformed)
+                 self.intake.samples_received, self.ports.malformed)
 
     # -- lifecycle ---------------------------------------------------------------------------
     def schedule(self) -> list[Task]:
         rate = self.cfg.loop.rate_hz
-        tasks = [Task("control", rate, 0.5 * self.dt_s, self.control),
+        tasks = [*self.ports.tasks, Task("control", rate, 0.5 * self.dt_s, self.control),
                  Task("telemetry", divisor_rate(self.cfg.autopilot.telemetry_rate_hz, rate), 0.002, self.publish_telemetry),
                  Task("status_log", divisor_rate(1.0 / self.cfg.autopilot.status_log_period_s, rate), 0.002,
                       self.status_line)]
@@ -582,11 +533,7 @@ class Daemon:
         return tasks
 
     def run(self, stop_event: threading.Event, duration_s: float | None = None) -> dict:
-        self.driver.start()
-        if self.wire is not None:
-            self.wire.start()
-        if self.ground is not None:
-            self.ground.start()
+        self.ports.start()
         self.loop = FixedRateLoop(self.clock, self.cfg.loop.rate_hz, self.schedule(), stop_event=stop_event,
                                   trigger=self.sample_trigger,
                                   trigger_window_s=self.cfg.loop.sample_trigger_window / self.cfg.loop.rate_hz,
@@ -623,7 +570,7 @@ class Daemon:
             "esc_foreign_status": {str(node): n for node, n in dict(self.driver.foreign_esc_status).items()},
             "battery_foreign_info": {str(node): n for node, n in dict(self.driver.foreign_battery_info).items()},
             "can_send_errors": self.driver.send_errors, "sensor_samples_rx": self.intake.samples_received,
-            "sensor_samples_malformed": self.subscriber.malformed,
+            "sensor_samples_malformed": self.ports.malformed,
             "sensor_samples_rejected": self.intake.rejected_by_kind(),
             "sensor_source": self.cfg.gnss.source, "heading_source": self.cfg.heading.source,
             "sensor_wire": self._wire_counters(), "can_sensors": self._can_sensor_counters(),
@@ -649,9 +596,5 @@ class Daemon:
                 "battery_failsafe": self.commander.battery_failsafe.triggered}
 
     def close(self) -> None:
-        """Close whatever is open (also a half-opened start)."""
-        for part in (self.wire, self.can_sensors, self.subscriber, self.telemetry, self.driver, self.session):
-            if part is not None:
-                part.close()
-        if self.ground is not None:
-            self.ground.link.close()
+        """Close the ports (whatever is open)."""
+        self.ports.close()

@@ -1,0 +1,245 @@
+"""The vessel in-process: the daemon's ports without sockets or threads, on the simulated clock.
+
+    sensors     the plant (simulator/plant.py) sampled by simulator/sensors.py, each sample offered
+                to the daemon's own SampleIntake (its checks: finite, not too old, not in the
+                future, in order), as its receive threads would
+    thrusters   the daemon's ThrusterDriver on a python-can `virtual` bus; on the other end the
+                simulated ESCs (simulator/esc.py) decode its real DroneCAN esc.RawCommand frames,
+                drive the plant's shaft speeds, stop after esc.command_timeout_s without commands,
+                and answer with esc.Status at 20 Hz (the simulated battery's voltage)
+    ground      an in-process ground station: requests into the daemon's queue, the daemon's
+                events kept (the latest `max_events`), GCS heartbeats by `heartbeat(t_s)`
+
+`InProcessVessel(cfg, guidance=...)` builds a real `Daemon` on these ports. The plant is a task of
+the daemon's own loop, first in its table: each tick it lets the ESCs take the last command,
+steps the plant by one period, and offers the sensor samples due; then the daemon's control task
+reads, updates and writes. Run it with `vessel.run(seconds)` (the daemon's real `FixedRateLoop`
+and schedule table) or tick by tick with `vessel.tick()`. Nothing here sleeps or binds a socket.
+
+Fault hooks (for tests and `autopilot soak`): `position(t_s, fix)` and `heading(t_s, sample)` may
+replace or drop (None) a sample; `esc_silent` (set of thruster indices whose esc.Status stops),
+`esc_dead` (thrusters whose ESC stops driving its motor too), `bus.off` (every send fails, as on
+a CAN bus-off or an interface that is down).
+"""
+from __future__ import annotations
+
+import itertools
+import math
+from collections import deque
+
+import can
+import numpy as np
+
+from autopilot.config import with_values
+from autopilot.messages import HeadingSample, PositionFix
+from autopilot.runtime.clock import SimulatedClock
+from autopilot.runtime.daemon import Daemon
+from autopilot.runtime.loop import Task
+from autopilot.runtime.ports import Ports
+from drivers.thruster_driver import ThrusterDriver
+from simulator.battery import Battery
+from simulator.esc import EscBank
+from simulator.plant import Plant
+from simulator.sensors import SensorSuite
+
+ESC_STATUS_RATE_HZ = 20.0
+_channels = itertools.count()
+
+
+class SwitchableBus:
+    """A python-can bus whose sends can be made to fail (`off`), as SocketCAN's do while the
+    interface is down or the controller is bus-off: CanOperationError, frames not delivered."""
+
+    def __init__(self, bus: can.BusABC):
+        self.bus = bus
+        self.off = False
+
+    def send(self, msg: can.Message, timeout: float | None = None) -> None:
+        if self.off:
+            raise can.CanOperationError("Failed to transmit: Network is down")
+        self.bus.send(msg, timeout)
+
+    def recv(self, timeout: float | None = None):
+        return self.bus.recv(timeout)
+
+    def shutdown(self) -> None:
+        self.bus.shutdown()
+
+
+class InProcessGround:
+    """A ground station in the same process: it puts requests straight into the daemon's queue
+    and keeps the events the daemon says (STATUSTEXT, items reached)."""
+
+    def __init__(self, daemon, max_events: int = 1000):
+        self.requests, self._events = daemon.requests, daemon.events
+        self.gcs_last_heard_s: float | None = None  # what the daemon's GCS failsafe reads
+        self.events: deque = deque(maxlen=max_events)
+        self.requests_sent = 0
+        self.external_nav = None  # no MAVLink position source in process
+
+    def heartbeat(self, t_s: float) -> None:
+        self.gcs_last_heard_s = t_s
+
+    def send(self, request) -> None:
+        self.requests.put(request)
+        self.requests_sent += 1
+
+    def take_events(self) -> list:
+        """The daemon's events since the last call (also kept in `events`)."""
+        new = self._events.drain()
+        self.events.extend(new)
+        return new
+
+    def texts(self) -> list[str]:
+        self.take_events()
+        return [e.text for e in self.events if hasattr(e, "text")]
+
+    def start(self) -> None: ...
+
+    def stop(self) -> None: ...
+
+    def close(self) -> None: ...
+
+    def update_params(self, cfg) -> None: ...
+
+    def params_in_use(self) -> dict:
+        return {}
+
+    def counters(self) -> dict:
+        return {"requests": self.requests_sent, "events": len(self.events)}
+
+
+class LatestTelemetry:
+    """Telemetry kept as the latest payload per key, instead of a Zenoh publisher."""
+
+    def __init__(self):
+        self.latest: dict[str, dict] = {}
+
+    def put(self, key: str, payload: dict) -> None:
+        self.latest[key] = payload
+
+    def close(self) -> None: ...
+
+
+def inprocess_config(cfg, channel: str | None = None):
+    """The configuration the in-process vessel runs: its own virtual CAN channel, no MAVLink
+    endpoint, and ticks on the grid (the simulated clock has no arrival to start a tick early on)."""
+    return with_values(cfg, {"can.interface": "virtual",
+                             "can.channel": channel or f"inprocess-{next(_channels)}",
+                             "mavlink.endpoints": [], "loop.sample_trigger_window": 0.0}, source="in-process")
+
+
+class InProcessVessel:
+    def __init__(self, cfg, guidance: str | None = None, *, ground: bool = True, clock=None, eta0=None,
+                 start_s: float = 100.0):
+        self.cfg = cfg = inprocess_config(cfg)
+        self.clock = clock or SimulatedClock(start_s)
+        self.plant = Plant(cfg, eta0=cfg.simulator.initial_pose if eta0 is None else eta0)
+        self.sensors = SensorSuite(cfg.sensors)
+        sc = cfg.simulator
+        self.battery = Battery(sc.battery_capacity_ah, sc.battery_full_v, sc.battery_empty_v, sc.battery_resistance_ohm)
+        self.escs = EscBank(cfg.esc, cfg.thrusters.names, self.clock)
+        self.esc_bus = can.Bus(interface="virtual", channel=cfg.can.channel, receive_own_messages=False)
+        self.bus: SwitchableBus | None = None
+        self.position = self.heading = None  # sample hooks: (t_s, sample) -> sample or None
+        self.esc_silent: set[int] = set()
+        self.esc_dead: set[int] = set()
+        self.on_tick = None  # called with the vessel after the plant's part of each tick (a probe)
+        self._with_ground = ground
+        self._status_every = max(1, round(cfg.loop.rate_hz / ESC_STATUS_RATE_HZ))
+        self._k = 0
+        self._stepped = False
+        self.dt_s = 1.0 / cfg.loop.rate_hz
+        try:
+            self.daemon = Daemon(cfg, clock=self.clock, guidance=guidance, ports=self.ports)
+        except BaseException:
+            self.esc_bus.shutdown()
+            raise
+        self.ground: InProcessGround | None = self.daemon.ground
+
+    # -- the ports ---------------------------------------------------------------------------
+    def ports(self, daemon) -> Ports:
+        cfg = daemon.cfg
+        self.bus = SwitchableBus(can.Bus(interface="virtual", channel=cfg.can.channel, receive_own_messages=False))
+        driver = ThrusterDriver(self.bus, cfg.can.node_id, cfg.esc.indices, cfg.esc.full_scale_rps, daemon.clock,
+                                esc_node_ids=cfg.esc.node_ids, battery_node_id=cfg.esc.battery_node_id)
+        return Ports(driver=driver, telemetry=LatestTelemetry(),
+                     ground=InProcessGround(daemon) if self._with_ground else None,
+                     read=lambda now_s: driver.receive_pending(), threads=False,
+                     tasks=[Task("plant", cfg.loop.rate_hz, math.inf, self.world)])
+
+    # -- the world's part of a tick ----------------------------------------------------------
+    def world(self, now_s: float) -> None:
+        """The ESCs take the daemon's last command, the plant steps one period, the sensors due
+        are offered to the daemon, and the ESCs report (20 Hz)."""
+        if self._stepped:
+            while (msg := self.esc_bus.recv(timeout=0.0)) is not None:
+                self.escs.on_frame(msg.arbitration_id, bytes(msg.data), msg.is_extended_id)
+            targets = self.escs.shaft_targets()
+            for i in self.esc_dead:
+                targets[i] = 0.0
+            self.plant.command(targets)
+            self.plant.step(self.dt_s)
+        self._stepped = True
+        intake = self.daemon.intake
+        fix, heading = self.sensors.sample(self.plant.t_s, self.plant.state[:3])
+        if fix is not None:
+            fix = PositionFix(now_s, fix.x_n_m, fix.y_e_m)
+            fix = self.position(now_s, fix) if self.position else fix
+            if fix is not None:
+                intake.offer("position", fix)
+        if heading is not None:
+            heading = HeadingSample(now_s, heading.psi_rad)
+            heading = self.heading(now_s, heading) if self.heading else heading
+            if heading is not None:
+                intake.offer("heading", heading)
+        if self._k % self._status_every == 0:
+            self._esc_status(now_s)
+        self._k += 1
+        if self.on_tick is not None:
+            self.on_tick(self)
+
+    def _esc_status(self, now_s: float) -> None:
+        thrust_n = self.plant.thrust_n()
+        self.battery.draw(sum(self.escs.currents_a(thrust_n)), self._status_every * self.dt_s)
+        frames = self.escs.status_frames(self.plant.thrusters.n_rps, thrust_n, self.battery.voltage_v)
+        per_esc = len(frames) // len(self.escs.names)
+        for i in range(len(self.escs.names)):
+            if i in self.esc_silent or i in self.esc_dead:
+                continue
+            for arbitration_id, data in frames[i * per_esc:(i + 1) * per_esc]:
+                self.esc_bus.send(can.Message(arbitration_id=arbitration_id, data=data, is_extended_id=True))
+
+    # -- running -----------------------------------------------------------------------------
+    def tick(self) -> None:
+        """One tick by hand: the world, then the daemon's control task."""
+        now_s = self.clock.now_s()
+        self.world(now_s)
+        self.daemon.control(now_s)
+        self.clock.advance(self.dt_s)
+
+    def run(self, seconds: float, each=None) -> None:
+        """Tick for `seconds` of simulated time; `each(vessel)` after every tick."""
+        for _ in range(int(round(seconds / self.dt_s))):
+            self.tick()
+            if each is not None:
+                each(self)
+
+    @property
+    def n_cmd_rps(self) -> np.ndarray:
+        """What the daemon commanded last."""
+        return self.daemon._last["n_rps"]
+
+    @property
+    def true_xy(self) -> tuple[float, float]:
+        return float(self.plant.state[0]), float(self.plant.state[1])
+
+    def distance_from(self, xy) -> float:
+        x, y = self.true_xy
+        return math.hypot(x - xy[0], y - xy[1])
+
+    def close(self) -> None:
+        try:
+            self.daemon.close()
+        finally:
+            self.esc_bus.shutdown()
