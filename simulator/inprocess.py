@@ -173,8 +173,7 @@ class InProcessVessel:
         """The ESCs take the daemon's last command, the plant steps one period, the sensors due
         are offered to the daemon, and the ESCs report (20 Hz)."""
         if self._stepped:
-            while (msg := self.esc_bus.recv(timeout=0.0)) is not None:
-                self.escs.on_frame(msg.arbitration_id, bytes(msg.data), msg.is_extended_id)
+            self.deliver()
             targets = self.escs.shaft_targets()
             for i in self.esc_dead:
                 targets[i] = 0.0
@@ -198,6 +197,14 @@ class InProcessVessel:
         self._k += 1
         if self.on_tick is not None:
             self.on_tick(self)
+
+    def deliver(self) -> int:
+        """The ESCs take every frame the daemon sent since the last call; how many there were."""
+        n = 0
+        while (msg := self.esc_bus.recv(timeout=0.0)) is not None:
+            self.escs.on_frame(msg.arbitration_id, bytes(msg.data), msg.is_extended_id)
+            n += 1
+        return n
 
     def _esc_status(self, now_s: float) -> None:
         thrust_n = self.plant.thrust_n()
