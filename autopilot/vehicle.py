@@ -106,6 +106,14 @@ class GuidedTarget:
 
 
 @dataclass(frozen=True)
+class GuidedReference:
+    """GUIDED: follow this time-parametrised reference (`reference(t_s)`, optionally
+    `observe(nav, t_s)`), from a caller in the same process (the experiment runner)."""
+
+    reference: object
+
+
+@dataclass(frozen=True)
 class ChangeSpeed:
     speed_mps: float
 

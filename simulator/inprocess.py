@@ -26,12 +26,12 @@ from __future__ import annotations
 import itertools
 import math
 from collections import deque
+from dataclasses import replace
 
 import can
 import numpy as np
 
 from autopilot.config import with_values
-from autopilot.messages import HeadingSample, PositionFix
 from autopilot.runtime.clock import SimulatedClock
 from autopilot.runtime.daemon import Daemon
 from autopilot.runtime.loop import Task
@@ -149,6 +149,8 @@ class InProcessVessel:
         self._status_every = max(1, round(cfg.loop.rate_hz / ESC_STATUS_RATE_HZ))
         self._k = 0
         self._stepped = False
+        self._t0_s: float | None = None  # tick() keeps the loop's grid from here
+        self._ticks = 0
         self.dt_s = 1.0 / cfg.loop.rate_hz
         try:
             self.daemon = Daemon(cfg, clock=self.clock, guidance=guidance, ports=self.ports)
@@ -181,14 +183,16 @@ class InProcessVessel:
             self.plant.step(self.dt_s)
         self._stepped = True
         intake = self.daemon.intake
-        fix, heading = self.sensors.sample(self.plant.t_s, self.plant.state[:3])
+        # The plant's time on the loop's grid (k / rate): its own sum of steps drifts by ~1e-10 s
+        # over hours, enough to make a sensor's schedule fire twice.
+        fix, heading = self.sensors.sample(self._k / self.cfg.loop.rate_hz, self.plant.state[:3])
         if fix is not None:
-            fix = PositionFix(now_s, fix.x_n_m, fix.y_e_m)
+            fix = replace(fix, t_s=now_s)  # stamped on arrival, as a receive thread would
             fix = self.position(now_s, fix) if self.position else fix
             if fix is not None:
                 intake.offer("position", fix)
         if heading is not None:
-            heading = HeadingSample(now_s, heading.psi_rad)
+            heading = replace(heading, t_s=now_s)
             heading = self.heading(now_s, heading) if self.heading else heading
             if heading is not None:
                 intake.offer("heading", heading)
@@ -220,10 +224,13 @@ class InProcessVessel:
     # -- running -----------------------------------------------------------------------------
     def tick(self) -> None:
         """One tick by hand: the world, then the daemon's control task."""
+        if self._t0_s is None:
+            self._t0_s, self._ticks = self.clock.now_s(), 0
         now_s = self.clock.now_s()
         self.world(now_s)
         self.daemon.control(now_s)
-        self.clock.advance(self.dt_s)
+        self._ticks += 1
+        self.clock.sleep_until(self._t0_s + self._ticks / self.cfg.loop.rate_hz)  # the loop's grid: no drift
 
     def run(self, seconds: float, each=None) -> None:
         """Tick for `seconds` of simulated time; `each(vessel)` after every tick."""

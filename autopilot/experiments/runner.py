@@ -1,24 +1,21 @@
-"""The fast in-process closed loop: plant, sensors, estimator, guidance and controller on a
-simulated clock (no sleeps, no sockets), as fast as the CPU allows."""
+"""The fast in-process closed loop: the real daemon on its in-process ports (the plant, its
+sensors, the simulated ESCs on a virtual CAN bus) on a simulated clock (no sleeps, no sockets),
+as fast as the CPU allows."""
 from __future__ import annotations
 
+import logging
 import math
+import tempfile
 import time
 from dataclasses import dataclass, field
 from typing import Callable
 
 import numpy as np
 
-from autopilot.controllers import make_controller
-from autopilot.estimation.registry import ESTIMATORS, make_checked_estimator
+from autopilot.config import with_values
 from autopilot.experiments.metrics import TrackingMetrics
 from autopilot.experiments.path_metrics import PathMetrics, PathProjector
-from autopilot.guidance.governor import GovernedGuidance, make_governor
-from autopilot.pipeline import ControlPipeline
 from autopilot.runtime.clock import SimulatedClock
-from autopilot.runtime.loop import FixedRateLoop, Task
-from simulator.plant import Plant
-from simulator.sensors import SensorSuite
 
 # A run has diverged once the vessel is this far off its reference, a shaft-speed command is this
 # far beyond any thruster (ten times the ESCs' full scale), or anything is non-finite. Before the
@@ -56,53 +53,65 @@ class RunResult:
 
 def run_closed_loop(cfg, guidance, eta0, duration_s: float, record_period_s: float = 0.1,
                     progress: Callable[[float], None] | None = None) -> RunResult:
-    """The daemon's fixed-rate loop on a simulated clock: each tick samples the sensors, runs
-    the pipeline, commands the plant and steps it by one period."""
+    """The real daemon on its in-process ports (simulator/inprocess.py), on a simulated clock from
+    t = 0: armed in GUIDED at the first tick, following `guidance` (reference(t), optionally
+    observe(nav, t)); its commands reach the plant through the simulated ESCs, which decode its
+    esc.RawCommand frames. Each tick is the world's part (ESCs, plant step, sensors) and the
+    daemon's control task; the metrics compare the true pose with the daemon's reference."""
+    from autopilot import vehicle as v
+    from autopilot.modes import Mode
+    from simulator.inprocess import InProcessVessel
+
     dt_s = 1.0 / cfg.loop.rate_hz
-    plant = Plant(cfg, eta0=eta0)
-    sensors = SensorSuite(cfg.sensors)
-    estimator = make_checked_estimator(cfg.estimator, auto=ESTIMATORS[cfg.controller.type])
-    estimator.reset(0.0, np.array(eta0, dtype=float))
+    with tempfile.TemporaryDirectory(prefix="experiment-") as state:
+        # A state folder of its own: no stored mission or parameter of the user's comes in.
+        run_cfg = with_values(cfg, {"storage.state_dir": state}, source="experiment")
+        logging.getLogger("autopilot").setLevel(logging.WARNING)
+        vessel = InProcessVessel(run_cfg, guidance="hold", clock=SimulatedClock(0.0), eta0=eta0)
+        try:
+            return _run(vessel, guidance, duration_s, dt_s, record_period_s, progress,
+                        [v.Arm(True, why="experiment"), v.SetMode(Mode.GUIDED, why="experiment"),
+                         v.GuidedReference(guidance)])
+        finally:
+            vessel.close()
+
+
+def _run(vessel, guidance, duration_s, dt_s, record_period_s, progress, start_requests) -> RunResult:
+    daemon, plant = vessel.daemon, vessel.plant
+    rate_hz = daemon.cfg.loop.rate_hz
+    governor = daemon.navigator.governor
     # The path, sampled before the run from the schedule the governor (if any) slows down. A
     # guidance that watches the vessel (a mission: observe) has no path before it is sailed.
     path_metrics = (None if hasattr(guidance, "observe")
                     else PathMetrics(PathProjector(guidance, 0.0, duration_s), duration_s))
-    governor = make_governor(cfg)
-    if governor is not None:
-        guidance = GovernedGuidance(guidance, governor)
-    pipeline = ControlPipeline(estimator, guidance, make_controller(cfg, dt_s))
     metrics = TrackingMetrics(duration_s)
     recording = Recording(record_period_s)
     record_every = max(1, round(record_period_s / dt_s))
     ticks = int(round(duration_s / dt_s))
     progress_every = max(1, ticks // 100)
-    tick_index = 0
-    beyond_capacity_ticks = 0  # the force asked for was more than the thrusters have
     diverged_at = None
-
-    def control(t_s: float) -> None:
-        nonlocal tick_index, diverged_at, beyond_capacity_ticks
-        i = tick_index
-        tick_index += 1
+    for request in start_requests:
+        vessel.ground.send(request)
+    wall_start = time.perf_counter()
+    i = 0
+    for i in range(ticks + 1):
+        t_s = vessel.clock.now_s()
+        vessel.world(t_s)
+        daemon.control(t_s)
+        if i == 0 and not (daemon.armed and daemon.navigator.mode.name == "GUIDED"):
+            raise RuntimeError(f"the daemon did not start the experiment: {vessel.ground.texts()}")
+        ref = daemon._last["ref"]
         true_eta = plant.state[:3]
-        fix, heading = sensors.sample(t_s, true_eta)
-        if fix is not None:
-            pipeline.on_position(fix)
-        if heading is not None:
-            pipeline.on_heading(heading)
-        _, ref, out = pipeline.tick(t_s, dt_s)
-        x_d, y_d, _ = ref.eta_d.tolist()
+        n_cmd = daemon._last["n_rps"].tolist()
+        x_d, y_d, _ = ref.eta_d.tolist() if ref is not None else (math.nan, math.nan, math.nan)
         error_m = math.hypot(true_eta[0] - x_d, true_eta[1] - y_d)
-        n_actual = list(plant.thrusters.n_rps)
-        n_cmd = out.n_rps.tolist()
         if not (error_m < DIVERGED_ERROR_M and all(abs(n) < DIVERGED_SHAFT_SPEED_RPS for n in n_cmd)):
             diverged_at = t_s
-            loop.stop()
-            return
+            break
+        n_actual = list(plant.thrusters.n_rps)
         metrics.add(t_s, error_m, n_actual, dt_s)
         if path_metrics is not None:
             path_metrics.add(t_s, true_eta[0], true_eta[1], t_s if governor is None else governor.path_time(t_s))
-        beyond_capacity_ticks += out.beyond_capacity
         if i % record_every == 0:
             recording.t_s.append(t_s)
             recording.eta.append(list(true_eta))
@@ -111,21 +120,13 @@ def run_closed_loop(cfg, guidance, eta0, duration_s: float, record_period_s: flo
             recording.n_rps.append(n_actual)
             recording.thrust_n.append(plant.thrust_n().tolist())
             recording.error_m.append(error_m)
-        if i == ticks:
-            return
-        plant.command(out.n_rps)
-        plant.step(dt_s)
+        vessel.clock.sleep_until((i + 1) / rate_hz)  # the loop's grid, t0 + k / rate: no drift
         if progress is not None and i % progress_every == 0:
             progress(i / ticks)
-
-    # On a simulated clock work takes no time, so no budget can be overrun.
-    loop = FixedRateLoop(SimulatedClock(0.0), cfg.loop.rate_hz, [Task("control", cfg.loop.rate_hz, math.inf, control)],
-                         fail_fast=True)
-    wall_start = time.perf_counter()
-    loop.run(max_ticks=ticks + 1)
     if progress is not None:
         progress(1.0)
     wall_s = time.perf_counter() - wall_start
+    estimator = daemon.pipeline.estimator
     summary = metrics.summary()
     simulated_s = diverged_at if diverged_at is not None else duration_s
     summary.update(
@@ -139,9 +140,12 @@ def run_closed_loop(cfg, guidance, eta0, duration_s: float, record_period_s: flo
         estimator_gate_rejections={"position": estimator.position.rejected, "heading": estimator.heading.rejected,
                                    "resets": estimator.position.resets + estimator.heading.resets
                                    + estimator.inconsistent_resets},
-        beyond_capacity_fraction=beyond_capacity_ticks / max(1, tick_index),
+        # ticks whose force demand was more than the thrusters have
+        beyond_capacity_fraction=daemon.commander.beyond_capacity_ticks / max(1, i + 1),
         governor="on" if governor is not None else "off",
         governor_active_fraction=0.0 if governor is None else governor.active_ticks / max(1, governor.ticks),
+        daemon_faults=[f["reason"] for f in daemon.faults],
+        daemon_commands_sent=daemon.commands_sent,
         **(PathMetrics.EMPTY if path_metrics is None else path_metrics.summary()),
     )
     return RunResult(summary=summary, recording=recording, diverged=diverged_at is not None, diverged_at_s=diverged_at)

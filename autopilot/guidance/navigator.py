@@ -172,6 +172,16 @@ class RtlMode(_MissionMode):
         return g.reference(t_s) if isinstance(g, Hold) else super().update(nav, t_s)
 
 
+class _Followed:
+    """Any time-parametrised guidance, as GUIDED follows it."""
+
+    def __init__(self, guidance):
+        self.guidance = guidance
+        self.observe = getattr(guidance, "observe", None) or (lambda nav, t_s: None)
+        self.reference = guidance.reference
+        self.leg = getattr(guidance, "leg", guidance)
+
+
 class GuidedMode(_MissionMode):
     number = Mode.GUIDED
 
@@ -181,6 +191,10 @@ class GuidedMode(_MissionMode):
     def update(self, nav: NavState, t_s: float):
         g = self.guidance
         return g.reference(t_s) if isinstance(g, Hold) else super().update(nav, t_s)
+
+    def follow(self, reference) -> None:
+        """A whole reference to follow (reference(t_s), optionally observe(nav, t_s)) instead of a target."""
+        self.guidance = _Followed(reference)
 
     def target(self, x_n_m: float, y_e_m: float, psi_rad: float | None, nav: NavState, t_s: float) -> None:
         n = self.navigator
@@ -282,7 +296,7 @@ class Navigator:
     def leg(self):
         """The leg the reference comes from now (Turn, Line, Hold, Arc), or None."""
         g = self.guidance
-        return g.leg if isinstance(g, MissionExecutor) else g
+        return g.leg if isinstance(g, (MissionExecutor, _Followed)) else g
 
     def events(self) -> list[tuple[str, int]]:
         """Mission events of the stored mission (AUTO only): ("reached", seq), ("finished", seq)."""

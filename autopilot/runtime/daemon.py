@@ -334,6 +334,9 @@ class Daemon:
             if c.mode == Mode.GUIDED and nav is not None:
                 self.navigator.guided_target(r.x_n_m, r.y_e_m, r.psi_rad, nav, now_s)
                 log.info("GUIDED target [%.2f, %.2f]", r.x_n_m, r.y_e_m)
+        elif isinstance(r, v.GuidedReference):
+            if c.mode == Mode.GUIDED and nav is not None:
+                self.navigator.modes[Mode.GUIDED].follow(r.reference)
         elif isinstance(r, v.ChangeSpeed):
             self.navigator.change_speed(r.speed_mps)
         elif isinstance(r, v.NewConfig):
