@@ -7,7 +7,7 @@ import sys
 from pathlib import Path
 
 from autopilot.config import ConfigError, load_config, to_toml, with_values
-from autopilot.runtime.process import write_json
+from autopilot.common.files import write_json
 
 CONTROLLER_CHOICES = ("adaptive", "robust", "pid")
 
@@ -54,8 +54,8 @@ def _format_summary(name: str, controller: str, summary: dict) -> str:
 
 def _run_experiment(args) -> int:
     from autopilot.estimation.registry import estimator_for
-    from autopilot.experiments.runner import run_closed_loop
-    from autopilot.experiments.scenarios import EXPERIMENTS, K_SWEEP_VALUES
+    from autopilot.offline.experiments.runner import run_closed_loop
+    from autopilot.offline.experiments.scenarios import EXPERIMENTS, K_SWEEP_VALUES
 
     if args.name == "robustness":
         return _run_robustness(args)
@@ -86,7 +86,7 @@ def _run_experiment(args) -> int:
         payload = {**header, "k_values": list(K_SWEEP_VALUES), "runs": runs,
                    "error_falls_with_k": all(a > b for a, b in zip(means, means[1:]))}
         if args.plot:
-            from autopilot.experiments.plots import plot_k_sweep
+            from autopilot.offline.experiments.plots import plot_k_sweep
 
             plot_k_sweep(runs, args.plot, f"Effect of k on the circle ({controller})")
     else:
@@ -94,7 +94,7 @@ def _run_experiment(args) -> int:
         print(_format_summary(args.name, controller, result.summary))
         payload = {**header, **result.summary}
         if args.plot:
-            from autopilot.experiments.plots import plot_run
+            from autopilot.offline.experiments.plots import plot_run
 
             plot_run(result.recording, args.plot, f"{experiment.description} ({controller})", cfg.thrusters.names)
     if args.json:
@@ -112,13 +112,13 @@ def _run_daemon(args) -> int:
 
 
 def _run_demo(args) -> int:
-    from autopilot.runtime.demo import run_demo
+    from autopilot.offline.demo import run_demo
 
     return run_demo(args.duration or 120.0, args.out, args.config, args.overrides, sensors=args.sensors)
 
 
 def _run_robustness(args) -> int:
-    from autopilot.experiments.robustness import (BASELINE, grid_table, plot_grids, plot_heatmap, run_grids,
+    from autopilot.offline.experiments.robustness import (BASELINE, grid_table, plot_grids, plot_heatmap, run_grids,
                                                   run_sweep, table)
 
     baseline = args.config or BASELINE
@@ -142,7 +142,7 @@ def _run_robustness(args) -> int:
 
 
 def _mission(args) -> int:
-    from autopilot.mavlink.client import ClientError, GroundClient
+    from autopilot.offline.gcs_client import ClientError, GroundClient
     from autopilot.mavlink.link import load_signing_key
     from autopilot.mission import wpl
 
@@ -176,13 +176,13 @@ def _show_config(args) -> int:
 
 
 def _import_track(argv: list[str]) -> int:
-    from autopilot import ais_import
+    from autopilot.offline import ais_import
 
     return ais_import.main(argv)
 
 
 def build_parser() -> argparse.ArgumentParser:
-    from autopilot.experiments.scenarios import EXPERIMENTS
+    from autopilot.offline.experiments.scenarios import EXPERIMENTS
 
     parser = argparse.ArgumentParser(prog="autopilot", description=__doc__)
     commands = parser.add_subparsers(dest="command", required=True)

@@ -3,7 +3,7 @@
 Runs the benchmark groups in order, prints one table of figures (and the growth tables), and
 writes every figure to the JSON file as a flat `key: value` map, with units, methods, notes,
 the tables and the machine beside it. A figure that could not be measured is null with its
-reason in `notes`. Run from the repository root (the HIL groups use tests/hil_support.py).
+reason in `notes`. Run from the repository root (the HIL groups use testing/hil_support.py).
 """
 from __future__ import annotations
 
@@ -14,24 +14,13 @@ import time
 import traceback
 from pathlib import Path
 
-from autopilot.runtime.process import write_json
+from autopilot.common.files import write_json
+from testing.benchmark_keys import KEY_GROUP, REQUIRED_KEYS
 from benchmarks.common import ROOT, Context, machine
 
 # In run order: cheap and CPU-bound first, the long real-time runs last.
 GROUPS = ("controller", "tick", "experiments", "can_load", "hil", "memory", "mavlink", "flood")
 # The keys the issue asks for; every run writes each of them (null, with a note, if not measured).
-REQUIRED_KEYS = (
-    "controller_step_us_median", "controller_step_us_p99", "estimator_update_us_median", "tick_us_median",
-    "circle_realtime_factor", "river_wall_s", "hil_100hz_lateness_p99_ms", "hil_100hz_overrun_fraction",
-    "hil_200hz_lateness_p99_ms", "sensor_to_command_ms_p99", "mission_upload_500_s", "can_bus_load_fraction",
-    "daemon_rss_mb_start", "daemon_rss_mb_10min",
-    "noflood_lateness_p99_ms", "flood_lateness_p99_ms", "noflood_gcs_rtt_p95_ms", "flood_gcs_rtt_p95_ms",
-)
-KEY_GROUP = {"controller_step": "controller", "estimator": "controller", "tick": "tick", "circle": "experiments",
-             "river": "experiments", "hil": "hil", "sensor_to_command": "hil", "mission": "mavlink",
-             "can": "can_load", "daemon_rss": "memory", "flood": "flood", "noflood": "flood"}
-
-
 def _group_of(key: str) -> str:
     return next(g for prefix, g in KEY_GROUP.items() if key.startswith(prefix))
 

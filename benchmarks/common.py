@@ -7,7 +7,6 @@ figure. Nothing here asserts a speed: the numbers are reported, the README compa
 """
 from __future__ import annotations
 
-import math
 import os
 import platform
 import sys
@@ -15,6 +14,8 @@ import time
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Callable
+
+from testing.stats import median, percentile  # noqa: F401  (the groups import them from here)
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -47,19 +48,6 @@ class Context:
 
     def table(self, name: str, rows: list[dict]) -> None:
         self.tables[name] = rows
-
-
-def percentile(samples, q: float) -> float:
-    """Nearest-rank percentile (q in [0, 1]) of a non-empty sequence."""
-    ordered = sorted(samples)
-    rank = max(1, math.ceil(q * len(ordered) - 1e-9))
-    return ordered[rank - 1]
-
-
-def median(samples) -> float:
-    ordered = sorted(samples)
-    n = len(ordered)
-    return ordered[n // 2] if n % 2 else 0.5 * (ordered[n // 2 - 1] + ordered[n // 2])
 
 
 def time_calls_us(call: Callable[[int], object], count: int, warmup: int = 200) -> list[float]:

@@ -24,7 +24,7 @@ from autopilot.estimation.registry import ESTIMATORS
 from autopilot.estimation.decoupled_input import DecoupledInputKalmanEstimator
 from autopilot.estimation.filterpy_reference import InputKalmanEstimator, KalmanEstimator
 from autopilot.estimation.registry import make_estimator
-from autopilot.experiments.scenarios import EXPERIMENTS
+from autopilot.offline.experiments.scenarios import EXPERIMENTS
 from benchmarks.common import Context, Figure, median, percentile
 from simulator.plant import Plant
 from simulator.sensors import SensorSuite

@@ -1,4 +1,4 @@
-"""The in-process experiments (autopilot/experiments/runner.py) as benchmarks, and how their
+"""The in-process experiments (autopilot/offline/experiments/runner.py) as benchmarks, and how their
 cost grows.
 
 - circle: Experiment I, 400 s; real-time factor = simulated s / wall s (best of a few runs:
@@ -17,8 +17,8 @@ import time
 import tracemalloc
 
 from autopilot.config import load_config
-from autopilot.experiments.runner import run_closed_loop
-from autopilot.experiments.scenarios import EXPERIMENTS
+from autopilot.offline.experiments.runner import run_closed_loop
+from autopilot.offline.experiments.scenarios import EXPERIMENTS
 from benchmarks.common import Context, Figure
 
 CIRCLE = {"full": (400.0, 3), "quick": (400.0, 1), "smoke": (20.0, 1)}       # (simulated s, repeats)

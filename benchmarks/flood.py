@@ -19,7 +19,7 @@ import sys
 import time
 
 from benchmarks.common import ROOT, Context, Figure, percentile
-from tests.hil_support import START_TIMEOUT_S, bench_overrides, free_udp_port, spawn, stop
+from testing.hil_support import START_TIMEOUT_S, bench_overrides, free_udp_port, spawn, stop
 
 os.environ.setdefault("MAVLINK20", "1")
 from pymavlink.dialects.v20 import ardupilotmega as mv  # noqa: E402

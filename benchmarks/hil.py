@@ -1,5 +1,5 @@
 """Hardware-in-the-loop timing: real `simulator run` and `autopilot run` processes on loopback,
-as tests/hil_support.py runs them (own free ports and vessel id via --set, explicit
+as testing/hil_support.py runs them (own free ports and vessel id via --set, explicit
 tcp/127.0.0.1 Zenoh endpoints, scouting off), flying Experiment I's circle.
 
 From the daemon's --report: tick lateness (wake-up minus deadline) p50/p99/max and the share
@@ -21,7 +21,7 @@ import sys
 import time
 
 from benchmarks.common import Context, Figure
-from tests.hil_support import bench_overrides, spawn, stop
+from testing.hil_support import bench_overrides, spawn, stop
 
 SECONDS = {"full": 60.0, "quick": 20.0, "smoke": 3.0}
 RATES_HZ = (100, 200)

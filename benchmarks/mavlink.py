@@ -11,7 +11,7 @@ from __future__ import annotations
 import time
 
 from benchmarks.common import Context, Figure, median
-from tests.hil_support import START_TIMEOUT_S, bench_overrides, free_udp_port, spawn, stop
+from testing.hil_support import START_TIMEOUT_S, bench_overrides, free_udp_port, spawn, stop
 
 ITEMS = 500
 REPEATS = {"full": 5, "quick": 3, "smoke": 1}

@@ -10,7 +10,7 @@ import time
 
 from benchmarks.common import Context, Figure, rss_mb
 from drivers.sensor_link import key
-from tests.hil_support import START_TIMEOUT_S, Watch, bench_overrides, session_for, spawn, stop, value
+from testing.hil_support import START_TIMEOUT_S, Watch, bench_overrides, session_for, spawn, stop, value
 
 SECONDS = {"full": 600.0, "quick": 60.0, "smoke": 3.0}
 SAMPLE_EVERY_S = {"full": 15.0, "quick": 5.0, "smoke": 1.0}

@@ -18,7 +18,7 @@ from collections import Counter
 
 import can
 
-from autopilot.runtime.mailbox import Mailbox
+from autopilot.common.mailbox import Mailbox
 from drivers.can_checks import bad_field
 from drivers.dronecan_codec import (AhrsSolution, BatteryInfo, EscStatus, Fix2, MagneticFieldStrength2, NodeStatus,
                                     RawCommand, TransferReassembler, encode_frames, rps_to_raw)

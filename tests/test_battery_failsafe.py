@@ -9,8 +9,10 @@ import pytest
 
 from autopilot.mavlink.link import mavlink as mv
 from autopilot.modes import Mode
-from tests.hil_support import START_TIMEOUT_S
-from tests.mavlink_rig import Vessel
+from testing.hil_support import START_TIMEOUT_S
+from testing.mavlink_rig import Vessel
+
+pytestmark = pytest.mark.hil
 
 TIMEOUT_S = 10.0
 THRESHOLD_V = 11.8  # the battery starts at 12.6 V open circuit: about 30 % of it used

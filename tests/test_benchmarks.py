@@ -12,12 +12,12 @@ import pytest
 
 from autopilot.config import load_config
 from autopilot.runtime.latency import SensorToCommandLatency
-from benchmarks import can_load
-from benchmarks.__main__ import REQUIRED_KEYS
-from benchmarks.common import median, percentile
+from testing import can_bus_load as can_load
+from testing.benchmark_keys import REQUIRED_KEYS
+from testing.stats import median, percentile
 from drivers.dronecan_codec import EscStatus, RawCommand, encode_frames
 
-ROOT = can_load.__file__.rsplit("/benchmarks/", 1)[0]
+ROOT = can_load.__file__.rsplit("/testing/", 1)[0]
 
 
 def _bits_of(data: bytes) -> list[int]:
@@ -93,6 +93,7 @@ def test_statistics_helpers():
     assert percentile(range(1, 101), 0.99) == 99 and percentile([5.0], 0.5) == 5.0
 
 
+@pytest.mark.hil
 def test_smoke_run_writes_every_required_key(tmp_path):
     out = tmp_path / "bench.json"
     result = subprocess.run([sys.executable, "-m", "benchmarks", "--smoke", "--json", str(out),

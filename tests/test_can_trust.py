@@ -12,8 +12,10 @@ from autopilot.mavlink.link import mavlink as mv
 from drivers.dronecan_codec import BatteryInfo, EscStatus, encode_frames
 from drivers.zenoh_session import open_session, wait_for_subscribers
 from drivers.sensor_link import key
-from tests.hil_support import START_TIMEOUT_S, SensorSource, Watch, session_for, value
-from tests.mavlink_rig import Vessel
+from testing.hil_support import START_TIMEOUT_S, SensorSource, Watch, session_for, value
+from testing.mavlink_rig import Vessel
+
+pytestmark = pytest.mark.hil
 
 TIMEOUT_S = 10.0
 

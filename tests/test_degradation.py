@@ -9,8 +9,8 @@ import pytest
 
 from autopilot.config import load_config
 from autopilot.controllers import make_controller
-from autopilot.experiments.path_metrics import PathMetrics, PathProjector
-from autopilot.experiments.scenarios import REPO_CONFIGS
+from autopilot.offline.experiments.path_metrics import PathMetrics, PathProjector
+from autopilot.offline.experiments.scenarios import REPO_CONFIGS
 from autopilot.guidance.governor import GovernedGuidance, GovernorSettings, PathSpeedGovernor
 from autopilot.guidance.legs import Arc
 from autopilot.messages import NavState, Reference
@@ -174,13 +174,14 @@ def test_input_uncertainty_widens_the_prediction_and_bad_values_are_refused():
     assert unsure.state(2.0).nu is not None
 
 
+@pytest.mark.scenario
 @pytest.mark.parametrize("uncertainty, within_target", [(0.3, True), (0.0, False)])
 def test_the_input_uncertainty_is_what_keeps_weak_thrusters_on_the_path(uncertainty, within_target):
     """Thrust x0.5 against the paper's K_T (the thrusters give a third of what the map says):
     with the input's uncertainty the estimator leans on the fixes and the vessel keeps within
     10 cm of the path; without it (governor and back-calculation still on) it does not."""
-    from autopilot.experiments.runner import run_closed_loop
-    from autopilot.experiments.scenarios import EXPERIMENTS
+    from autopilot.offline.experiments.runner import run_closed_loop
+    from autopilot.offline.experiments.scenarios import EXPERIMENTS
 
     cfg = load_config(REALISTIC, overrides=["controller.type=robust", "plant.thrust_scale=0.5",
                                             f"robust.thrust_uncertainty={uncertainty}"])
@@ -191,9 +192,10 @@ def test_the_input_uncertainty_is_what_keeps_weak_thrusters_on_the_path(uncertai
 
 @pytest.mark.parametrize("departures", [("plant.thrust_scale=0.5",),
                                         ("plant.thrust_scale=0.7", "plant.reverse_ratio=0.3")])
+@pytest.mark.scenario
 def test_issue_16_targets_beyond_capacity_keep_within_10_cm_of_the_path(departures):
-    from autopilot.experiments.runner import run_closed_loop
-    from autopilot.experiments.scenarios import EXPERIMENTS
+    from autopilot.offline.experiments.runner import run_closed_loop
+    from autopilot.offline.experiments.scenarios import EXPERIMENTS
 
     cfg = load_config(REALISTIC, overrides=["controller.type=robust", *departures])
     setup = EXPERIMENTS["circle"].build(None, None)

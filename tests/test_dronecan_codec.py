@@ -268,6 +268,20 @@ def test_crc16_ccitt_false_check_value():
     assert crc16_ccitt(b"123456789") == 0x29B1
 
 
+def test_crc16_matches_a_bitwise_reference_and_chains():
+    def bitwise(data: bytes, crc: int = 0xFFFF) -> int:  # the CRC's definition, bit by bit
+        for byte in data:
+            crc ^= byte << 8
+            for _ in range(8):
+                crc = (((crc << 1) ^ 0x1021) if crc & 0x8000 else crc << 1) & 0xFFFF
+        return crc
+
+    for n in (0, 1, 7, 8, 63, 300):
+        data = bytes((37 * i + 11) % 256 for i in range(n))
+        assert crc16_ccitt(data) == bitwise(data)
+        assert crc16_ccitt(data[n // 2:], crc16_ccitt(data[:n // 2])) == bitwise(data)
+
+
 @needs_dronecan
 @pytest.mark.parametrize("name", list(DC_NAMES))
 def test_ids_and_signatures_match_dsdl(name):

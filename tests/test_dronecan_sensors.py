@@ -15,7 +15,7 @@ from autopilot.config import ConfigError, load_config
 from autopilot.messages import FIX_2D, FIX_3D, FIX_DGPS, FIX_RTK_FIXED, FIX_RTK_FLOAT
 from autopilot.mission.geo import LocalFrame
 from autopilot.runtime.clock import MonotonicClock
-from autopilot.runtime.mailbox import Mailbox
+from autopilot.common.mailbox import Mailbox
 from drivers.dronecan_codec import (AhrsSolution, EcefPositionVelocity, EscStatus, Fix2, MagneticFieldStrength2, NodeStatus,
                                     encode_frames)
 from drivers.dronecan_sensors import CanSensors, fix_type, horizontal_std_m, mag_heading, open_can_sensors, quaternion_yaw
@@ -321,7 +321,7 @@ def test_a_failing_sensor_backend_is_counted_and_the_esc_status_still_arrives():
 
 
 def test_the_demos_dronecan_settings_are_a_valid_config(tmp_path):
-    from autopilot.runtime.demo import sensor_setup
+    from autopilot.offline.demo import sensor_setup
 
     overrides, endpoints = sensor_setup("dronecan", tmp_path)
     cfg = load_config(overrides=overrides)

@@ -1,5 +1,5 @@
 """Glitches, jumps, the estimate failsafe and non-finite demands against the real Daemon, in-process
-on the simulated clock (tests/inprocess_rig.py), with the true vessel's displacement measured."""
+on the simulated clock (testing/inprocess_rig.py), with the true vessel's displacement measured."""
 from __future__ import annotations
 
 import math
@@ -9,7 +9,9 @@ import pytest
 
 from autopilot import vehicle as v
 from autopilot.messages import PositionFix
-from tests.inprocess_rig import InProcessVessel
+from testing.inprocess_rig import InProcessVessel
+
+pytestmark = pytest.mark.hil
 
 CURRENT = "current.velocity_mps=[0.1, 0.1]"  # Experiment II's: zero thrust would drift 0.14 m/s
 SETTLE_S, AFTER_S = 5.0, 3.0

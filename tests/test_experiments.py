@@ -10,8 +10,8 @@ import pytest
 
 from autopilot import cli
 from autopilot.config import Config, ConfigError, load_config
-from autopilot.experiments.runner import DIVERGED_ERROR_M, run_closed_loop
-from autopilot.experiments.scenarios import DEFAULT_RIVER_TRACK, EXPERIMENTS, K_SWEEP_VALUES
+from autopilot.offline.experiments.runner import DIVERGED_ERROR_M, run_closed_loop
+from autopilot.offline.experiments.scenarios import DEFAULT_RIVER_TRACK, EXPERIMENTS, K_SWEEP_VALUES
 
 REPO = Path(__file__).resolve().parents[1]
 SUMMARY_KEYS = {"experiment", "controller", "duration_s", "control_period_s", "diverged",
@@ -249,6 +249,7 @@ def test_cli_track_import_writes_a_scaled_local_track(tmp_path, capsys):
     assert "missing.csv" in capsys.readouterr().err
 
 
+@pytest.mark.scenario
 def test_robustness_sweep_runs_every_controller_on_every_departure(tmp_path, capsys):
     from autopilot.cli import main
 
@@ -257,7 +258,7 @@ def test_robustness_sweep_runs_every_controller_on_every_departure(tmp_path, cap
     assert main(["experiment", "robustness", "--duration", "4", "--json", str(out), "--plot", str(png)]) == 0
     import json
 
-    from autopilot.experiments.robustness import CONTROLLERS, SWEEPS
+    from autopilot.offline.experiments.robustness import CONTROLLERS, SWEEPS
 
     runs = json.loads(out.read_text())["runs"]
     assert len(runs) == len(CONTROLLERS) * sum(len(v) for v in SWEEPS.values())

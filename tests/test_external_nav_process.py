@@ -8,14 +8,18 @@ import math
 import os
 import threading
 
+import pytest
+
 os.environ.setdefault("MAVLINK20", "1")  # GPS_INPUT's yaw is a MAVLink 2 extension: mavutil must speak 2
 from pymavlink import mavutil  # noqa: E402
 
 from autopilot.mavlink.link import mavlink as mv  # noqa: E402
 from autopilot.mission.geo import LocalFrame  # noqa: E402
 from drivers.sensor_link import key  # noqa: E402
-from tests.hil_support import (START_TIMEOUT_S, Watch, bench_overrides, free_udp_port, session_for,  # noqa: E402
+from testing.hil_support import (START_TIMEOUT_S, Watch, bench_overrides, free_udp_port, session_for,  # noqa: E402
                                spawn, stop, value)
+
+pytestmark = pytest.mark.hil
 
 FRAME = LocalFrame(63.4389, 10.399)
 

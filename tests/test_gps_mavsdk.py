@@ -10,13 +10,15 @@ import time
 import pytest
 
 from autopilot.mavlink.link import mavlink as mv
-from tests.hil_support import START_TIMEOUT_S
-from tests.mavlink_rig import Vessel
+from testing.hil_support import START_TIMEOUT_S
+from testing.mavlink_rig import Vessel
 
 pytest.importorskip("mavsdk.asyncio", reason="MAVSDK-Python is a test dependency (pyproject [test])")
 from mavsdk.asyncio import ComponentType, Configuration, Mavsdk  # noqa: E402
 from mavsdk.asyncio.plugins.telemetry import TelemetryAsync  # noqa: E402
 from mavsdk.plugins.telemetry import FixType  # noqa: E402
+
+pytestmark = pytest.mark.hil
 
 TIMEOUT_S = 10.0
 

@@ -10,15 +10,17 @@ import time
 
 import pytest
 
-from autopilot.mavlink.client import GroundClient
+from autopilot.offline.gcs_client import GroundClient
 from autopilot.mavlink.link import mavlink as mv
 from autopilot.mavlink.params import PARAMS
 from autopilot.mission import items as mi
 from autopilot.mission.items import MissionItem
 from autopilot.modes import Mode
-from tests.attack_rig import Attacker
-from tests.hil_support import START_TIMEOUT_S, bench_overrides, free_udp_port, spawn, stop
-from tests.mavlink_rig import Vessel
+from testing.attack_rig import Attacker
+from testing.hil_support import START_TIMEOUT_S, bench_overrides, free_udp_port, spawn, stop
+from testing.mavlink_rig import Vessel
+
+pytestmark = pytest.mark.hil
 
 TIMEOUT_S = 10.0
 FORCE = 21196.0  # arm without the pre-arm checks: these tests run without a simulator

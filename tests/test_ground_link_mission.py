@@ -6,12 +6,16 @@ from __future__ import annotations
 import math
 import threading
 
+import pytest
+
 from autopilot.mavlink.link import mavlink as mv
 from autopilot.mission import items as mi
 from autopilot.mission.items import MissionItem
 from autopilot.modes import Mode
-from tests.hil_support import START_TIMEOUT_S
-from tests.mavlink_rig import Vessel
+from testing.hil_support import START_TIMEOUT_S
+from testing.mavlink_rig import Vessel
+
+pytestmark = pytest.mark.hil
 
 TARGET = (10.0, 2.0)  # 2 m east of the simulator's start pose (10, 0), which faces east
 

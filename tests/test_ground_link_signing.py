@@ -1,7 +1,7 @@
 """Signing under attack, against the daemon as a process over loopback UDP: a forged frame that
 must not lock the real ground station out, unsigned heartbeats that must not keep the GCS-loss
 failsafe quiet, a replay after a restart, and telemetry for signed peers only. Two keys: the
-vessel's (A) and an attacker's (B); the forged frames are built byte by byte (tests/attack_rig.py)."""
+vessel's (A) and an attacker's (B); the forged frames are built byte by byte (testing/attack_rig.py)."""
 from __future__ import annotations
 
 import json
@@ -10,8 +10,10 @@ import pytest
 
 from autopilot.mavlink.link import mavlink as mv
 from autopilot.modes import Mode
-from tests.attack_rig import Attacker, forged_command
-from tests.mavlink_rig import Vessel
+from testing.attack_rig import Attacker, forged_command
+from testing.mavlink_rig import Vessel
+
+pytestmark = pytest.mark.hil
 
 TIMEOUT_S = 10.0
 KEY_A, KEY_B = bytes(range(32)), bytes(range(100, 132))

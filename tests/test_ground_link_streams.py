@@ -10,7 +10,7 @@ import time
 import pytest
 
 from autopilot.config import load_config
-from autopilot.mavlink.client import GroundClient
+from autopilot.offline.gcs_client import GroundClient
 from autopilot.mavlink.fields import INT16_MAX, INT32_MAX, UINT8_MAX, UINT16_MAX
 from autopilot.mavlink.link import MavlinkLink, mavlink as mv
 from autopilot.mavlink.mission_protocol import MissionServer
@@ -20,9 +20,11 @@ from autopilot.mission.geo import LocalFrame
 from autopilot.mission.items import Limits
 from autopilot.modes import Mode, VehicleHealth
 from autopilot.runtime.clock import MonotonicClock
-from autopilot.runtime.mailbox import Mailbox
+from autopilot.common.mailbox import Mailbox
 from autopilot.vehicle import EscReading, Inbox, VehicleSnapshot
-from tests.hil_support import free_udp_port
+from testing.hil_support import free_udp_port
+
+pytestmark = pytest.mark.hil
 
 TIMEOUT_S = 10.0
 STREAMS = ("HEARTBEAT", "SYS_STATUS", "GLOBAL_POSITION_INT", "LOCAL_POSITION_NED", "ATTITUDE", "VFR_HUD",

@@ -11,20 +11,22 @@ import time
 
 import pytest
 
-from autopilot.mavlink.client import ClientError
+from autopilot.offline.gcs_client import ClientError
 from autopilot.mavlink.link import mavlink as mv
 from autopilot.mission import items as mi
 from autopilot.mission import wpl
 from autopilot.mission.geo import LocalFrame
 from autopilot.mission.items import MissionItem
-from tests.hil_support import ROOT, START_TIMEOUT_S, free_port, free_udp_port
-from tests.mavlink_rig import Vessel
+from testing.hil_support import ROOT, START_TIMEOUT_S, free_port, free_udp_port
+from testing.mavlink_rig import Vessel
 
 mavsdk = pytest.importorskip("mavsdk", reason="MAVSDK-Python is a test dependency (pyproject [test])")
 from mavsdk import ComponentType, Configuration, Mavsdk  # noqa: E402
 from mavsdk.plugins.action import Action  # noqa: E402
 from mavsdk.plugins.mission_raw import MissionItem as RawItem  # noqa: E402
 from mavsdk.plugins.mission_raw import MissionRaw  # noqa: E402
+
+pytestmark = pytest.mark.hil
 
 FRAME = LocalFrame(63.4389, 10.3990)  # the default origin
 TIMEOUT_S = 10.0

@@ -6,9 +6,9 @@ import math
 import numpy as np
 import pytest
 
-from autopilot.experiments.metrics import (SETTLED_ERROR_M, STEADY_START_S, TrackingMetrics,
+from autopilot.offline.experiments.metrics import (SETTLED_ERROR_M, STEADY_START_S, TrackingMetrics,
                                            steady_start_s)
-from autopilot.experiments.scenarios import EXPERIMENTS
+from autopilot.offline.experiments.scenarios import EXPERIMENTS
 from autopilot.guidance.legs import Arc, Hold
 from autopilot.guidance.track import Track, TrackReference
 

@@ -13,8 +13,10 @@ from autopilot.guidance.legs import Arc
 from drivers.dronecan_codec import DATA_TYPE_IDS, RawCommand, TransferReassembler, encode_frames
 from drivers.sensor_link import key, sensor_key
 from drivers.zenoh_session import wait_for_subscribers
-from tests.hil_support import (START_TIMEOUT_S, FrameCollector, SensorSource, Watch, bench_overrides, session_for, spawn,
+from testing.hil_support import (START_TIMEOUT_S, FrameCollector, SensorSource, Watch, bench_overrides, session_for, spawn,
                                stop, value)
+
+pytestmark = pytest.mark.hil
 
 ESC_TIMEOUT_S = 0.5
 

@@ -1,4 +1,4 @@
-"""The estimator's front end (autopilot/integrity.py): gates, glitch episodes, resets, state checks,
+"""The estimator's front end (autopilot/estimation/integrity.py): gates, glitch episodes, resets, state checks,
 and the sensor link's time checks (drivers/sensor_link.py), as tables of cases."""
 from __future__ import annotations
 

@@ -7,13 +7,17 @@ import math
 import threading
 import time
 
+import pytest
+
 import zenoh
 from pymavlink import mavutil
 
 from drivers.sensor_link import encode, sensor_key
 from drivers.zenoh_session import wait_for_subscribers
-from tests.hil_support import START_TIMEOUT_S, stop, value
+from testing.hil_support import START_TIMEOUT_S, stop, value
 from tests.test_hil import Bench
+
+pytestmark = pytest.mark.hil
 
 
 class _StatusTexts:

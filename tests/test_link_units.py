@@ -13,7 +13,7 @@ from autopilot.mavlink.ratelimit import KeyedBuckets, TokenBucket
 from autopilot.mavlink.signing import NEW_STREAM_WINDOW, SigningStore, Streams, now_timestamp
 from autopilot.mission import items as mi
 from autopilot.mission.items import Limits, MissionItem, check_whole_mission
-from tests.attack_rig import forged_command
+from testing.attack_rig import forged_command
 
 KEY_A, KEY_B = bytes(range(32)), bytes(range(100, 132))
 

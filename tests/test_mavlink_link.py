@@ -11,15 +11,17 @@ import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from autopilot.mavlink.client import ClientError, GroundClient
+from autopilot.offline.gcs_client import ClientError, GroundClient
 from autopilot.mavlink.link import mavlink as mv
 from autopilot.config import Config, get_value
 from autopilot.mavlink.params import PARAMS, to_float
 from autopilot.mission import items as mi
 from autopilot.mission.items import MissionItem
 from autopilot.modes import Mode
-from tests.hil_support import START_TIMEOUT_S, free_udp_port
-from tests.mavlink_rig import LossyRelay, Vessel
+from testing.hil_support import START_TIMEOUT_S, free_udp_port
+from testing.mavlink_rig import LossyRelay, Vessel
+
+pytestmark = pytest.mark.hil
 
 TIMEOUT_S = 10.0  # generous: a loaded 2-core machine
 

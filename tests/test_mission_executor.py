@@ -438,7 +438,7 @@ def test_closed_loop_mission_with_the_adaptive_controller():
     """Home, DO_CHANGE_SPEED 0.2, three waypoints 3 m apart, LOITER_TIME 10 s: the paper's
     controller in the ideal plant reaches every item (the pipeline calls observe() each tick)."""
     from autopilot.config import load_config
-    from autopilot.experiments import runner
+    from autopilot.offline.experiments import runner
 
     items = [local(0, 0, 0), do(1, mi.DO_CHANGE_SPEED, param2=0.2), local(2, 3, 0), local(3, 3, 3), local(4, 0, 3),
              local(5, 0, 0, command=mi.NAV_LOITER_TIME, param1=10.0)]

@@ -14,7 +14,7 @@ import pytest
 from autopilot.messages import FIX_3D, FIX_RTK_FIXED
 from autopilot.mission.geo import LocalFrame
 from autopilot.runtime.clock import MonotonicClock
-from autopilot.runtime.mailbox import Mailbox
+from autopilot.common.mailbox import Mailbox
 from drivers.byte_sources import SerialSource, UdpSource
 from drivers.nmea import NmeaDecoder, checksum_ok, encode_gga, encode_hdt, encode_ths
 from drivers.sensor_intake import DISCONNECTED, SampleIntake

@@ -10,8 +10,10 @@ from concurrent.futures import ProcessPoolExecutor
 import pytest
 
 from autopilot.config import load_config
-from autopilot.experiments.runner import run_closed_loop
-from autopilot.experiments.scenarios import EXPERIMENTS, K_SWEEP_VALUES
+from autopilot.offline.experiments.runner import run_closed_loop
+from autopilot.offline.experiments.scenarios import EXPERIMENTS, K_SWEEP_VALUES
+
+pytestmark = pytest.mark.scenario
 
 RUNS = {
     "circle/adaptive": ("circle", ["controller.type=adaptive"]),

@@ -19,7 +19,9 @@ from autopilot.guidance.executor import MissionExecutor, MissionSettings
 from autopilot.mission.geo import LocalFrame
 from autopilot.runtime.navigator import Navigator, mission_settings
 from autopilot.modes import Mode
-from tests.mavlink_rig import Vessel
+from testing.mavlink_rig import Vessel
+
+pytestmark = pytest.mark.hil
 
 TIMEOUT_S = 10.0
 CONTROLLER_SECTIONS = {"adaptive": "controller", "robust": "robust", "pid": "pid"}

@@ -13,9 +13,9 @@ import pytest
 from autopilot.config import load_config
 from autopilot.controllers import make_controller
 from autopilot.controllers.robust import KnownThrusterMap
-from autopilot.experiments import capacity
-from autopilot.experiments.runner import run_closed_loop
-from autopilot.experiments.scenarios import EXPERIMENTS, REPO_CONFIGS
+from autopilot.offline.experiments import capacity
+from autopilot.offline.experiments.runner import run_closed_loop
+from autopilot.offline.experiments.scenarios import EXPERIMENTS, REPO_CONFIGS
 from autopilot.messages import NavState, Reference
 from autopilot.model import VesselModel
 from simulator.thrusters import ThrusterBank
@@ -177,7 +177,7 @@ def test_the_gains_learn_only_with_a_bias_estimate():
 # --- reporting a demand beyond capacity --------------------------------------------------------
 
 def test_the_daemon_says_when_the_demand_is_beyond_the_thrusters(caplog):
-    from benchmarks.tick import run_ticks  # a real Daemon's control() in closed loop, virtual CAN
+    from testing.closed_loop_daemon import run_ticks  # a real Daemon's control() in closed loop, virtual CAN
 
     from autopilot.vehicle import Arm
 
@@ -202,6 +202,7 @@ def test_the_daemon_says_when_the_demand_is_beyond_the_thrusters(caplog):
     assert calm.beyond_capacity_ticks == 0 and calm.capacity_episodes == 0
 
 
+@pytest.mark.scenario
 def test_experiments_report_the_share_of_ticks_beyond_capacity(claims):
     assert claims["ideal/robust"]["beyond_capacity_fraction"] == 0.0  # no shaft-speed limit
     assert 0.0 < claims["thrust x0.7"]["beyond_capacity_fraction"] < 1.0
@@ -402,6 +403,7 @@ def claims():
         return dict(zip(RUNS, pool.map(_run, RUNS.values())))
 
 
+@pytest.mark.scenario
 def test_realistic_circle_meets_its_targets(claims):
     run = claims["realistic"]
     assert not run["diverged"]
@@ -409,12 +411,14 @@ def test_realistic_circle_meets_its_targets(claims):
     assert run["shaft_accel_mean_rps2"] <= 5.0
 
 
+@pytest.mark.scenario
 @pytest.mark.parametrize("name", ["thrust x0.7", "thrust x1.5", "reverse 0.3"])
 def test_it_learns_a_wrong_thruster_map_online(claims, name):
     assert not claims[name]["diverged"]
     assert claims[name]["rse_steady_mean_m"] <= 0.10
 
 
+@pytest.mark.scenario
 @pytest.mark.parametrize("name", ["ideal", "ideal river"])
 def test_in_the_papers_ideal_setting_it_is_no_worse_than_the_paper_faithful_controller(claims, name):
     robust, adaptive = claims[f"{name}/robust"], claims[f"{name}/adaptive"]
@@ -422,18 +426,21 @@ def test_in_the_papers_ideal_setting_it_is_no_worse_than_the_paper_faithful_cont
     assert robust["rse_steady_mean_m"] <= adaptive["rse_steady_mean_m"]
 
 
+@pytest.mark.scenario
 def test_realistic_station_keeping_with_the_heading_free_holds_within_5_cm(claims):
     run = claims["dp-weathervane"]
     assert not run["diverged"]
     assert run["rse_steady_mean_m"] <= 0.05
 
 
+@pytest.mark.scenario
 def test_ideal_station_keeping_with_the_heading_free_settles(claims):
     run = claims["ideal dp-weathervane"]
     assert not run["diverged"]
     assert run["rse_steady_mean_m"] <= 0.01 and run["shaft_accel_mean_rps2"] <= 1.0
 
 
+@pytest.mark.scenario
 def test_realistic_station_keeping_at_1_57_rad_holds_what_the_capacity_allows(claims):
     # The demand is within capacity (13% to spare, test above): the station can be held to the
     # sensors' noise; the README's figure is 0.010 m.
@@ -442,6 +449,7 @@ def test_realistic_station_keeping_at_1_57_rad_holds_what_the_capacity_allows(cl
     assert run["rse_steady_mean_m"] <= 0.03
 
 
+@pytest.mark.scenario
 def test_realistic_river_voyage_completes_within_10_cm(claims):
     run = claims["river"]
     assert not run["diverged"] and run["duration_s"] > 6000.0

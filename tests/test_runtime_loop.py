@@ -10,7 +10,7 @@ import pytest
 
 from autopilot.runtime.clock import MonotonicClock, SimulatedClock
 from autopilot.runtime.loop import LATENESS_BIN_S, FixedRateLoop, LoopStats, Task
-from autopilot.runtime.mailbox import Mailbox
+from autopilot.common.mailbox import Mailbox
 
 
 def recorder(times: list, clock: SimulatedClock | None = None, work_s=0.0):
@@ -196,7 +196,7 @@ def test_histogram_percentiles_match_numpy():
         exact = np.quantile(lateness_s, q, method="inverted_cdf")
         assert exact <= stats.lateness_quantile_s(q) <= exact + LATENESS_BIN_S + 1e-12
     assert stats.lateness_quantile_s(1.0) == stats.lateness_max_s == lateness_s.max()
-    assert len(stats.lateness_bins) == 5001                        # memory fixed, not per sample
+    assert len(stats.lateness.bins) == 5001                        # memory fixed, not per sample
 
 
 def test_histogram_overflow_and_empty():
@@ -208,7 +208,7 @@ def test_histogram_overflow_and_empty():
     assert stats.lateness_quantile_s(0.99) == pytest.approx(0.3)   # overflow bin -> exact max
     assert stats.lateness_quantile_s(0.98) == pytest.approx(1e-4, abs=LATENESS_BIN_S)  # bin edge
     stats.record_tick(-1e-5, 0.0)                                   # early wake-up: bin 0
-    assert stats.lateness_bins[0] == 1
+    assert stats.lateness.bins[0] == 1
 
 
 @pytest.mark.parametrize("task_rate_hz,match", [(30, "does not divide"), (33.333, "does not divide"),

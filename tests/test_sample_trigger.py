@@ -8,7 +8,7 @@ import pytest
 
 from autopilot.runtime.clock import MonotonicClock, SimulatedClock
 from autopilot.runtime.loop import FixedRateLoop, SampleTrigger, Task
-from autopilot.runtime.mailbox import Mailbox
+from autopilot.common.mailbox import Mailbox
 
 
 class ArrivalsClock(SimulatedClock):

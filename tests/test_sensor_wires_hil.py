@@ -11,8 +11,10 @@ import signal
 import pytest
 
 from autopilot.guidance.legs import Arc
-from tests.hil_support import free_udp_port, stop
+from testing.hil_support import free_udp_port, stop
 from tests.test_hil import Bench
+
+pytestmark = pytest.mark.hil
 
 # The simulator's fixes claim HDOP 0.6; this UERE makes that the 1 cm the Zenoh path assumes.
 UERE = "gnss.uere_m=0.0167"

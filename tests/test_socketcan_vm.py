@@ -25,6 +25,8 @@ import pytest
 
 from tests.vm import socketcan_vm
 
+pytestmark = pytest.mark.vm
+
 REPO = Path(__file__).resolve().parents[1]
 INNER_FILES = ("tests/test_zenoh_can.py", "tests/vm/test_vcan.py", "tests/vm/test_vcan_gnss.py")
 SELECT = ("-m", "socketcan", "-p", "no:cacheprovider", *INNER_FILES)

@@ -9,10 +9,12 @@ import sys
 
 import pytest
 
-from autopilot.mavlink.client import GroundClient
+from autopilot.offline.gcs_client import GroundClient
 from autopilot.mission import items as mi
 from autopilot.mission.items import MissionItem
-from tests.hil_support import ROOT, START_TIMEOUT_S, bench_overrides, free_port, free_udp_port, spawn, stop
+from testing.hil_support import ROOT, START_TIMEOUT_S, bench_overrides, free_port, free_udp_port, spawn, stop
+
+pytestmark = pytest.mark.hil
 
 TIMEOUT_S = 10.0
 DEEP = "[" * 100_000 + "]" * 100_000

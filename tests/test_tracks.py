@@ -11,8 +11,8 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 from pyais import encode_dict
 
-from autopilot import ais_import, synthetic_river
-from autopilot.ais_import import read_ais_csv, read_ais_nmea, to_local_track
+from autopilot.offline import ais_import, synthetic_river
+from autopilot.offline.ais_import import read_ais_csv, read_ais_nmea, to_local_track
 from autopilot.guidance.track import (Track, TrackError, TrackReference, froude_scale, load_track_csv,
                               save_track_csv)
 
@@ -223,7 +223,7 @@ def test_synthetic_file_is_labelled_and_small():
     text = SYNTHETIC_CSV.read_text()
     assert text.startswith("# SYNTHETIC track: not real AIS data\n")
     head = text[:2000]
-    assert "python -m autopilot.synthetic_river" in head and "C = 70" in head
+    assert "python -m autopilot.offline.synthetic_river" in head and "C = 70" in head
     assert "tau_c = [0.1, -0.1, 0] N" in head
     assert SYNTHETIC_CSV.stat().st_size < 1_000_000
 

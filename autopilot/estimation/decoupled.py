@@ -1,6 +1,6 @@
 """The constant-velocity Kalman filter of `KalmanEstimator`, run as three 2-state filters.
 
-`KalmanEstimator` (autopilot/estimator.py) is the reference: filterpy's `KalmanFilter` on
+`KalmanEstimator` (autopilot/estimation/filterpy_reference.py) is the reference: filterpy's `KalmanFilter` on
 [x, y, psi, x_dot, y_dot, psi_dot]. Its F and Q only couple each axis's position with its own
 rate, its measurements (position with the Remark 2 quotient, heading) each see one axis, R is
 diagonal and every prior P is diagonal. So P stays block-diagonal for ever (the cross-axis

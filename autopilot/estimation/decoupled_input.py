@@ -1,6 +1,6 @@
 """The known-input Kalman filter of `InputKalmanEstimator`, run as three 3-state filters.
 
-`InputKalmanEstimator` (autopilot/estimator.py) is the reference: filterpy's `KalmanFilter` on
+`InputKalmanEstimator` (autopilot/estimation/filterpy_reference.py) is the reference: filterpy's `KalmanFilter` on
 [x, y, psi, x_dot, y_dot, psi_dot, b_x, b_y, b_psi] with the commanded acceleration as input.
 Its F, B and Q only couple each axis's position, rate and bias with each other, its
 measurements (position with the Remark 2 quotient, heading) each see one axis, R is diagonal

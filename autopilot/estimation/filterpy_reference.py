@@ -44,7 +44,7 @@ class _PoseFixKalman(FilterClock):
         self.velocity_meas_std_mps = float(velocity_meas_std_mps)
         self.rejected_samples = 0
         # Imported here, not at the top: filterpy brings scipy (about 1 s and 60 MiB), which a
-        # daemon running the per-axis filter (autopilot/decoupled_kalman.py) does not need.
+        # daemon running the per-axis filter (autopilot/estimation/decoupled.py) does not need.
         from filterpy.kalman import KalmanFilter
 
         self._kf = KalmanFilter(dim_x=dim_x, dim_z=4)

@@ -20,7 +20,7 @@ from typing import Callable
 
 from autopilot.config import Config, ConfigError, get_value, mavlink_params, with_values
 from autopilot.mavlink.mission_protocol import Address, Out
-from autopilot.runtime.process import write_text_atomic
+from autopilot.common.files import write_text_atomic
 
 log = logging.getLogger("autopilot.mavlink")
 

@@ -30,7 +30,7 @@ from autopilot.mavlink.params import ParamServer
 from autopilot.mavlink.prearm import PrearmTexts
 from autopilot.mavlink.ratelimit import KeyedBuckets
 from autopilot.mission.geo import LocalFrame
-from autopilot.runtime.mailbox import Mailbox
+from autopilot.common.mailbox import Mailbox
 from autopilot.modes import Mode
 from autopilot.vehicle import Inbox, ItemReached, ManualSticks, SetMissionCurrent, StatusText
 

@@ -22,7 +22,7 @@ import logging
 import time
 from pathlib import Path
 
-from autopilot.runtime.process import write_text_atomic
+from autopilot.common.files import write_text_atomic
 
 log = logging.getLogger("autopilot.mavlink")
 

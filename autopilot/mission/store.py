@@ -10,7 +10,7 @@ import os
 from pathlib import Path
 
 from autopilot.mission.items import RESULT_NAMES, Limits, MissionItem, check_whole_mission
-from autopilot.runtime.process import write_text_atomic
+from autopilot.common.files import write_text_atomic
 
 log = logging.getLogger("autopilot.mission")
 FORMAT = 1

@@ -64,9 +64,9 @@ from autopilot.pipeline import ControlPipeline
 from autopilot.runtime.clock import MonotonicClock
 from autopilot.runtime.latency import SensorToCommandLatency
 from autopilot.runtime.loop import FixedRateLoop, SampleTrigger, Task, divisor_rate
-from autopilot.runtime.mailbox import Mailbox
+from autopilot.common.mailbox import Mailbox
 from autopilot.runtime.navigator import Navigator, mission_settings
-from autopilot.runtime.process import remove_orphaned_temporaries
+from autopilot.common.files import remove_orphaned_temporaries
 from autopilot.runtime.sdnotify import SystemdNotifier
 from autopilot.runtime.supervisor import assess
 from drivers.can_bus import open_bus

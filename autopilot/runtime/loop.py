@@ -20,16 +20,14 @@ from __future__ import annotations
 
 import math
 import threading
-from bisect import bisect_left
 from dataclasses import dataclass, field
-from itertools import accumulate
 from typing import Callable
 
+from autopilot.common.histogram import DurationHistogram
 from autopilot.runtime.clock import Clock
 
 LATENESS_BIN_S = 10e-6       # histogram resolution: 10 us
 LATENESS_RANGE_S = 50e-3     # 0-50 ms in bins; later wake-ups go into one overflow bin
-_N_BINS = round(LATENESS_RANGE_S / LATENESS_BIN_S)
 _RATE_TOL = 1e-9             # relative tolerance for "task rate divides loop rate"
 
 
@@ -61,30 +59,23 @@ class LoopStats:
     triggered_ticks: int = 0     # ticks started early by a sample (SampleTrigger)
     overruns: int = 0            # ticks whose work ended after the next deadline
     skipped_ticks: int = 0       # deadlines skipped to realign after overruns
-    lateness_max_s: float = -math.inf
-    lateness_total_s: float = 0.0
     work_max_s: float = 0.0
     work_total_s: float = 0.0
-    lateness_bins: list[int] = field(default_factory=lambda: [0] * (_N_BINS + 1), repr=False)
+    lateness: DurationHistogram = field(
+        default_factory=lambda: DurationHistogram(LATENESS_BIN_S, LATENESS_RANGE_S), repr=False)
 
     def record_tick(self, lateness_s: float, work_s: float) -> None:
         self.ticks += 1
-        self.lateness_total_s += lateness_s
-        self.lateness_max_s = max(self.lateness_max_s, lateness_s)
+        self.lateness.record(lateness_s)
         self.work_total_s += work_s
         self.work_max_s = max(self.work_max_s, work_s)
-        # Negative lateness (a clock waking early) counts in bin 0.
-        self.lateness_bins[min(max(int(lateness_s / LATENESS_BIN_S), 0), _N_BINS)] += 1
+
+    @property
+    def lateness_max_s(self) -> float:
+        return self.lateness.max_s
 
     def lateness_quantile_s(self, q: float) -> float:
-        """Nearest-rank quantile, reported as its bin's upper edge (never under-estimates by more
-        than rounding) capped at the exact maximum; NaN with no ticks."""
-        if self.ticks == 0:
-            return math.nan
-        rank = max(1, math.ceil(q * self.ticks - 1e-9))
-        i = bisect_left(list(accumulate(self.lateness_bins)), rank)
-        edge_s = (i + 1) * LATENESS_BIN_S if i < _N_BINS else math.inf
-        return min(edge_s, self.lateness_max_s)
+        return self.lateness.quantile_s(q)
 
     def summary(self) -> dict:
         ms = 1e3
@@ -97,7 +88,7 @@ class LoopStats:
             "lateness_ms_p50": self.lateness_quantile_s(0.50) * ms,
             "lateness_ms_p99": self.lateness_quantile_s(0.99) * ms,
             "lateness_ms_max": self.lateness_max_s * ms if self.ticks else math.nan,
-            "lateness_ms_mean": self.lateness_total_s / self.ticks * ms if self.ticks else math.nan,
+            "lateness_ms_mean": self.lateness.mean_s() * ms,
             "work_ms_max": self.work_max_s * ms,
             "work_ms_mean": self.work_total_s / self.ticks * ms if self.ticks else 0.0,
             "tasks": {t.name: {"runs": t.runs, "overruns": t.overruns, "errors": t.errors,

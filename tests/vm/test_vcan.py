@@ -29,7 +29,7 @@ from drivers.can_bus import open_bus
 from drivers.dronecan_codec import DATA_TYPE_IDS, EscStatus, NodeStatus, RawCommand, TransferReassembler, rps_to_raw
 from drivers.sensor_link import key
 from drivers.thruster_driver import ACTIVE, ThrusterDriver
-from tests.hil_support import Watch, bench_overrides, session_for, spawn, stop, value
+from testing.hil_support import Watch, bench_overrides, session_for, spawn, stop, value
 
 CHANNEL = os.environ.get("CAN_TEST_CHANNEL", "vcan0")
 SOCKETCAN = ("can.interface=socketcan", f"can.channel={CHANNEL}")

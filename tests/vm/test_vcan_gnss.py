@@ -19,7 +19,7 @@ import pytest
 from autopilot.config import load_config
 from autopilot.mission.geo import LocalFrame
 from autopilot.runtime.clock import MonotonicClock
-from autopilot.runtime.mailbox import Mailbox
+from autopilot.common.mailbox import Mailbox
 from drivers.can_bus import open_bus
 from drivers.dronecan_sensors import open_can_sensors
 from drivers.sensor_intake import SampleIntake
@@ -127,7 +127,7 @@ def test_hil_circle_with_the_dronecan_gnss_and_compass_over_vcan0(tmp_path):
     """`simulator run` plays the GNSS/compass module on vcan0 (nodes 40 and 41) beside its ESCs;
     `autopilot run --guidance circle` steers by it. Fixes and headings at 10 Hz: the emulated CPU
     is scarce, and a real module sends 5-10 Hz."""
-    from tests.hil_support import Watch, bench_overrides, session_for, spawn, stop, value
+    from testing.hil_support import Watch, bench_overrides, session_for, spawn, stop, value
     from tests.vm.test_vcan import START_TIMEOUT_S, VM_RATES, RawCanMonitor
     from drivers.sensor_link import key
 

@@ -20,16 +20,16 @@ from pathlib import Path
 import numpy as np
 
 from autopilot.config import load_config
-from autopilot.experiments.metrics import TrackingMetrics
-from autopilot.experiments.runner import Recording, run_closed_loop
-from autopilot.experiments.scenarios import EXPERIMENTS
+from autopilot.offline.experiments.metrics import TrackingMetrics
+from autopilot.offline.experiments.runner import Recording, run_closed_loop
+from autopilot.offline.experiments.scenarios import EXPERIMENTS
 from autopilot.guidance.legs import Arc
-from autopilot.mavlink.client import ClientError, GroundClient
+from autopilot.offline.gcs_client import ClientError, GroundClient
 from autopilot.mission import items as mi
 from autopilot.mission.items import MissionItem
 from autopilot.modes import Mode
 from autopilot.runtime.navigator import CIRCLE_RADIUS_M, CIRCLE_SPEED_MPS
-from autopilot.runtime.process import write_json
+from autopilot.common.files import write_json
 from drivers.sensor_link import key
 from drivers.zenoh_session import open_session
 
@@ -235,7 +235,7 @@ def _report(cfg, watcher, daemon_report, t0_s, duration_s) -> dict:
 
 
 def _plot(cfg, watcher, t0_s, arc_s, path: Path) -> None:
-    from autopilot.experiments.plots import plot_run
+    from autopilot.offline.experiments.plots import plot_run
 
     recording = Recording(period_s=1.0 / cfg.simulator.truth_rate_hz)
     for t, eta, eta_d, n_rps, thrust, error in _errors(cfg, watcher, t0_s, arc_s):

@@ -9,8 +9,8 @@ import socket
 import threading
 from pathlib import Path
 
-from autopilot.mavlink.client import GroundClient
-from tests.hil_support import START_TIMEOUT_S, bench_overrides, free_udp_port, spawn, stop
+from autopilot.offline.gcs_client import GroundClient
+from testing.hil_support import START_TIMEOUT_S, bench_overrides, free_udp_port, spawn, stop
 
 
 class Vessel:

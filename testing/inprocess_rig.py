@@ -20,7 +20,7 @@ from autopilot.runtime.daemon import Daemon
 from drivers.dronecan_codec import EscStatus
 from simulator.plant import Plant
 from simulator.sensors import SensorSuite
-from tests.hil_support import free_port
+from testing.hil_support import free_port
 
 
 def overrides(extra=()) -> list[str]:

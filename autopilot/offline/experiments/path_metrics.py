@@ -11,7 +11,7 @@ from __future__ import annotations
 
 import math
 
-from autopilot.experiments.metrics import steady_start_s
+from autopilot.offline.experiments.metrics import steady_start_s
 
 
 class PathProjector:

@@ -11,7 +11,7 @@ from typing import Callable
 
 from autopilot.guidance.legs import Arc, Hold
 
-REPO_CONFIGS = Path(__file__).resolve().parents[2] / "configs"
+REPO_CONFIGS = Path(__file__).resolve().parents[3] / "configs"
 DEFAULT_RIVER_TRACK = REPO_CONFIGS / "river_synthetic_c70.csv"
 
 

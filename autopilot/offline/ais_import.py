@@ -1,6 +1,6 @@
 """Import a real AIS track (CSV or raw NMEA `!AIVDM`) and turn it into a model-scale Track.
 
-    python -m autopilot.ais_import INPUT --out track.csv [--format csv|nmea] [--mmsi N] [--scale 70]
+    python -m autopilot.offline.ais_import INPUT --out track.csv [--format csv|nmea] [--mmsi N] [--scale 70]
 
 Readers return absolute samples (t_s, lat_deg, lon_deg); to_local_track projects them to the
 local north-east frame and Froude-scales them.  Errors are TrackError naming file and line.

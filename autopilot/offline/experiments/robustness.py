@@ -8,8 +8,8 @@ from pathlib import Path
 import numpy as np
 
 from autopilot.config import load_config
-from autopilot.experiments.runner import run_closed_loop
-from autopilot.experiments.scenarios import EXPERIMENTS, REPO_CONFIGS
+from autopilot.offline.experiments.runner import run_closed_loop
+from autopilot.offline.experiments.scenarios import EXPERIMENTS, REPO_CONFIGS
 
 BASELINE = REPO_CONFIGS / "realistic.toml"
 CONTROLLERS = ("adaptive", "robust", "pid")

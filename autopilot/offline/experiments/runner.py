@@ -11,8 +11,8 @@ import numpy as np
 
 from autopilot.controllers import make_controller
 from autopilot.estimation.registry import ESTIMATORS, make_checked_estimator
-from autopilot.experiments.metrics import TrackingMetrics
-from autopilot.experiments.path_metrics import PathMetrics, PathProjector
+from autopilot.offline.experiments.metrics import TrackingMetrics
+from autopilot.offline.experiments.path_metrics import PathMetrics, PathProjector
 from autopilot.guidance.governor import GovernedGuidance, make_governor
 from autopilot.pipeline import ControlPipeline
 from autopilot.runtime.clock import SimulatedClock

@@ -8,7 +8,7 @@ simulator/thrusters.py). The capacity margin is the largest s for which s * tau 
 thrusters' limits, through the null space of T (ConstrainedAllocator) or through the clipped
 pseudo-inverse; s >= 1 means the demand can be held exactly.
 
-    python -m autopilot.experiments.capacity [CONFIG] [current_n current_e]
+    python -m autopilot.offline.experiments.capacity [CONFIG] [current_n current_e]
 """
 from __future__ import annotations
 
@@ -21,7 +21,7 @@ import numpy as np
 from autopilot.allocation import ConstrainedAllocator, PseudoInverseAllocator
 from autopilot.config import load_config
 from autopilot.model import VesselModel
-from autopilot.experiments.scenarios import REPO_CONFIGS
+from autopilot.offline.experiments.scenarios import REPO_CONFIGS
 from simulator.thrusters import ThrusterBank
 
 
