@@ -136,9 +136,12 @@ class ConstrainedAllocator:
     dof_weights weigh the squared force error in [X, Y, N]. Surge and sway errors are in N but
     the yaw error in N m, and Cybership II's lever arms are at most 0.5 m (eq. 69), so yaw
     moments are small numbers: 0.1 N m is a fifth of what the bow thruster makes at full 0.4 N.
-    With unit weights a beyond-capacity allocation would give up yaw far too cheaply; the
-    default 4 = (1 / 0.5 m)^2 prices a yaw error like the force error that would cause it at
-    the bow thruster's 0.5 m arm. Only beyond-capacity allocations depend on the weights.
+    With unit weights a beyond-capacity allocation would give up yaw far too cheaply; 4 =
+    (1 / 0.5 m)^2 prices a yaw error like the force error that would cause it at the bow
+    thruster's 0.5 m arm. The robust controller uses 1e4 (robust.allocation_yaw_weight): the
+    heading first, because a hull turned beam-on to the current cannot be held by any
+    allocation (docs/robust_controller.md). Only beyond-capacity allocations depend on the
+    weights; the class's own default stays the neutral 4.
     """
 
     #: "Exactly": a demand that misses the capacity boundary by less than this (relative) is met.
