@@ -1,7 +1,7 @@
-"""The README's results table, re-measured: the paper's claims at the defaults, full length.
+"""docs/experiments.md's results table, re-measured: the paper's claims at the defaults, full length.
 
 These are the slowest tests (about 10 full 400 s runs, spread over the machine's cores); they keep
-every figure the README quotes true of the code as it is.
+every figure it quotes true of the code as it is.
 """
 from __future__ import annotations
 

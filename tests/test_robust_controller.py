@@ -1,6 +1,6 @@
 """The robust adaptive controller: its known thruster map, bounds, anti-windup, integral action,
 weathervaning, the linearised closed loop, Cybership II's station-keeping capacity, and the
-measured claims the README quotes for it (full-length runs, in parallel)."""
+measured claims docs/experiments.md quotes for it (full-length runs, in parallel)."""
 from __future__ import annotations
 
 import dataclasses
@@ -337,7 +337,7 @@ def test_one_slow_filter_on_the_yaw_moment_is_not_stable_at_speed():
     assert closed_loop_max_real_part(p, 0.0, 1.0) < -0.05
 
 
-# --- Cybership II's capacity in the dp current (README) ---------------------------------------
+# --- Cybership II's capacity in the dp current (docs) ---------------------------------------
 
 def test_station_keeping_at_1_57_rad_is_within_capacity_only_through_the_null_space():
     cfg = load_config(REALISTIC)
@@ -365,7 +365,7 @@ def test_only_headings_near_the_current_are_within_capacity(psi, feasible):
     assert c.margin_pinv <= c.margin_null_space * (1 + 1e-6)
 
 
-# --- the README's figures, re-measured ---------------------------------------------------------
+# --- the docs' figures, re-measured -------------------------------------------------------------
 
 # The paper's ideal river voyage is cut at 2000 s (of 6400): past the stretch at its top speed,
 # 0.48 m/s, from about 1200 s, where a version that learned without integral action diverged.
@@ -443,7 +443,7 @@ def test_ideal_station_keeping_with_the_heading_free_settles(claims):
 @pytest.mark.scenario
 def test_realistic_station_keeping_at_1_57_rad_holds_what_the_capacity_allows(claims):
     # The demand is within capacity (13% to spare, test above): the station can be held to the
-    # sensors' noise; the README's figure is 0.010 m.
+    # sensors' noise; docs/experiments.md's figure is 0.010 m.
     run = claims["dp"]
     assert not run["diverged"]
     assert run["rse_steady_mean_m"] <= 0.03
