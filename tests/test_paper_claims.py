@@ -1,7 +1,7 @@
-"""The README's results table, re-measured: the paper's claims at the defaults, full length.
+"""docs/experiments.md's results table, re-measured: the paper's claims at the defaults, full length.
 
 These are the slowest tests (about 10 full 400 s runs, spread over the machine's cores); they keep
-every figure the README quotes true of the code as it is.
+every figure it quotes true of the code as it is.
 """
 from __future__ import annotations
 
@@ -10,8 +10,10 @@ from concurrent.futures import ProcessPoolExecutor
 import pytest
 
 from autopilot.config import load_config
-from autopilot.experiments.runner import run_closed_loop
-from autopilot.experiments.scenarios import EXPERIMENTS, K_SWEEP_VALUES
+from autopilot.offline.experiments.runner import run_closed_loop
+from autopilot.offline.experiments.scenarios import EXPERIMENTS, K_SWEEP_VALUES
+
+pytestmark = pytest.mark.scenario
 
 RUNS = {
     "circle/adaptive": ("circle", ["controller.type=adaptive"]),

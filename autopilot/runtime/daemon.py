@@ -59,9 +59,9 @@ from autopilot.runtime.clock import MonotonicClock
 from autopilot.runtime.commander import Commander
 from autopilot.runtime.latency import SensorToCommandLatency
 from autopilot.runtime.loop import FixedRateLoop, SampleTrigger, Task, divisor_rate
-from autopilot.runtime.mailbox import Mailbox
+from autopilot.common.mailbox import Mailbox
 from autopilot.runtime.ports import socket_ports
-from autopilot.runtime.process import remove_orphaned_temporaries
+from autopilot.common.files import remove_orphaned_temporaries
 from autopilot.runtime.sdnotify import SystemdNotifier
 from autopilot.runtime.supervisor import assess
 from drivers.sensor_intake import SampleIntake

@@ -13,8 +13,8 @@ from typing import Callable
 import numpy as np
 
 from autopilot.config import with_values
-from autopilot.experiments.metrics import TrackingMetrics
-from autopilot.experiments.path_metrics import PathMetrics, PathProjector
+from autopilot.offline.experiments.metrics import TrackingMetrics
+from autopilot.offline.experiments.path_metrics import PathMetrics, PathProjector
 from autopilot.runtime.clock import SimulatedClock
 
 # A run has diverged once the vessel is this far off its reference, a shaft-speed command is this
