@@ -3,7 +3,7 @@
     sensors     the plant (simulator/plant.py) sampled by simulator/sensors.py, each sample offered
                 to the daemon's own SampleIntake (its checks: finite, not too old, not in the
                 future, in order), as its receive threads would
-    thrusters   the daemon's ThrusterDriver on a python-can `virtual` bus; on the other end the
+    thrusters   the daemon's ThrusterDriver on a python-can `virtual` bus (InProcessBus); on the other end the
                 simulated ESCs (simulator/esc.py) decode its real DroneCAN esc.RawCommand frames,
                 drive the plant's shaft speeds, stop after esc.command_timeout_s without commands,
                 and answer with esc.Status at 20 Hz (the simulated battery's voltage)
@@ -18,18 +18,20 @@ and schedule table) or tick by tick with `vessel.tick()`. Nothing here sleeps or
 
 Fault hooks (for tests and `autopilot soak`): `position(t_s, fix)` and `heading(t_s, sample)` may
 replace or drop (None) a sample; `esc_silent` (set of thruster indices whose esc.Status stops),
-`esc_dead` (thrusters whose ESC stops driving its motor too), `bus.off` (every send fails, as on
-a CAN bus-off or an interface that is down).
+`esc_dead` (thrusters whose ESC stops driving its motor too), `bus.off` (every send of the daemon's
+fails, as on a CAN bus-off or an interface that is down).
 """
 from __future__ import annotations
 
 import itertools
 import math
+import queue
 from collections import deque
 from dataclasses import replace
 
 import can
 import numpy as np
+from can.interfaces.virtual import VirtualBus
 
 from autopilot.config import with_values
 from autopilot.runtime.clock import SimulatedClock
@@ -46,24 +48,34 @@ ESC_STATUS_RATE_HZ = 20.0
 _channels = itertools.count()
 
 
-class SwitchableBus:
-    """A python-can bus whose sends can be made to fail (`off`), as SocketCAN's do while the
-    interface is down or the controller is bus-off: CanOperationError, frames not delivered."""
+class InProcessBus(VirtualBus):
+    """python-can's `virtual` bus, with two differences for a long in-process run:
 
-    def __init__(self, bus: can.BusABC):
-        self.bus = bus
+    - a sent Message is handed to the other buses on the channel as it is: `VirtualBus.send`
+      deep-copies it for each (20 us a frame, half the cost of the CAN path here), and nobody
+      on an in-process bus changes a Message after sending it;
+    - `off`: every send fails with CanOperationError and delivers nothing, as SocketCAN's do while
+      the interface is down or the controller is bus-off.
+    """
+
+    def __init__(self, channel: str):
+        super().__init__(channel=channel, receive_own_messages=False)
         self.off = False
 
     def send(self, msg: can.Message, timeout: float | None = None) -> None:
+        self._check_if_open()
         if self.off:
             raise can.CanOperationError("Failed to transmit: Network is down")
-        self.bus.send(msg, timeout)
+        for bus_queue in self.channel:
+            if bus_queue is not self.queue:
+                bus_queue.put_nowait(msg)
 
-    def recv(self, timeout: float | None = None):
-        return self.bus.recv(timeout)
-
-    def shutdown(self) -> None:
-        self.bus.shutdown()
+    def recv_nowait(self):
+        """The next frame waiting, or None (the queue's own get_nowait, without BusABC's filters)."""
+        try:
+            return self.queue.get_nowait()
+        except queue.Empty:
+            return None
 
 
 class InProcessGround:
@@ -139,8 +151,8 @@ class InProcessVessel:
         sc = cfg.simulator
         self.battery = Battery(sc.battery_capacity_ah, sc.battery_full_v, sc.battery_empty_v, sc.battery_resistance_ohm)
         self.escs = EscBank(cfg.esc, cfg.thrusters.names, self.clock)
-        self.esc_bus = can.Bus(interface="virtual", channel=cfg.can.channel, receive_own_messages=False)
-        self.bus: SwitchableBus | None = None
+        self.esc_bus = InProcessBus(cfg.can.channel)
+        self.bus: InProcessBus | None = None  # the daemon's end
         self.position = self.heading = None  # sample hooks: (t_s, sample) -> sample or None
         self.esc_silent: set[int] = set()
         self.esc_dead: set[int] = set()
@@ -162,7 +174,7 @@ class InProcessVessel:
     # -- the ports ---------------------------------------------------------------------------
     def ports(self, daemon) -> Ports:
         cfg = daemon.cfg
-        self.bus = SwitchableBus(can.Bus(interface="virtual", channel=cfg.can.channel, receive_own_messages=False))
+        self.bus = InProcessBus(cfg.can.channel)
         driver = ThrusterDriver(self.bus, cfg.can.node_id, cfg.esc.indices, cfg.esc.full_scale_rps, daemon.clock,
                                 esc_node_ids=cfg.esc.node_ids, battery_node_id=cfg.esc.battery_node_id)
         return Ports(driver=driver, telemetry=LatestTelemetry(),
@@ -205,7 +217,7 @@ class InProcessVessel:
     def deliver(self) -> int:
         """The ESCs take every frame the daemon sent since the last call; how many there were."""
         n = 0
-        while (msg := self.esc_bus.recv(timeout=0.0)) is not None:
+        while (msg := self.esc_bus.recv_nowait()) is not None:
             self.escs.on_frame(msg.arbitration_id, bytes(msg.data), msg.is_extended_id)
             n += 1
         return n

@@ -54,6 +54,7 @@ from autopilot.mission.store import MissionStore
 from autopilot.modes import Mode, VehicleHealth
 from autopilot.pipeline import ControlPipeline
 from autopilot.runtime import commander as cmd
+from autopilot.runtime import counters
 from autopilot.guidance.navigator import ManualMap, Navigator, OpenLoop, mission_settings
 from autopilot.runtime.clock import MonotonicClock
 from autopilot.runtime.commander import Commander
@@ -193,12 +194,14 @@ class Daemon:
                                      estimate_ok=estimate is not None and estimate.ok,
                                      battery_ok=not c.battery_failsafe.triggered)
         self._apply_requests(now_s, nav)
-        c.auto_start(now_s, self._live_health(), f"autopilot.guidance = {self.guidance_name}")
-        self._enter_modes(now_s, nav)
-        if self.ground is not None:
-            c.check_gcs(now_s, self.ground.gcs_last_heard_s, self._live_health())
+        live = self._live_health()  # after the requests: a mission or home may just have changed
+        if c.start_mode is not None:
+            c.auto_start(now_s, live, f"autopilot.guidance = {self.guidance_name}")
             self._enter_modes(now_s, nav)
-        self._check_battery(now_s, nav)
+        if self.ground is not None:
+            c.check_gcs(now_s, self.ground.gcs_last_heard_s, live)
+            self._enter_modes(now_s, nav)
+        self._check_battery(now_s, nav, live)
         controlling = c.armed and self._last["ref"] is not None and c.mode != Mode.MANUAL
         action = c.action(now_s, estimate is not None, estimate is not None and estimate.ok, controlling)
         # update: the mode's output (or the failsafe's reference) -> shaft speeds
@@ -386,12 +389,12 @@ class Daemon:
                 used.update(part.params_in_use())
         return used
 
-    def _check_battery(self, now_s: float, nav) -> None:
+    def _check_battery(self, now_s: float, nav, live: VehicleHealth) -> None:
         """The battery from this tick's ESC status (or monitor), and its failsafe (autopilot/battery.py)."""
         self._battery = battery_reading([m.get() for m in self.driver.esc_status], self.driver.battery.get(), now_s,
                                         self.cfg.esc.status_timeout_s)
         voltage_v = math.nan if self._battery is None else self._battery.voltage_v
-        if self.commander.check_battery(now_s, voltage_v, self._live_health()):
+        if self.commander.check_battery(now_s, voltage_v, live):
             self._health = replace(self._health, battery_ok=False)
             self._enter_modes(now_s, nav)
 
@@ -436,34 +439,7 @@ class Daemon:
             home_xy=nav_.home_xy, mission_seq=nav_.mission_seq if total else 0, mission_total=total,
             mission_state=state, n_cmd_rps=tuple(float(x) for x in self._last["n_rps"]),
             n_limit_rps=min(self.cfg.plant.max_shaft_speed_rps, self.cfg.esc.full_scale_rps),
-            escs=self._esc_readings(now_s), loop_load=self._loop_load(), battery=self._battery,
-            gnss=self._gnss_reading(now_s), estimator=self._estimator_reading(now_s)), now_s)
-
-    def _gnss_reading(self, now_s: float):
-        fix, received_s = self.mailboxes["position"].get()
-        if fix is None:
-            return None
-        return v.GnssReading(now_s - received_s, fix.x_n_m, fix.y_e_m, fix.fix_type, fix.satellites, fix.std_m)
-
-    def _estimator_reading(self, now_s: float):
-        if self.pipeline is None:
-            return None
-        est = self.pipeline.estimator
-        health = est.health(now_s, self.estimate_timeout_s)
-        return v.EstimatorReading(health.ok, est.position.test_ratio, est.heading.test_ratio,
-                                  health.position_glitch, health.heading_glitch)
-
-    def _esc_readings(self, now_s: float):
-        readings = []
-        for mailbox in self.driver.esc_status:
-            status, t_s = mailbox.get()
-            readings.append(None if status is None else v.EscReading(
-                status.rpm, status.voltage_v, status.current_a, status.temperature_k, now_s - t_s))
-        return tuple(readings)
-
-    def _loop_load(self) -> float:
-        stats = self.loop.stats if self.loop else None
-        return stats.work_total_s / stats.ticks / self.dt_s if stats and stats.ticks else 0.0
+            **counters.readings(self, now_s)), now_s)
 
     def _note_can(self, now_s: float) -> None:
         d = self.driver
@@ -474,42 +450,11 @@ class Daemon:
         nav, ref = self._last["nav"], self._last["ref"]
         leg = self.navigator.leg() if self.armed else None
         self.telemetry.put("telemetry", {
-            "t_s": now_s, "state": self.state, "guidance": self.guidance_name, "guidance_t0_s": self.guidance_t0_s,
-            "eta": None if nav is None else nav.eta.tolist(), "eta_d": None if ref is None else ref.eta_d.tolist(),
-            "n_cmd_rps": np.asarray(self._last["n_rps"]).tolist(),
-            "faults": self._current_faults(),
-            "warnings": sorted(self.warnings), "beyond_capacity": self.commander.capacity_since_s is not None,
-            "sensor_samples_rx": self.intake.samples_received,
-            "sensor_samples_malformed": self.ports.malformed,
-            "sensor_samples_rejected": self.intake.rejected_by_kind(),
-            "sensor_wire": self._wire_counters(), "can_sensors": self._can_sensor_counters(),
-            "estimator": self._estimator_summary(now_s), "can_frames_rx": self.driver.frames_rx,
-            "can_bad_frames": self.driver.bad_frames, "can_send_errors": self.driver.send_errors,
-            "esc_foreign_status": sum(dict(self.driver.foreign_esc_status).values()),
-            **self._battery_fields(), "armed": self.armed, "mode": self.commander.mode.name, "mission_seq": self.navigator.mission_seq,
-            "mission_items": len(self.navigator.mission), "mission_finished": self.navigator.mission_finished,
-            "reached": list(self.reached)[-20:], "leg": type(leg).__name__ if leg is not None else None,
-            "leg_t0_s": getattr(leg, "t0_s", None)})
-
-    def _can_sensor_counters(self) -> dict | None:
-        return None if self.can_sensors is None else self.can_sensors.counters()
-
-    def _current_faults(self) -> list[str]:
-        return self.commander.current_faults()
-
-    def _wire_counters(self) -> dict | None:
-        """The position's wire: a serial or UDP source, the CAN receiver, or the ground link's
-        external navigation (None: Zenoh)."""
-        if self.wire is not None:
-            return self.wire.counters()
-        if self.cfg.gnss.source == "dronecan":
-            return self.can_sensors.counters()
-        nav = self.ground.external_nav if self.ground is not None else None
-        return None if nav is None else nav.counters()
-
-    def _estimator_summary(self, now_s: float) -> dict | None:
-        """Innovations, test ratios, ages of the last accepted samples, rejections and resets."""
-        return None if self.pipeline is None else self.pipeline.estimator.summary(now_s)
+            "t_s": now_s, "eta": None if nav is None else nav.eta.tolist(),
+            "eta_d": None if ref is None else ref.eta_d.tolist(), "n_cmd_rps": np.asarray(self._last["n_rps"]).tolist(),
+            "faults": self.commander.current_faults(), "reached": list(self.reached)[-20:],
+            "leg": type(leg).__name__ if leg is not None else None, "leg_t0_s": getattr(leg, "t0_s", None),
+            **counters.vehicle(self), **counters.counters(self, now_s)})
 
     def watchdog(self, now_s: float) -> None:
         self.notifier.watchdog()
@@ -567,36 +512,15 @@ class Daemon:
             "loop_rate_hz": self.cfg.loop.rate_hz, "ticks": stats["ticks"], "overruns": stats["overruns"],
             "overrun_fraction": stats["overrun_fraction"], "skipped_ticks": stats["skipped_ticks"],
             "tick_lateness_p50_ms": stats["lateness_ms_p50"], "tick_lateness_p99_ms": stats["lateness_ms_p99"],
-            "tick_lateness_max_ms": stats["lateness_ms_max"], "can_frames_tx": self.driver.frames_tx,
-            "can_frames_rx": self.driver.frames_rx, "can_bad_frames": self.driver.bad_frames,
-            "can_bad_frame_kinds": self.driver.bad_frame_kinds(),
-            "esc_foreign_status": {str(node): n for node, n in dict(self.driver.foreign_esc_status).items()},
-            "battery_foreign_info": {str(node): n for node, n in dict(self.driver.foreign_battery_info).items()},
-            "can_send_errors": self.driver.send_errors, "sensor_samples_rx": self.intake.samples_received,
-            "sensor_samples_malformed": self.ports.malformed,
-            "sensor_samples_rejected": self.intake.rejected_by_kind(),
+            "tick_lateness_max_ms": stats["lateness_ms_max"], "triggered_ticks": stats["triggered_ticks"],
+            "tasks": stats.get("tasks", {}), "cpu_fraction_of_one_core": getattr(self, "cpu_fraction", None),
             "sensor_source": self.cfg.gnss.source, "heading_source": self.cfg.heading.source,
-            "sensor_wire": self._wire_counters(), "can_sensors": self._can_sensor_counters(),
-            "estimator": self._estimator_summary(self.clock.now_s()),
             "estimator_events": list(self.estimator_events), "faults": self.faults,
-            "warnings": sorted(self.warnings), "state": self.state, "guidance": self.guidance_name,
-            "guidance_t0_s": self.guidance_t0_s, "commands_sent": self.commands_sent,
-            "tasks": stats.get("tasks", {}), "armed": self.armed, "mode": self.commander.mode.name,
-            "modes": list(self.mode_log), "reached": list(self.reached), "mission_items": len(self.navigator.mission),
-            "mavlink": None if self.ground is None else self.ground.counters(), **self.latency.summary(),
-            **self.latency_in_daemon.summary(),
-            "beyond_capacity_ticks": self.commander.beyond_capacity_ticks,
-            "beyond_capacity_episodes": self.commander.capacity_episodes,
-            "triggered_ticks": stats["triggered_ticks"], "cpu_fraction_of_one_core": getattr(self, "cpu_fraction", None),
-            **self._battery_fields(),
+            "modes": list(self.mode_log), "reached": list(self.reached),
+            **counters.vehicle(self), **counters.counters(self, self.clock.now_s()),
+            **self.latency.summary(), **self.latency_in_daemon.summary(),
             "params_in_use": self.params_in_use(),
         }
-
-    def _battery_fields(self) -> dict:
-        b = self._battery
-        return {"battery_v": None if b is None else b.voltage_v, "battery_a": None if b is None else b.current_a,
-                "battery_source": None if b is None else b.source,
-                "battery_failsafe": self.commander.battery_failsafe.triggered}
 
     def close(self) -> None:
         """Close the ports (whatever is open)."""
