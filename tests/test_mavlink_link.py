@@ -430,18 +430,24 @@ WRONG_MESSAGES = st.one_of(
 )
 
 
-@settings(max_examples=150, deadline=None, derandomize=True,  # the same cases every run: no flakes
-          suppress_health_check=[HealthCheck.function_scoped_fixture])
-@given(st.one_of(st.binary(min_size=0, max_size=300).map(lambda b: ("raw", b)), WRONG_MESSAGES))
-def test_fuzz_random_bytes_and_wrong_messages_only_move_counters(gcs, case):
-    kind, payload = case
-    if kind == "raw":
-        gcs.endpoint.sock.sendto(payload, gcs.endpoint.destinations()[0])
-    else:
-        gcs.link.send(kind, payload)
+FUZZ_CASES = st.one_of(st.binary(min_size=0, max_size=300).map(lambda b: ("raw", b)), WRONG_MESSAGES)
 
 
-def test_after_the_fuzz_the_vessel_still_answers_and_counted_the_garbage(vessel, gcs):
+def test_fuzz_random_bytes_and_wrong_messages_only_move_counters(vessel, gcs):
+    errors_before = gcs.recv({"SYS_STATUS"}, TIMEOUT_S).errors_comm
+
+    @settings(max_examples=150, deadline=None, derandomize=True,  # the same cases every run: no flakes
+              suppress_health_check=[HealthCheck.function_scoped_fixture])
+    @given(FUZZ_CASES)
+    def throw(case):
+        kind, payload = case
+        if kind == "raw":
+            gcs.endpoint.sock.sendto(payload, gcs.endpoint.destinations()[0])
+        else:
+            gcs.link.send(kind, payload)
+        assert vessel.daemon.poll() is None  # no case kills the daemon
+
+    throw()
     # A barrier: the link answers in order, so once this read is answered every fuzz reply is in.
     gcs.link.send("param_request_read", {"target_system": 1, "target_component": 1, "param_id": b"WP_RADIUS",
                                          "param_index": -1})
@@ -457,7 +463,7 @@ def test_after_the_fuzz_the_vessel_still_answers_and_counted_the_garbage(vessel,
     assert same_items(gcs.download(), plan(3))
     assert vessel.daemon.poll() is None
     status = gcs.recv({"SYS_STATUS"}, TIMEOUT_S)
-    assert status.errors_comm > 0  # bad frames are counted, and shown to the ground station
+    assert status.errors_comm > errors_before  # bad frames are counted, and shown to the ground station
 
 
 # -- ground-station loss --------------------------------------------------------------------
