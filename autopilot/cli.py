@@ -170,6 +170,22 @@ def _mission(args) -> int:
     return 0
 
 
+def _soak(args) -> int:
+    from autopilot.offline.soak import run_soak
+
+    if not (args.days > 0 and math.isfinite(args.days)) or not args.mean_gap_s > 0:
+        print("error: --days and --mean-gap-s must be positive", file=sys.stderr)
+        return 2
+    result = run_soak(load_config(args.config, overrides=args.overrides), args.days, args.seed, args.mean_gap_s)
+    counts = result["invariant_violation_counts"]
+    print(f"soak: {result['simulated_days']:g} simulated days (seed {args.seed}) in {result['wall_s']:.0f} s "
+          f"({result['tick_us']:.0f} us a tick, {result['wall_s_per_simulated_day'] / 60:.1f} min a day); "
+          f"faults {result['faults_injected']}; violations {sum(counts.values())} {counts}")
+    if args.json:
+        write_json(args.json, result)
+    return 1 if sum(counts.values()) else 0
+
+
 def _show_config(args) -> int:
     sys.stdout.write(to_toml(load_config(args.config, overrides=args.overrides)))
     return 0
@@ -235,6 +251,15 @@ def build_parser() -> argparse.ArgumentParser:
         if name == "upload":
             sub.add_argument("--start", action="store_true", help="then arm and switch to AUTO")
         sub.set_defaults(handler=_mission)
+
+    soak = commands.add_parser("soak", help="the real daemon in-process for simulated days of missions, with "
+                               "faults thrown at it; invariants checked every tick")
+    soak.add_argument("--days", type=float, default=1.0, help="simulated days (default 1)")
+    soak.add_argument("--seed", type=int, default=0, help="the fault schedule's seed (a violation names it)")
+    soak.add_argument("--mean-gap-s", type=float, default=90.0, help="mean time between faults (default 90 s)")
+    soak.add_argument("--json", type=Path, help="write the result here")
+    _add_config_arguments(soak)
+    soak.set_defaults(handler=_soak)
 
     config = commands.add_parser("config", help="print the effective configuration as TOML")
     _add_config_arguments(config)

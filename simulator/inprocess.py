@@ -8,7 +8,9 @@
                 drive the plant's shaft speeds, stop after esc.command_timeout_s without commands,
                 and answer with esc.Status at 20 Hz (the simulated battery's voltage)
     ground      an in-process ground station: requests into the daemon's queue, the daemon's
-                events kept (the latest `max_events`), GCS heartbeats by `heartbeat(t_s)`
+                events kept (the latest `max_events`), GCS heartbeats by `heartbeat(t_s)`,
+                parameters through the link's own ParamServer, whole missions through the
+                upload's checks into the daemon's mission store
 
 `InProcessVessel(cfg, guidance=...)` builds a real `Daemon` on these ports. The plant is a task of
 the daemon's own loop, first in its table: each tick it lets the ESCs take the last command,
@@ -34,10 +36,13 @@ import numpy as np
 from can.interfaces.virtual import VirtualBus
 
 from autopilot.config import with_values
+from autopilot.mavlink.params import ParamServer
+from autopilot.mission.items import check_whole_mission
 from autopilot.runtime.clock import SimulatedClock
 from autopilot.runtime.daemon import Daemon
 from autopilot.runtime.loop import Task
 from autopilot.runtime.ports import Ports
+from autopilot.vehicle import NewConfig, NewMission
 from drivers.thruster_driver import ThrusterDriver
 from simulator.battery import Battery
 from simulator.esc import EscBank
@@ -83,7 +88,9 @@ class InProcessGround:
     and keeps the events the daemon says (STATUSTEXT, items reached)."""
 
     def __init__(self, daemon, max_events: int = 1000):
-        self.requests, self._events = daemon.requests, daemon.events
+        self.requests, self._events, self._daemon = daemon.requests, daemon.events, daemon
+        self.params = ParamServer(daemon.cfg, daemon.params_store.load(), save=daemon.params_store.save,
+                                  on_change=lambda cfg, key: daemon.requests.put(NewConfig(cfg, key)))
         self.gcs_last_heard_s: float | None = None  # what the daemon's GCS failsafe reads
         self.events: deque = deque(maxlen=max_events)
         self.requests_sent = 0
@@ -91,6 +98,23 @@ class InProcessGround:
 
     def heartbeat(self, t_s: float) -> None:
         self.gcs_last_heard_s = t_s
+
+    def set_param(self, name: str, value: float) -> bool:
+        """PARAM_SET as the MAVLink link takes it (ParamServer: checked, stored, then applied
+        between ticks); False when refused."""
+        accepted = self.params.counters["sets_accepted"]
+        self.params._set(name, value)
+        return self.params.counters["sets_accepted"] > accepted
+
+    def upload(self, items) -> str | None:
+        """A whole mission as a MAVLink upload ends: the upload's checks, stored, then applied
+        between ticks; why it was refused, or None."""
+        refusal = check_whole_mission(list(items), self._daemon.limits(), self._daemon.frame.distance_m)
+        if refusal is not None:
+            return refusal[1]
+        self._daemon.mission_store.save(list(items))
+        self.send(NewMission(tuple(items)))
+        return None
 
     def send(self, request) -> None:
         self.requests.put(request)
@@ -112,7 +136,8 @@ class InProcessGround:
 
     def close(self) -> None: ...
 
-    def update_params(self, cfg) -> None: ...
+    def update_params(self, cfg) -> None:
+        self.params.cfg = cfg
 
     def params_in_use(self) -> dict:
         return {}
@@ -143,7 +168,7 @@ def inprocess_config(cfg, channel: str | None = None):
 
 class InProcessVessel:
     def __init__(self, cfg, guidance: str | None = None, *, ground: bool = True, clock=None, eta0=None,
-                 start_s: float = 100.0):
+                 start_s: float = 100.0, after_tasks=()):
         self.cfg = cfg = inprocess_config(cfg)
         self.clock = clock or SimulatedClock(start_s)
         self.plant = Plant(cfg, eta0=cfg.simulator.initial_pose if eta0 is None else eta0)
@@ -158,6 +183,7 @@ class InProcessVessel:
         self.esc_dead: set[int] = set()
         self.on_tick = None  # called with the vessel after the plant's part of each tick (a probe)
         self._with_ground = ground
+        self._after_tasks = list(after_tasks)  # loop tasks after the daemon's own (autopilot soak's probe)
         self._status_every = max(1, round(cfg.loop.rate_hz / ESC_STATUS_RATE_HZ))
         self._k = 0
         self._stepped = False
@@ -171,6 +197,12 @@ class InProcessVessel:
             raise
         self.ground: InProcessGround | None = self.daemon.ground
 
+    def restart(self, guidance: str | None = None) -> None:
+        """A fresh daemon on the same state folder, the world carrying on (as after a reboot)."""
+        self.daemon.close()
+        self.daemon = Daemon(self.cfg, clock=self.clock, guidance=guidance, ports=self.ports)
+        self.ground = self.daemon.ground
+
     # -- the ports ---------------------------------------------------------------------------
     def ports(self, daemon) -> Ports:
         cfg = daemon.cfg
@@ -180,7 +212,7 @@ class InProcessVessel:
         return Ports(driver=driver, telemetry=LatestTelemetry(),
                      ground=InProcessGround(daemon) if self._with_ground else None,
                      read=lambda now_s: driver.receive_pending(), threads=False,
-                     tasks=[Task("plant", cfg.loop.rate_hz, math.inf, self.world)])
+                     tasks=[Task("plant", cfg.loop.rate_hz, math.inf, self.world)], after=list(self._after_tasks))
 
     # -- the world's part of a tick ----------------------------------------------------------
     def world(self, now_s: float) -> None:

@@ -31,6 +31,7 @@ CAN_FAULT = "can: send failed"
 CONTROL_FAULT = "control: non-finite demand"
 GCS_LOST = "ground station lost"
 BATTERY_LOW = "battery low"
+MAX_FAULTS_KEPT = 1000
 CAPACITY_CLEAR_S = 1.0  # a beyond-capacity episode ends after this long within capacity
 
 # What the thrusters do this tick (Commander.action).
@@ -119,7 +120,8 @@ class Commander:
         self.armed = False
         self.mode = Mode.HOLD
         self.state = WAITING
-        self.faults: list[dict] = []  # episodes: {"t_s", "reason"}
+        self.faults: list[dict] = []  # episodes: {"t_s", "reason"}, the latest MAX_FAULTS_KEPT
+        self.fault_episodes = 0  # all of them
         self.mode_log: deque[dict] = deque(maxlen=1000)
         self.warnings: set[str] = set()
         self.gcs_failsafe = GcsFailsafe(cfg.mavlink.gcs_timeout_s, cfg.mavlink.gcs_failsafe_action)
@@ -159,7 +161,10 @@ class Commander:
         self._events.append(Event(severity, text, status, log_text))
 
     def _episode(self, now_s: float, reason: str) -> None:
+        self.fault_episodes += 1
         self.faults.append({"t_s": now_s, "reason": reason})
+        if len(self.faults) > MAX_FAULTS_KEPT:  # months of uptime must not grow the list
+            del self.faults[0]
 
     # -- health ------------------------------------------------------------------------------
     def note_can(self, now_s: float, faulted: bool, send_errors: int, detail: str = "") -> None:

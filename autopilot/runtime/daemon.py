@@ -478,7 +478,7 @@ class Daemon:
         if self.notifier.watchdog_period_s:
             tasks.append(Task("watchdog", divisor_rate(1.0 / self.notifier.watchdog_period_s, rate), 0.001,
                               self.watchdog))
-        return tasks
+        return tasks + list(self.ports.after)
 
     def run(self, stop_event: threading.Event, duration_s: float | None = None) -> dict:
         self.ports.start()

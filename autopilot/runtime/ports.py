@@ -43,6 +43,7 @@ class Ports:
     can_sensors: object | None = None  # a DroneCAN GNSS/compass on the thruster bus
     read: Callable[[float], None] | None = None  # the tick's read step (None: threads fill the mailboxes)
     tasks: list = field(default_factory=list)  # loop tasks run before the daemon's own (the in-process plant)
+    after: list = field(default_factory=list)  # loop tasks run after the daemon's own (a probe)
     threads: bool = True  # start the driver's and the link's receive threads
     closers: list = field(default_factory=list)  # closed last, in order (a Zenoh session)
 

@@ -1,0 +1,343 @@
+"""`autopilot soak`: the real daemon for simulated days of missions, with faults thrown at it.
+
+The daemon runs in-process (simulator/inprocess.py) on the simulated clock, in its own loop and
+schedule table, against the plant and the simulated ESCs that decode its esc.RawCommand frames.
+An in-process ground station keeps it busy: heartbeats every second, a random mission of a few
+waypoints near the origin, armed in AUTO, a new mission when one is done. At random times
+(exponential gaps, `mean_gap_s`) it throws one of FAULTS at it, each lasting seconds to minutes:
+
+    position_dropout, heading_dropout   no samples
+    position_nan                        NaN fixes (the intake rejects them)
+    position_glitch                     fixes 20-200 m off (the estimator's gate)
+    esc_death                           one ESC stops reporting and driving its motor
+    bus_off                             every CAN send of the daemon's fails
+    gcs_loss                            no ground-station heartbeat
+    mission_upload, param_change        mid-run, through the upload's and PARAM_SET's own paths
+    restart                             a fresh daemon on the same state folder after 2 s down,
+                                        half of them with mission.json or params.json corrupted
+
+Invariants, checked by a task after the daemon's own on every tick (INVARIANTS); a violation is
+recorded with its time and the seed, so `--seed` replays it:
+
+    thrust_without_estimate   a non-zero command while the estimate is not healthy (beyond the
+                              dead-reckoning failsafe's failsafe.dead_reckon_s)
+    thrust_in_sensor_fault    a non-zero command in a tick whose sensor fault is known
+    escs_not_stopped          the ESCs still driving esc.command_timeout_s + a tick after a bus-off
+    no_recovery               not active (or, armed before, not armed) RECOVERY_S after the
+                              last fault cleared
+    file_not_whole            mission.json or params.json, as the daemon last wrote it, not JSON
+    task_exception            a task of the loop raised, or a request failed
+    memory_growth             the process's resident memory grew by more than MEMORY_GROWTH_MB
+                              between the end of the first simulated tenth and the end
+"""
+from __future__ import annotations
+
+import json
+import logging
+import math
+import os
+import tempfile
+import threading
+import time
+from collections import Counter
+from pathlib import Path
+
+import numpy as np
+
+from autopilot import vehicle as v
+from autopilot.config import with_values
+from autopilot.mission import items as mi
+from autopilot.modes import Mode
+from autopilot.runtime.loop import Task
+
+FAULTS = ("position_dropout", "heading_dropout", "position_nan", "position_glitch", "esc_death", "bus_off",
+          "gcs_loss", "mission_upload", "param_change", "restart")
+INSTANT = frozenset({"mission_upload", "param_change", "restart"})
+INVARIANTS = ("thrust_without_estimate", "thrust_in_sensor_fault", "escs_not_stopped", "no_recovery",
+              "file_not_whole", "task_exception", "memory_growth")
+MIN_FAULT_S, MAX_FAULT_S = 2.0, 120.0
+RECOVERY_S = 15.0  # estimator restart, a glitch reset (5 s), re-arming: well within this
+RESTART_DOWN_S = 2.0
+MEMORY_GROWTH_MB = 30.0
+MAX_RECORDED = 50  # violations kept per invariant (all are counted)
+PARAMS = {"WP_SPEED": (0.1, 0.4), "WP_RADIUS": (0.5, 2.0)}
+STATE_FILES = ("mission.json", "params.json")
+DAY_S = 86400.0
+REQUEST_FAILURES = frozenset(f"{cls.__name__} failed" for cls in (
+    v.Arm, v.SetMode, v.NewMission, v.SetMissionCurrent, v.GuidedTarget, v.GuidedReference, v.ChangeSpeed, v.NewConfig,
+    v.ManualSticks))
+
+
+def _rss_mb() -> float:
+    with open("/proc/self/statm") as f:
+        return int(f.read().split()[1]) * os.sysconf("SC_PAGE_SIZE") / 1e6
+
+
+def schedule(rng: np.random.Generator, start_s: float, end_s: float, mean_gap_s: float) -> list[tuple]:
+    """(t_s, kind, duration_s) in time order: exponential gaps, durations log-uniform."""
+    events, t_s = [], start_s
+    while True:
+        t_s += float(rng.exponential(mean_gap_s))
+        if t_s >= end_s:
+            return events
+        kind = FAULTS[int(rng.integers(len(FAULTS)))]
+        duration_s = 0.0 if kind in INSTANT else float(math.exp(rng.uniform(math.log(MIN_FAULT_S),
+                                                                            math.log(MAX_FAULT_S))))
+        events.append((t_s, kind, duration_s))
+
+
+def random_mission(rng: np.random.Generator) -> list[mi.MissionItem]:
+    def item(seq, x_m, y_m):
+        return mi.MissionItem(seq=seq, frame=mi.FRAME_LOCAL_NED, command=mi.NAV_WAYPOINT, x=round(x_m * 1e4),
+                              y=round(y_m * 1e4))
+
+    points = rng.uniform(-15.0, 15.0, size=(int(rng.integers(2, 6)), 2))
+    return [item(0, 0.0, 0.0)] + [item(i + 1, float(x), float(y)) for i, (x, y) in enumerate(points)]
+
+
+class Soak:
+    def __init__(self, cfg, seed: int, mean_gap_s: float = 90.0, state_dir: Path | None = None):
+        from simulator.inprocess import InProcessVessel
+
+        self.seed, self.rng = seed, np.random.default_rng(seed)
+        self._tmp = None if state_dir else tempfile.TemporaryDirectory(prefix="soak-")
+        self.state_dir = Path(state_dir or self._tmp.name)
+        cfg = with_values(cfg, {"storage.state_dir": str(self.state_dir)}, source="soak")
+        self.mean_gap_s = mean_gap_s
+        self.active: dict[str, tuple[float, int]] = {}  # kind -> (ends at, parameter)
+        self.injected: Counter = Counter()
+        self.violations: dict[str, list] = {name: [] for name in INVARIANTS}
+        self.violation_counts: Counter = Counter()
+        self.ticks = 0
+        self.armed_ticks = 0
+        self.items_reached = 0  # mission items reached, over every daemon of the run
+        self._errors_seen = 0
+        self._clear_since_s: float | None = None
+        self._expect_armed = False
+        self._corrupted: set[str] = set()
+        self._file_marks: dict[str, tuple] = {}
+        self._bus_off_since_s: float | None = None
+        self._next_ground_s = 0.0
+        probe = Task("soak_probe", cfg.loop.rate_hz, math.inf, self.probe)
+        self.vessel = InProcessVessel(cfg, guidance="hold", after_tasks=[probe])
+        self.vessel.position, self.vessel.heading = self._position, self._heading
+        self.cfg = self.vessel.cfg
+        self.dt_s = self.vessel.dt_s
+        self.events: list[tuple] = []
+
+    # -- the faults --------------------------------------------------------------------------
+    def _on(self, kind: str, now_s: float) -> bool:
+        end = self.active.get(kind)
+        return end is not None and now_s < end[0]
+
+    def _position(self, t_s, fix):
+        if self._on("position_dropout", t_s):
+            return None
+        if self._on("position_nan", t_s):
+            return type(fix)(fix.t_s, math.nan, fix.y_e_m)
+        if self._on("position_glitch", t_s):
+            offset = self.active["position_glitch"][1]
+            return type(fix)(fix.t_s, fix.x_n_m + offset, fix.y_e_m - offset)
+        return fix
+
+    def _heading(self, t_s, sample):
+        return None if self._on("heading_dropout", t_s) else sample
+
+    def _start(self, kind: str, now_s: float, duration_s: float) -> None:
+        self.injected[kind] += 1
+        vessel = self.vessel
+        if kind == "mission_upload":
+            vessel.ground.upload(random_mission(self.rng))
+            return
+        if kind == "param_change":
+            name = list(PARAMS)[int(self.rng.integers(len(PARAMS)))]
+            vessel.ground.set_param(name, float(self.rng.uniform(*PARAMS[name])))
+            return
+        parameter = 0
+        if kind == "position_glitch":
+            parameter = int(self.rng.uniform(20, 200))
+        elif kind == "esc_death":
+            parameter = int(self.rng.integers(len(self.cfg.thrusters.names)))
+            vessel.esc_dead = {parameter}
+        elif kind == "bus_off":
+            vessel.bus.off = True
+            self._bus_off_since_s = now_s
+        self.active[kind] = (now_s + duration_s, parameter)
+        self._clear_since_s = None  # recovery is timed from when the last fault clears
+
+    def _end_expired(self, now_s: float) -> None:
+        for kind, (end_s, _) in list(self.active.items()):
+            if now_s >= end_s:
+                del self.active[kind]
+                if kind == "esc_death":
+                    self.vessel.esc_dead = set()
+                elif kind == "bus_off":
+                    self.vessel.bus.off = False
+                    self._bus_off_since_s = None
+                if not self.active:
+                    self._clear_since_s = now_s
+
+    # -- the ground station --------------------------------------------------------------------
+    def _ground(self, now_s: float) -> None:
+        """Once a second: heartbeat, and keep a mission running."""
+        d, ground = self.vessel.daemon, self.vessel.ground
+        if self._on("gcs_loss", now_s):
+            return  # silent: no heartbeat, no request
+        ground.heartbeat(now_s)
+        if d.state != "active":
+            return
+        if not d.armed:
+            if len(d.navigator.mission) < 2:
+                ground.upload(random_mission(self.rng))
+            ground.send(v.Arm(True, why="soak"))
+            ground.send(v.SetMode(Mode.AUTO, why="soak"))
+        elif d.commander.mode != Mode.AUTO or d.navigator.mission_finished:
+            if d.navigator.mission_finished:
+                ground.upload(random_mission(self.rng))
+            ground.send(v.SetMode(Mode.AUTO, why="soak"))
+
+    # -- every tick, after the daemon's own tasks ---------------------------------------------
+    def probe(self, now_s: float) -> None:
+        self.ticks += 1
+        self.armed_ticks += self.vessel.daemon.armed
+        while self.events and self.events[0][0] <= now_s:
+            _, kind, duration_s = self.events.pop(0)
+            if kind == "restart":
+                self.injected[kind] += 1
+                self._restart_at_s = now_s
+                self.vessel.daemon.loop.stop()  # the segment ends here; run() restarts
+                continue
+            self._start(kind, now_s, duration_s)
+        self._end_expired(now_s)
+        if now_s >= self._next_ground_s:
+            self._next_ground_s = now_s + 1.0
+            self._ground(now_s)
+            self._check_files(now_s)
+        self._check(now_s)
+
+    def _violate(self, name: str, now_s: float, detail: str) -> None:
+        self.violation_counts[name] += 1
+        if len(self.violations[name]) < MAX_RECORDED:
+            self.violations[name].append({"t_s": round(now_s, 3), "seed": self.seed, "detail": detail,
+                                          "faults_on": sorted(self.active)})
+
+    def _check(self, now_s: float) -> None:
+        d = self.vessel.daemon
+        c = d.commander
+        thrust = any(d._last["n_rps"])
+        if thrust:
+            if c.state != "active":
+                dr = c.dead_reckon_since_s
+                if not (c.state == "fault" and dr is not None and now_s - dr <= c.dead_reckon_s + self.dt_s):
+                    self._violate("thrust_without_estimate", now_s, f"state {c.state}, faults {c.current_faults()}")
+            sensor_faults = [f for f in c.active_faults if f.startswith(("position", "heading"))]
+            if sensor_faults:
+                self._violate("thrust_in_sensor_fault", now_s, f"{sensor_faults}")
+        if self._bus_off_since_s is not None and now_s - self._bus_off_since_s > (
+                self.cfg.esc.command_timeout_s + 2 * self.dt_s) and any(self.vessel.escs.targets_rps):
+            self._violate("escs_not_stopped", now_s, f"bus off since {self._bus_off_since_s:.2f} s")
+        if self._clear_since_s is not None and now_s - self._clear_since_s > RECOVERY_S:
+            if d.state != "active":
+                self._violate("no_recovery", now_s, f"state {d.state}, faults {c.current_faults()}")
+            self._clear_since_s = None
+        errors = sum(t.errors for t in d.loop.tasks)
+        if errors > self._errors_seen:
+            self._violate("task_exception", now_s, "; ".join(f"{t.name}: {t.last_error}" for t in d.loop.tasks
+                                                             if t.errors))
+            self._errors_seen = errors
+        for event in self.vessel.ground.take_events():
+            if isinstance(event, v.StatusText) and event.text in REQUEST_FAILURES:  # the daemon's _apply_requests
+                self._violate("task_exception", now_s, event.text)
+
+    def _check_files(self, now_s: float) -> None:
+        for name in STATE_FILES:
+            path = self.state_dir / name
+            try:
+                st = path.stat()
+            except FileNotFoundError:
+                continue
+            mark = (st.st_mtime_ns, st.st_size, st.st_ino)
+            if self._file_marks.get(name) == mark:
+                continue
+            self._file_marks[name] = mark
+            if name in self._corrupted:  # our own garbage until the daemon writes the file again
+                self._corrupted.discard(name)
+                continue
+            try:
+                json.loads(path.read_text())
+            except (ValueError, OSError) as exc:
+                self._violate("file_not_whole", now_s, f"{name}: {exc}")
+
+    # -- restarts ------------------------------------------------------------------------------
+    def _restart(self) -> None:
+        vessel = self.vessel
+        self.items_reached += len(vessel.daemon.reached)
+        vessel.daemon.close()
+        end_s = vessel.clock.now_s() + RESTART_DOWN_S
+        while vessel.clock.now_s() < end_s:  # down: the ESCs stop by their own timeout
+            vessel.world(vessel.clock.now_s())
+            vessel.clock.sleep_until(vessel.clock.now_s() + self.dt_s)
+        if self.rng.random() < 0.5:
+            name = STATE_FILES[int(self.rng.integers(len(STATE_FILES)))]
+            path = self.state_dir / name
+            garbage = path.read_bytes()[: max(1, path.stat().st_size // 2)] if path.exists() else b"{"
+            path.write_bytes(garbage + bytes(self.rng.integers(0, 256, 8, dtype=np.uint8)))
+            self.injected[f"corrupt_{name}"] += 1
+            self._corrupted.add(name)
+            st = path.stat()
+            self._file_marks[name] = (st.st_mtime_ns, st.st_size, st.st_ino)
+        from autopilot.runtime.daemon import Daemon
+
+        vessel.daemon = Daemon(vessel.cfg, clock=vessel.clock, guidance="hold", ports=vessel.ports)
+        vessel.ground = vessel.daemon.ground
+        vessel.bus.off = "bus_off" in self.active  # the new daemon's end of the bus is as bad as the old
+        self._errors_seen = 0
+        self._clear_since_s = vessel.clock.now_s()  # it must come back like after any fault
+        self._next_ground_s = vessel.clock.now_s()
+
+    # -- the run -----------------------------------------------------------------------------
+    def run(self, seconds: float) -> dict:
+        vessel = self.vessel
+        start_s = vessel.clock.now_s()
+        end_s = start_s + seconds
+        self.events = schedule(self.rng, start_s + 60.0, end_s, self.mean_gap_s)  # a minute to settle first
+        rss = {}
+        wall0 = time.perf_counter()
+        cpu0 = time.process_time()
+        try:
+            while vessel.clock.now_s() < end_s - 0.5 * self.dt_s:
+                segment_s = end_s - vessel.clock.now_s()
+                self._restart_at_s = None
+                vessel.daemon.run(threading.Event(), duration_s=segment_s)
+                # The loop ends on its last tick; the next starts a period later.
+                vessel.clock.sleep_until(vessel.clock.now_s() + self.dt_s)
+                if "first_tenth" not in rss and vessel.clock.now_s() - start_s >= seconds / 10:
+                    rss["first_tenth"] = _rss_mb()
+                if self._restart_at_s is not None and vessel.clock.now_s() < end_s:
+                    self._restart()
+                if "first_tenth" not in rss and vessel.clock.now_s() - start_s >= seconds / 10:
+                    rss["first_tenth"] = _rss_mb()
+        finally:
+            wall_s, cpu_s = time.perf_counter() - wall0, time.process_time() - cpu0
+            self.items_reached += len(vessel.daemon.reached)
+            vessel.close()
+            if self._tmp is not None:
+                self._tmp.cleanup()
+        rss["end"] = _rss_mb()
+        if "first_tenth" in rss and rss["end"] - rss["first_tenth"] > MEMORY_GROWTH_MB:
+            self._violate("memory_growth", end_s, f"{rss['first_tenth']:.1f} MB -> {rss['end']:.1f} MB")
+        return {
+            "simulated_days": seconds / DAY_S, "simulated_s": seconds, "seed": self.seed, "ticks": self.ticks,
+            "faults_injected": dict(sorted(self.injected.items())),
+            "invariant_violations": {name: self.violations[name] for name in INVARIANTS},
+            "invariant_violation_counts": {name: self.violation_counts[name] for name in INVARIANTS},
+            "armed_fraction": self.armed_ticks / max(1, self.ticks), "mission_items_reached": self.items_reached,
+            "wall_s": wall_s, "cpu_s": cpu_s, "tick_us": cpu_s / max(1, self.ticks) * 1e6,
+            "wall_s_per_simulated_day": wall_s / seconds * DAY_S, "rss_mb": rss,
+        }
+
+
+def run_soak(cfg, days: float, seed: int, mean_gap_s: float = 90.0) -> dict:
+    logging.getLogger("autopilot").setLevel(logging.CRITICAL)  # faults are the point: the log would be all of them
+    logging.getLogger("can").setLevel(logging.ERROR)
+    return Soak(cfg, seed, mean_gap_s).run(days * DAY_S)

@@ -1,0 +1,53 @@
+"""`autopilot soak` on the real daemon in-process: faults of every kind thrown at it, its invariants
+checked every tick; and the checks themselves catch a daemon that breaks them."""
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+
+import pytest
+
+from autopilot.config import load_config
+from autopilot.offline import soak
+from autopilot.runtime.daemon import Daemon
+
+
+@pytest.mark.scenario
+def test_a_simulated_quarter_hour_of_dense_faults_breaks_no_invariant(tmp_path):
+    # A fault every 15 s on average: every kind comes up in 15 simulated minutes (seed 3).
+    result = soak.Soak(load_config(), seed=3, mean_gap_s=15.0, state_dir=tmp_path).run(900.0)
+    assert result["invariant_violation_counts"] == dict.fromkeys(soak.INVARIANTS, 0), result["invariant_violations"]
+    assert set(result["faults_injected"]) >= set(soak.FAULTS), result["faults_injected"]
+    restarts = result["faults_injected"]["restart"]
+    assert abs(result["ticks"] - (90000 - 2 * 100 * restarts)) <= restarts + 1  # 2 s down at each restart
+    assert result["mission_items_reached"] > 0 and result["armed_fraction"] > 0.3
+
+
+def test_the_checks_catch_a_daemon_that_keeps_its_thrust_through_a_sensor_fault(tmp_path, monkeypatch):
+    write = Daemon._write
+
+    def broken(self, n_rps, by):  # thrust whatever was decided
+        write(self, [1.0] * 4, "control")
+
+    monkeypatch.setattr(Daemon, "_write", broken)
+    s = soak.Soak(load_config(), seed=5, mean_gap_s=1e9, state_dir=tmp_path)  # no fault of its own
+    s.vessel.position = lambda t_s, fix: None if t_s > 130.0 else fix  # the fixes stop at 130 s
+    result = s.run(40.0)
+    counts = result["invariant_violation_counts"]
+    assert counts["thrust_without_estimate"] > 0 and counts["thrust_in_sensor_fault"] > 0
+    first = result["invariant_violations"]["thrust_in_sensor_fault"][0]
+    assert first["seed"] == 5 and 130.5 < first["t_s"] < 131.0  # stale 0.5 s after the last fix
+
+
+def test_the_command_line_writes_the_result_and_exits_non_zero_only_on_a_violation(tmp_path):
+    out = tmp_path / "soak.json"
+    done = subprocess.run([sys.executable, "-m", "autopilot.cli", "soak", "--days", "0.0003", "--seed", "7",
+                           "--json", str(out)], capture_output=True, text=True, timeout=600)
+    result = json.loads(out.read_text())
+    assert done.returncode == 0, done.stderr
+    assert result["simulated_days"] == pytest.approx(0.0003) and result["seed"] == 7 and result["wall_s"] > 0
+    assert set(result["invariant_violations"]) == set(soak.INVARIANTS) and "faults_injected" in result
+    bad = subprocess.run([sys.executable, "-m", "autopilot.cli", "soak", "--days", "-1"], capture_output=True,
+                         text=True, timeout=60)
+    assert bad.returncode == 2 and "--days" in bad.stderr
