@@ -1,7 +1,7 @@
-"""One control tick's algorithms, wired: estimate -> guide -> control. No clocks, no I/O.
+"""One control tick's algorithms, wired: estimate, then control. No clocks, no I/O.
 
-The in-process experiment runner and the onboard daemon both drive this object; only where the
-samples come from and where the commands go differ.
+The daemon drives this object (on the vessel, in HIL and in process: the experiments, the soak);
+the reference between the two comes from the running mode (autopilot/guidance/navigator.py).
 """
 from __future__ import annotations
 
@@ -13,10 +13,9 @@ from autopilot.messages import HeadingSample, NavState, PositionFix, Reference
 
 
 class ControlPipeline:
-    def __init__(self, estimator, guidance, controller: Controller):
+    def __init__(self, estimator, controller: Controller):
         self.estimator = estimator
         self._takes_input = isinstance(estimator, InputEstimator)
-        self.guidance = guidance
         self.controller = controller
 
     def on_position(self, fix: PositionFix) -> None:
@@ -24,18 +23,6 @@ class ControlPipeline:
 
     def on_heading(self, sample: HeadingSample) -> None:
         self.estimator.update_heading(sample.t_s, sample.psi_rad, sample.std_rad)
-
-    def tick(self, t_s: float, dt_s: float) -> tuple[NavState, Reference, ControlOutput]:
-        nav = self.estimate(t_s)
-        observe = getattr(self.guidance, "observe", None)
-        if observe is not None:  # guidance that depends on where the vessel is (a mission)
-            observe(nav, t_s)
-        ref = self.guidance.reference(t_s)
-        out = self.control(nav, ref, dt_s)
-        on_control = getattr(self.guidance, "on_control", None)
-        if on_control is not None:  # guidance that paces itself by the capacity (the governor)
-            on_control(out, dt_s)
-        return nav, ref, out
 
     def estimate(self, t_s: float) -> NavState:
         self.estimator.predict(t_s)
@@ -52,14 +39,14 @@ class ControlPipeline:
 
     def update_params(self, cfg) -> None:
         """A parameter change, between ticks: each stage takes what it uses from cfg."""
-        for stage in (self.estimator, self.guidance, self.controller):
+        for stage in (self.estimator, self.controller):
             update = getattr(stage, "update_params", None)
             if update is not None:
                 update(cfg)
 
     def params_in_use(self) -> dict:
         used = {}
-        for stage in (self.estimator, self.guidance, self.controller):
+        for stage in (self.estimator, self.controller):
             used.update(getattr(stage, "params_in_use", dict)())
         return used
 

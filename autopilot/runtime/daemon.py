@@ -298,7 +298,7 @@ class Daemon:
         estimator = make_checked_estimator(self.cfg.estimator, auto=ESTIMATORS[self.cfg.controller.type])
         estimator.reset(max(fix.t_s, heading.t_s), eta)
         if self.pipeline is None:
-            self.pipeline = ControlPipeline(estimator, None, make_controller(self.cfg, self.dt_s))
+            self.pipeline = ControlPipeline(estimator, make_controller(self.cfg, self.dt_s))
             self.navigator.home_xy = (float(eta[0]), float(eta[1]))  # as ArduPilot: home at the first fix
             log.info("sensors fresh at [%.3f, %.3f, %.3f]; home set", *eta)
             self.notifier.ready(f"{self.guidance_name}")
