@@ -28,7 +28,7 @@ from autopilot.offline.gcs_client import ClientError, GroundClient
 from autopilot.mission import items as mi
 from autopilot.mission.items import MissionItem
 from autopilot.modes import Mode
-from autopilot.runtime.navigator import CIRCLE_RADIUS_M, CIRCLE_SPEED_MPS
+from autopilot.guidance.navigator import CIRCLE_RADIUS_M, CIRCLE_SPEED_MPS
 from autopilot.common.files import write_json
 from drivers.sensor_link import key
 from drivers.zenoh_session import open_session
