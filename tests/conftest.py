@@ -5,6 +5,12 @@ to belong to it."""
 from __future__ import annotations
 
 import pytest
+from hypothesis import settings
+
+# No per-example deadline: on a shared 2-core machine one example can take seconds of wall time
+# for reasons that are not the code's (hypothesis' DeadlineExceeded was a flake, not a finding).
+settings.register_profile("shared-machine", deadline=None)
+settings.load_profile("shared-machine")
 
 TIERS = ("hil", "scenario", "vm")
 
