@@ -23,8 +23,7 @@ recorded with its time and the seed, so `--seed` replays it:
                               dead-reckoning failsafe's failsafe.dead_reckon_s)
     thrust_in_sensor_fault    a non-zero command in a tick whose sensor fault is known
     escs_not_stopped          the ESCs still driving esc.command_timeout_s + a tick after a bus-off
-    no_recovery               not active (or, armed before, not armed) RECOVERY_S after the
-                              last fault cleared
+    no_recovery               not active RECOVERY_S after the last fault cleared (or a restart)
     file_not_whole            mission.json or params.json, as the daemon last wrote it, not JSON
     task_exception            a task of the loop raised, or a request failed
     memory_growth             the process's resident memory grew by more than MEMORY_GROWTH_MB
@@ -113,7 +112,6 @@ class Soak:
         self.items_reached = 0  # mission items reached, over every daemon of the run
         self._errors_seen = 0
         self._clear_since_s: float | None = None
-        self._expect_armed = False
         self._corrupted: set[str] = set()
         self._file_marks: dict[str, tuple] = {}
         self._bus_off_since_s: float | None = None
