@@ -17,7 +17,7 @@ import os
 import re
 import tomllib
 from collections.abc import Iterator, Mapping, Sequence
-from dataclasses import dataclass, field, fields
+from dataclasses import dataclass, field, fields, replace
 from pathlib import Path
 from typing import Any, NamedTuple, get_type_hints
 
@@ -33,17 +33,19 @@ def param(default: Any, unit: str = "", doc: str = "", *, gt: float | None = Non
           ge: float | None = None, lt: float | None = None, le: float | None = None,
           choices: tuple[str, ...] | None = None, length: int | None = None,
           per_thruster: bool = False, unique: bool = False, inf_ok: bool = False,
-          mavlink: str = "", mavlink_values: tuple[str, ...] | None = None) -> Any:
+          mavlink: str = "", mavlink_values: tuple[str, ...] | None = None, restart: bool = False) -> Any:
     """A dataclass field with its metadata; bounds apply to each element of a list.
 
     mavlink: the MAVLink parameter name (at most 16 characters) when the ground link exposes the
     key; a choice travels as its index in mavlink_values (default: choices), so ArduPilot's
     numbering (MIS_DONE_BEHAVE 0 hold, 1 loiter) need not be the order the choices read best in.
+    restart: a MAVLink parameter that is stored when set but takes effect at the next start (as
+    ArduPilot's SYSID_THISMAV: a system id that changed mid-session would orphan every ground station).
     """
     if len(mavlink) > 16:
         raise ValueError(f"MAVLink parameter name {mavlink!r} is longer than 16 characters")
     return field(default=default, metadata={
-        "mavlink": mavlink, "mavlink_values": mavlink_values or choices,
+        "mavlink": mavlink, "mavlink_values": mavlink_values or choices, "restart": restart,
         "unit": unit, "doc": doc, "choices": choices, "length": length,
         "min": ge if gt is None else gt, "min_exclusive": gt is not None,
         "max": le if lt is None else lt, "max_exclusive": lt is not None,
@@ -55,8 +57,14 @@ def param(default: Any, unit: str = "", doc: str = "", *, gt: float | None = Non
 
 @dataclass(frozen=True)
 class VesselConfig:
-    """Nominal model known to the controller: Table 1 of Skjetne et al. (2004), Cybership II."""
+    """Which vessel this is, and the nominal model known to the controller: Table 1 of Skjetne et al.
+    (2004), Cybership II."""
 
+    name: str = param("cybership2", "", "the vessel's name: with vessel.number it makes link.vessel_id, "
+                      "mavlink.system_id and storage.state_dir unless those are set (docs/fleet.md)")
+    number: int = param(1, "", "the vessel's number in its fleet, 1-255: its MAVLink system id unless "
+                        "mavlink.system_id is set; vessel 1 keeps the single-vessel id (vessel.name) and "
+                        "state folder, vessel n > 1 gets <name>-<n> and a subfolder of its own", ge=1, le=255)
     mass_kg: float = param(23.8, "kg", "rigid-body mass m", gt=0)
     x_g_m: float = param(0.046, "m", "longitudinal position of the centre of gravity x_g")
     i_z_kgm2: float = param(1.76, "kg m^2", "moment of inertia about the z axis I_z", gt=0)
@@ -346,13 +354,29 @@ class EscConfig:
 class LinkConfig:
     """Sensor samples over Zenoh (docs/runtime.md lists the key expressions)."""
 
-    vessel_id: str = param("cybership2", "", "namespace of every key expression: vessel/<id>/...")
+    vessel_id: str = param("", "", "namespace of every key expression: vessel/<id>/...; empty: derived, "
+                           "vessel.name for vessel 1, <name>-<number> for the others")
     sensor_endpoint: str = param("tcp/127.0.0.1:7447", "", "the simulator (or a sensor bridge) "
                                  "listens here, the daemon connects")
     telemetry_endpoint: str = param("tcp/127.0.0.1:7449", "", "the daemon listens here for tools "
                                     "that watch its telemetry (Zenoh peers do not relay)")
     max_payload_bytes: int = param(4096, "B", "a sensor sample larger than this is dropped before it is "
                                    "decoded (a sample is about 60 bytes)", ge=64, le=1048576)
+    router: str = param("", "", "a Zenoh router's endpoint (tcp/HOST:PORT or tls/HOST:PORT): the daemon, "
+                        "simulator and tools are its clients and sensor_endpoint / telemetry_endpoint are "
+                        "not used; empty: peers on those endpoints, as on one laptop (docs/fleet.md)")
+    allow_remote: bool = param(False, "", "accept Zenoh endpoints that are not loopback (a vessel's "
+                               "network); off, only 127.0.0.0/8 and ::1 are accepted")
+    tls_root_ca_file: str = param("", "", "tls/ endpoints: the CA certificate (PEM) that signed the "
+                                  "router's certificate; a router whose certificate it did not sign is refused")
+    tls_certificate_file: str = param("", "", "tls/ endpoints: this client's own certificate (PEM) when the "
+                                      "router asks for one (router.tls_mutual); empty: none")
+    tls_private_key_file: str = param("", "", "tls/ endpoints: the private key (PEM) of "
+                                      "link.tls_certificate_file")
+    user: str = param("", "", "Zenoh user name this process authenticates with at the router "
+                      "(transport/auth/usrpwd); empty: no user/password authentication")
+    password_file: str = param("", "", "file holding link.user's password on its first line (kept out of "
+                               "the config, which is printed and logged)")
 
 
 @dataclass(frozen=True)
@@ -484,7 +508,9 @@ class MavlinkConfig:
     endpoints: tuple[str, ...] = param(("udpout:127.0.0.1:14550",), "", "where ground stations are: "
                                        "udpout:HOST:PORT (they listen there, as QGroundControl does on "
                                        "14550) or udpin:HOST:PORT (we listen)")
-    system_id: int = param(1, "", "this vessel's MAVLink system id", ge=1, le=255)
+    system_id: int = param(0, "", "SYSID_THISMAV: this vessel's MAVLink system id; 0: vessel.number. "
+                           "Set over MAVLink it is stored and takes effect at the next start", ge=0, le=255,
+                           mavlink="SYSID_THISMAV", restart=True)
     component_id: int = param(1, "", "the autopilot's component id (MAV_COMP_ID_AUTOPILOT1)", ge=1, le=255)
     signing_key_file: str = param("", "", "file with the 32-byte MAVLink 2 signing key as 64 hex digits; "
                                   "empty: no signing")
@@ -543,12 +569,39 @@ class MissionConfig:
     item_retries: int = param(5, "", "upload: requests of one item before the upload is cancelled", ge=0)
 
 
+STATE_ROOT = "~/.local/state/cybership-autopilot"
+
+
+@dataclass(frozen=True)
+class RouterConfig:
+    """`autopilot router`: the Zenoh router a fleet's vessels and its shore station meet at (docs/fleet.md)."""
+
+    listen: tuple[str, ...] = param(("tcp/127.0.0.1:7450",), "", "where it listens: tcp/HOST:PORT or "
+                                    "tls/HOST:PORT, explicit addresses only (an address other than loopback "
+                                    "needs link.allow_remote)")
+    tls_certificate_file: str = param("", "", "tls/ listeners: the router's certificate (PEM), signed by the "
+                                      "CA its clients hold as link.tls_root_ca_file")
+    tls_private_key_file: str = param("", "", "tls/ listeners: the certificate's private key (PEM)")
+    tls_mutual: bool = param(False, "", "tls/ listeners: also ask each client for a certificate signed by "
+                             "link.tls_root_ca_file (its common name is then an ACL subject)")
+    users_file: str = param("", "", "user:password lines (transport/auth/usrpwd's dictionary): a client "
+                            "not in it is refused; empty: no user/password authentication")
+    acl_file: str = param("", "", "JSON5 file with Zenoh's access_control section (`autopilot fleet acl` "
+                          "writes one: a vessel publishes under vessel/<id>/ only, the shore station reads "
+                          "all and alone sends requests); empty: no access control")
+    count_denied: bool = param(True, "", "count the messages the access control refuses, by user and key "
+                               "(from the engine's own decision log; costs a few microseconds a message)")
+    stats_period_s: float = param(1.0, "s", "how often it publishes fleet/router/stats and logs changes",
+                                  gt=0, le=3600)
+
+
 @dataclass(frozen=True)
 class StorageConfig:
     """Where the daemon keeps what must survive a restart: the mission and parameters set over MAVLink."""
 
-    state_dir: str = param("~/.local/state/cybership-autopilot", "", "folder of mission.json and "
-                           "params.json (the systemd unit uses /var/lib/autopilot)")
+    state_dir: str = param("", "", "folder of mission.json and params.json (the systemd unit uses "
+                           f"/var/lib/autopilot); empty: {STATE_ROOT} for vessel 1, "
+                           f"{STATE_ROOT}/<link.vessel_id> for the others")
 
 
 @dataclass(frozen=True)
@@ -598,6 +651,7 @@ class Config:
     can: CanConfig = field(default_factory=CanConfig)
     esc: EscConfig = field(default_factory=EscConfig)
     link: LinkConfig = field(default_factory=LinkConfig)
+    router: RouterConfig = field(default_factory=RouterConfig)
     gnss: GnssConfig = field(default_factory=GnssConfig)
     heading: HeadingConfig = field(default_factory=HeadingConfig)
     failsafe: FailsafeConfig = field(default_factory=FailsafeConfig)
@@ -606,6 +660,24 @@ class Config:
     mission: MissionConfig = field(default_factory=MissionConfig)
     storage: StorageConfig = field(default_factory=StorageConfig)
     simulator: SimulatorConfig = field(default_factory=SimulatorConfig)
+
+    def __post_init__(self):
+        # One vessel.number makes a vessel unique: the ids and the state folder left empty follow it.
+        vessel_id, system_id, state = derived_identity(self.vessel.name, self.vessel.number)
+        for section, name, value in (("link", "vessel_id", vessel_id), ("mavlink", "system_id", system_id),
+                                     ("storage", "state_dir", state)):
+            if not getattr(getattr(self, section), name):
+                object.__setattr__(self, section, replace(getattr(self, section), **{name: value}))
+
+
+DERIVED_KEYS = ("link.vessel_id", "mavlink.system_id", "storage.state_dir")
+
+
+def derived_identity(name: str, number: int) -> tuple[str, int, str]:
+    """(link.vessel_id, mavlink.system_id, storage.state_dir) of vessel `number` named `name`: vessel 1
+    keeps the single-vessel names, so a one-vessel setup (and its stored state) is unchanged."""
+    vessel_id = name if number == 1 else f"{name}-{number}"
+    return vessel_id, number, STATE_ROOT if number == 1 else f"{STATE_ROOT}/{vessel_id}"
 
 
 class ParamInfo(NamedTuple):
@@ -774,6 +846,11 @@ class _Layers:
     def __init__(self, cfg: Config):
         self.values = {key: get_value(cfg, key) for key in _SPECS}
         self.origin: dict[str, str] = {}
+        # A derived value is carried as "derived", so that a later vessel.number derives it anew.
+        derived = derived_identity(cfg.vessel.name, cfg.vessel.number)
+        for key, value in zip(DERIVED_KEYS, derived):
+            if self.values[key] == value:
+                self.values[key] = _SPECS[key].default
 
     def set(self, key: str, value: Any, source: str) -> None:
         spec = _spec(key, source)
@@ -841,7 +918,8 @@ class _Layers:
                               f"simulator.battery_full_v, got {empty:g} V and {full:g} V")
 
     def _check_state_dir(self) -> None:
-        path = Path(self.values["storage.state_dir"]).expanduser()
+        path = Path(self.values["storage.state_dir"] or derived_identity(
+            self.values["vessel.name"], self.values["vessel.number"])[2]).expanduser()
         if path.exists() and not path.is_dir():
             source = self.origin.get("storage.state_dir", "defaults")
             raise ConfigError(_prefix(source, "storage.state_dir") + f"expected a folder (or a path to create "
@@ -941,11 +1019,12 @@ class MavlinkParam(NamedTuple):
     key: str
     kind: str  # "float", "int" or "str" (a choice, sent as its index in `values`)
     values: tuple[str, ...] | None
+    restart: bool = False  # stored when set, used from the next start
 
 
 def mavlink_params() -> tuple[MavlinkParam, ...]:
     """The keys the ground link exposes as MAVLink parameters, in declaration order."""
-    return tuple(MavlinkParam(s.meta["mavlink"], s.key, s.kind, s.meta["mavlink_values"])
+    return tuple(MavlinkParam(s.meta["mavlink"], s.key, s.kind, s.meta["mavlink_values"], s.meta["restart"])
                  for s in _SPECS.values() if s.meta["mavlink"])
 
 
@@ -967,6 +1046,7 @@ def _toml_value(v: Any) -> str:
 def to_toml(cfg: Config) -> str:
     """The full effective configuration as TOML that load_config reads back unchanged."""
     lines = ["# Autopilot configuration. Comments: unit; range; meaning."]
+    derived = dict(zip(DERIVED_KEYS, derived_identity(cfg.vessel.name, cfg.vessel.number)))
     for section, cls in _SECTIONS.items():
         lines += ["", f"[{section}]"] + [f"# {ln}".rstrip() for ln in
                                          inspect.cleandoc(cls.__doc__).splitlines()]
@@ -974,6 +1054,8 @@ def to_toml(cfg: Config) -> str:
             if not p.key.startswith(section + "."):
                 continue
             name, value = p.key.partition(".")[2], get_value(cfg, p.key)
+            if derived.get(p.key) == value:  # left to vessel.name / vessel.number, as it came
+                value = p.default
             comment = "  # " + "; ".join(x for x in (p.unit, p.range, p.doc) if x)
             if p.type == "matrix of float":
                 lines += [f"{name} = [{comment}"] + [f"    {_toml_value(r)}," for r in value] + ["]"]

@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 from hypothesis import given, strategies as st
 
-from autopilot.config import (Config, ConfigError, get_value, iter_params, load_config,
+from autopilot.config import (DERIVED_KEYS, Config, ConfigError, get_value, iter_params, load_config,
                               params_markdown, to_toml, with_values)
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -361,7 +361,33 @@ def test_iter_params_describes_every_field():
     assert params["thrusters.k_t"].range == "one per thruster, each > 0"
     assert params["controller.update_sign"].range == "one of 'corrected', 'printed'"
     for p in params.values():
-        assert get_value(Config(), p.key) == p.default
+        if p.key not in DERIVED_KEYS:  # those are filled in from vessel.name / vessel.number
+            assert get_value(Config(), p.key) == p.default
+
+
+def test_one_vessel_number_makes_a_vessel_unique():
+    one, three = Config(), load_config(overrides=["vessel.number=3"])
+    assert (one.link.vessel_id, one.mavlink.system_id, one.storage.state_dir) == (
+        "cybership2", 1, "~/.local/state/cybership-autopilot")  # vessel 1: the single-vessel names
+    assert (three.link.vessel_id, three.mavlink.system_id, three.storage.state_dir) == (
+        "cybership2-3", 3, "~/.local/state/cybership-autopilot/cybership2-3")
+    # Derived values follow a later change of vessel.number; set ones stay.
+    assert with_values(three, {"vessel.number": 4}).link.vessel_id == "cybership2-4"
+    fixed = load_config(overrides=["vessel.number=3", "link.vessel_id=alpha", "mavlink.system_id=9"])
+    moved = with_values(fixed, {"vessel.number": 5})
+    assert (moved.link.vessel_id, moved.mavlink.system_id, moved.storage.state_dir) == (
+        "alpha", 9, "~/.local/state/cybership-autopilot/cybership2-5")
+    assert load_config(overrides=["vessel.name=kaja", "vessel.number=2"]).link.vessel_id == "kaja-2"
+    with pytest.raises(ConfigError, match="vessel.number"):
+        load_config(overrides=["vessel.number=0"])
+    # The printed configuration leaves them derived, and reads back equal.
+    assert 'vessel_id = ""' in to_toml(three)
+    assert load_config(overrides=[]) == Config()
+
+
+def test_allow_remote_is_a_key_off_by_default():
+    assert Config().link.allow_remote is False
+    assert load_config(overrides=["link.allow_remote=true"]).link.allow_remote is True
 
 
 def test_docs_are_current():

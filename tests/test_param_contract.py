@@ -28,6 +28,8 @@ CONTROLLER_SECTIONS = {"adaptive": "controller", "robust": "robust", "pid": "pid
 def new_value(spec):
     """A valid value other than the default, for every exposed parameter."""
     default = get_value(Config(), spec.key)
+    if spec.key == "mavlink.system_id":
+        return 7  # SYSID_THISMAV: not the test's ground station (255)
     if spec.choices:
         return spec.choices[(spec.choices.index(default) + 1) % len(spec.choices)]
     if spec.integer:
@@ -62,10 +64,18 @@ def test_every_exposed_parameter_set_over_mavlink_is_used_by_the_running_objects
             gcs.set_mode(Mode.LOITER)
             assert gcs.recv({"STATUSTEXT"}, TIMEOUT_S, lambda m: m.text.startswith("Mode LOITER")) is not None
         used = rig.stop_daemon()["params_in_use"]
+        if controller == "robust":  # once: a restart parameter is in use from the next start
+            rig.start_daemon()
+            with rig.client() as gcs:
+                assert gcs.target == (7, 1)  # the heartbeat comes from the stored SYSID_THISMAV
+            assert rig.stop_daemon()["params_in_use"]["mavlink.system_id"] == 7
     finally:
         rig.close()
     other_controllers = {s for c, s in CONTROLLER_SECTIONS.items() if c != controller}
     for spec in PARAMS:
+        if spec.restart:  # stored, not in use until the next start
+            assert used[spec.key] == get_value(Config(), spec.key), spec.name
+            continue
         if spec.key.split(".")[0] in other_controllers:
             assert spec.key not in used  # not running, nothing to use it
             continue

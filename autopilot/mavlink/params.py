@@ -33,6 +33,7 @@ class ParamSpec:
     key: str
     choices: tuple[str, ...] = ()  # a str key: the value is the index of the choice
     integer: bool = False
+    restart: bool = False  # stored when set, in use from the next start (SYSID_THISMAV)
 
     @property
     def param_type(self) -> int:
@@ -40,7 +41,8 @@ class ParamSpec:
 
 
 # Declared once, beside each configuration field (`param(..., mavlink="WP_SPEED")`).
-PARAMS = tuple(ParamSpec(p.name, p.key, choices=p.values or (), integer=p.kind == "int") for p in mavlink_params())
+PARAMS = tuple(ParamSpec(p.name, p.key, choices=p.values or (), integer=p.kind == "int", restart=p.restart)
+               for p in mavlink_params())
 BY_NAME = {p.name: p for p in PARAMS}
 
 
@@ -143,8 +145,13 @@ class ParamServer:
             self.counters["sets_refused"] += 1
             self.statustext(3, f"{spec.name}: cannot store: {exc}"[:50])
             return [self._value(index, source)]
-        self.cfg, self.stored = new_cfg, stored
+        self.stored = stored
         self.counters["sets_accepted"] += 1
+        if spec.restart:  # the running value stays until the next start
+            log.info("parameter %s (%s) = %r stored: in use from the next start", spec.name, spec.key, new_value)
+            self.statustext(6, f"{spec.name} takes effect at the next start")
+            return [self._value(index)]
+        self.cfg = new_cfg
         log.info("parameter %s (%s) = %r", spec.name, spec.key, new_value)
         self.on_change(new_cfg, spec.key)
         return [self._value(index)]  # a change is news for every ground station
@@ -156,8 +163,10 @@ class ParamServer:
     def _value(self, index: int, target: Address = (0, 0)) -> Out:
         """PARAM_VALUE for one ground station, or (target (0, 0)) for all."""
         spec = PARAMS[index]
+        # A restart parameter shows what it will be (as ArduPilot's do), the others what holds.
+        value = self.stored.get(spec.key, get_value(self.cfg, spec.key)) if spec.restart else get_value(self.cfg, spec.key)
         return Out(target, "param_value", {
-            "param_id": spec.name.encode(), "param_value": to_float(spec, get_value(self.cfg, spec.key)),
+            "param_id": spec.name.encode(), "param_value": to_float(spec, value),
             "param_type": spec.param_type, "param_count": len(PARAMS), "param_index": index})
 
 

@@ -107,7 +107,8 @@ class GroundLink:
                 ep.peers.protect(cfg.mavlink.gcs_system_id)
 
     def params_in_use(self) -> dict:
-        return {"mavlink.gcs_system_id": self.link.gcs_system_id}
+        # SYSID_THISMAV is the one the link was opened with: it changes only at a start.
+        return {"mavlink.gcs_system_id": self.link.gcs_system_id, "mavlink.system_id": self.link.system_id}
 
     def _run(self) -> None:
         socks = {ep.sock: ep for ep in self.link.endpoints}
