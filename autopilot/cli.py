@@ -111,6 +111,36 @@ def _run_daemon(args) -> int:
     return run_service(args, lambda cfg: Daemon(cfg, guidance=args.guidance))
 
 
+def _run_router(args) -> int:
+    from autopilot.fleet.router import Router
+    from autopilot.runtime.process import run_service
+
+    return run_service(args, Router)
+
+
+def _fleet(args) -> int:
+    if args.action == "acl":
+        from autopilot.fleet.acl import acl_text
+
+        if not args.vessel:
+            print("error: fleet acl needs at least one --vessel ID", file=sys.stderr)
+            return 2
+        text = acl_text(args.vessel, args.shore_user)
+        if args.out:
+            Path(args.out).write_text(text)
+            print(f"access control for {', '.join(args.vessel)} and shore user {args.shore_user!r}: {args.out}")
+        else:
+            sys.stdout.write(text)
+        return 0
+    if args.action == "status":
+        from autopilot.offline.fleet_status import run_status
+
+        return run_status(load_config(args.config, overrides=args.overrides), once=args.once, period_s=args.period)
+    from autopilot.offline.fleet import run_fleet
+
+    return run_fleet(args.vessels, args.duration or 60.0, args.out or Path("out/fleet"), args.config, args.overrides)
+
+
 def _run_demo(args) -> int:
     from autopilot.runtime.demo import run_demo
 
@@ -206,6 +236,28 @@ def build_parser() -> argparse.ArgumentParser:
     run.add_argument("--log-level", default="INFO", choices=("DEBUG", "INFO", "WARNING", "ERROR"))
     _add_config_arguments(run)
     run.set_defaults(handler=_run_daemon)
+
+    router = commands.add_parser("router", help="a Zenoh router for a fleet: vessels and a shore station are its "
+                                 "clients (listen endpoints, TLS, users and access control from [router])")
+    router.add_argument("--duration", type=float, help="stop after this many seconds (default: run until signalled)")
+    router.add_argument("--report", type=Path, help="write its clients and refusals as JSON here on exit")
+    router.add_argument("--log-level", default="INFO", choices=("DEBUG", "INFO", "WARNING", "ERROR"))
+    _add_config_arguments(router)
+    router.set_defaults(handler=_run_router)
+
+    fleet = commands.add_parser("fleet", help="several vessels over a router: run N (each a simulator and a daemon "
+                                "with its own mission), show the live ones (status), or write an access control file (acl)")
+    fleet.add_argument("action", nargs="?", choices=("run", "status", "acl"), default="run")
+    fleet.add_argument("--vessels", type=int, default=2, help="run: how many vessels (default 2)")
+    fleet.add_argument("--duration", type=float, help="run: seconds of missions (default 60)")
+    fleet.add_argument("--out", type=Path, help="run: where fleet.json and the figure go (default out/fleet); "
+                       "acl: the file to write (default: stdout)")
+    fleet.add_argument("--vessel", action="append", default=[], metavar="ID", help="acl: a vessel id (repeatable)")
+    fleet.add_argument("--shore-user", default="shore", help="acl: the shore station's user name")
+    fleet.add_argument("--once", action="store_true", help="status: print once and exit")
+    fleet.add_argument("--period", type=float, default=1.0, help="status: seconds between refreshes")
+    _add_config_arguments(fleet)
+    fleet.set_defaults(handler=_fleet)
 
     demo = commands.add_parser("demo", help="hardware-in-the-loop on this machine: simulator and daemon as "
                                "separate processes run Experiment I's circle")

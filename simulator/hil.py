@@ -20,7 +20,7 @@ from autopilot.runtime.clock import MonotonicClock
 from autopilot.runtime.loop import FixedRateLoop, Task, divisor_rate
 from drivers.can_bus import open_bus
 from drivers.sensor_link import Publisher
-from drivers.zenoh_session import open_session
+from drivers.zenoh_session import link_session
 from simulator.battery import Battery
 from simulator.can_sensors import open_can_sensor_nodes
 from simulator.esc import EscBank
@@ -43,7 +43,7 @@ class Simulator:
         sc = cfg.simulator
         self.battery = Battery(sc.battery_capacity_ah, sc.battery_full_v, sc.battery_empty_v, sc.battery_resistance_ohm)
         self._battery_t_s: float | None = None
-        self.session = open_session(listen=[cfg.link.sensor_endpoint])
+        self.session = link_session(cfg.link, listen=[cfg.link.sensor_endpoint])
         self.publisher = Publisher(self.session, cfg.link.vessel_id)
         self.bus = open_bus(cfg.can, role="simulator")
         # Position (and heading) on the wire gnss.source names, through the daemon's own origin.

@@ -36,6 +36,7 @@ import numpy as np
 from autopilot import vehicle as v
 from autopilot.allocation import NonFiniteDemand, PseudoInverseAllocator, saturate, thrust_to_shaft_speed
 from autopilot.battery import BatteryFailsafe, battery_reading
+from autopilot.fleet.presence import claim_identity
 from autopilot.controllers import ESTIMATORS, estimator_for, make_controller
 from autopilot.integrity import make_checked_estimator
 from autopilot.mavlink.params import ParamStore, apply_stored
@@ -61,7 +62,7 @@ from drivers.sensor_link import Publisher, SensorSubscriber
 from drivers.sensor_sources import open_wire_source, sensor_timeouts_s, zenoh_sensors
 from drivers.thruster_driver import FAULTED as DRIVER_FAULTED
 from drivers.thruster_driver import ThrusterDriver
-from drivers.zenoh_session import open_session
+from drivers.zenoh_session import link_session
 
 log = logging.getLogger("autopilot")
 
@@ -171,7 +172,8 @@ class Daemon:
         self.ground = self._open_ground_link() if cfg.mavlink.endpoints else None
         self.session = self.subscriber = self.telemetry = self.driver = self.wire = self.can_sensors = None
         try:
-            self.session = open_session(connect=[cfg.link.sensor_endpoint], listen=[cfg.link.telemetry_endpoint])
+            self.session = link_session(cfg.link, connect=[cfg.link.sensor_endpoint], listen=[cfg.link.telemetry_endpoint])
+            self.presence = claim_identity(self.session, cfg.link.vessel_id, cfg.mavlink.system_id) if cfg.link.router else None
             self.subscriber = SensorSubscriber(self.session, cfg.link.vessel_id, self.intake,
                                                max_payload_bytes=cfg.link.max_payload_bytes,
                                                sensors=zenoh_sensors(cfg))

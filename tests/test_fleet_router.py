@@ -1,0 +1,158 @@
+"""`autopilot router`: a real Zenoh router process; its clients authenticate, the fleet's access
+control keeps each vessel under its own keys and counts what it refuses, TLS refuses a router
+whose certificate the client's CA did not sign, and clients come back by themselves after a
+router restart."""
+from __future__ import annotations
+
+import subprocess
+import types
+
+import pytest
+import zenoh
+
+from autopilot.fleet.acl import fleet_acl
+from autopilot.fleet.router import parse_denial
+from drivers.zenoh_session import link_session, wait_for_subscribers
+from tests.hil_support import free_port
+from tests.fleet_rig import USERS, Collector, RouterProcess, client, credentials, router_stats, wait_for
+
+TIMEOUT_S = 30.0
+FLOOD = 300
+
+
+def _link(router: str, user: str = "", password_file: str = "", **kw):
+    fields = dict(router=router, allow_remote=False, tls_root_ca_file="", tls_certificate_file="",
+                  tls_private_key_file="", user=user, password_file=password_file)
+    return types.SimpleNamespace(**{**fields, **kw})
+
+
+def test_the_engine_refusal_log_line_parses():
+    line = ("\x1b[2m2026-12-16T17:36:52Z\x1b[0m TRACE rx-1 zenoh::net::routing::interceptor::access_control: ac6f on "
+            "Interface(lo)+Username(v1)+Transport(Tcp)+ac6f is unauthorized to Put (ingress) on vessel/v2/telemetry")
+    assert parse_denial(line) == ("v1", "Put", "vessel/v2/telemetry")
+    assert parse_denial(line.replace("unauthorized", "authorized")) is None
+    assert parse_denial(line.replace("(ingress)", "(egress)")) is None  # the engine's own check on the way out
+    assert parse_denial(line.replace("Put", "Declare Subscriber")) is None  # a declaration, not a message
+
+
+def test_acl_ids_must_be_plain_and_unique():
+    with pytest.raises(ValueError, match="cannot be a vessel id"):
+        fleet_acl(["v1", "v*"])
+    with pytest.raises(ValueError, match="unique"):
+        fleet_acl(["v1", "v1"])
+    with pytest.raises(ValueError, match="unique"):
+        fleet_acl(["shore"])
+
+
+@pytest.mark.hil
+def test_users_and_access_control_at_a_real_router(tmp_path):
+    files = credentials(tmp_path)
+    router = RouterProcess(tmp_path, [f"router.users_file={files['users_file']}", f"router.acl_file={files['acl_file']}"])
+    sessions = []
+    try:
+        # Through the config path the daemon uses: link.router, link.user, link.password_file.
+        shore = link_session(_link(router.endpoint, "shore", str(tmp_path / "shore.password")))
+        v1 = link_session(_link(router.endpoint, "v1", str(tmp_path / "v1.password")))
+        v2 = client(router.endpoint, "v2", USERS["v2"])
+        sessions += [shore, v1, v2]
+        seen, stats = Collector(shore, "vessel/**"), router_stats(shore)
+        own, theirs, v2_own = (v1.declare_publisher("vessel/v1/telemetry"), v1.declare_publisher("vessel/v2/telemetry"),
+                               v2.declare_publisher("vessel/v2/telemetry"))
+        for publisher in (own, v2_own):
+            assert wait_for_subscribers(publisher, TIMEOUT_S)
+        for i in range(FLOOD):
+            v1.put("vessel/v2/sensors/position", b"spoof")  # v1 floods v2's keys: each sample decided, counted
+            theirs.put(b"spoof")  # a declared publisher: decided once, then dropped silently
+        own.put(b"v1 own")
+        v2_own.put(b"v2 own")
+        seen.wait(lambda s: {p for _, p in s} >= {b"v1 own", b"v2 own"}, TIMEOUT_S, "each vessel's own sample")
+        stats.wait(lambda s: (stats.latest_json() or {}).get("denied_total", 0) >= FLOOD, TIMEOUT_S, "the refusals counted")
+        assert b"spoof" not in {p for _, p in seen.samples}
+        denied = {(d["user"], d["message"], d["key"]): d["count"] for d in stats.latest_json()["denied"]}
+        assert denied[("v1", "Put", "vessel/v2/sensors/position")] >= FLOOD
+        assert denied[("v1", "Put", "vessel/v2/telemetry")] >= 1
+        assert not any(user in ("v2", "shore") for user, _, _ in denied)
+
+        # Only the shore station sends requests: a vessel's query gets no answer, the shore's does.
+        answers = shore.declare_queryable("fleet/shore/echo", lambda q: q.reply("fleet/shore/echo", b"pong"))
+        shore2 = client(router.endpoint, "shore", USERS["shore"])
+        sessions.append(shore2)
+        replies = wait_for(lambda: [r for r in shore2.get("fleet/shore/echo", timeout=2.0) if r.ok], TIMEOUT_S,
+                           "the shore's own query answered")
+        assert replies[0].ok.payload.to_bytes() == b"pong"
+        assert [r for r in v1.get("fleet/shore/echo", timeout=1.0) if r.ok] == []
+        answers.undeclare()
+
+        # Wrong password, unknown user, no credentials: refused, with an error that says where.
+        (tmp_path / "wrong.password").write_text("not-it\n")
+        for link in (_link(router.endpoint, "v1", str(tmp_path / "wrong.password")),
+                     _link(router.endpoint, "intruder", str(tmp_path / "wrong.password")), _link(router.endpoint)):
+            with pytest.raises(ConnectionError, match="cannot open a session with the Zenoh router"):
+                link_session(link)
+        stats.wait(lambda s: (stats.latest_json() or {}).get("clients") == 4, TIMEOUT_S, "shore, shore2, v1, v2")
+    finally:
+        for session in sessions:
+            session.close()
+        report = router.stop()
+    assert report["denied_total"] >= FLOOD
+    assert report["connects"] == 4  # the refused ones never became clients
+
+
+def _pki(tmp_path):
+    """A CA that signs the router's certificate, and another CA that signed nothing of ours."""
+    def run(*args):
+        subprocess.run(["openssl", *args], check=True, capture_output=True, cwd=tmp_path)
+
+    for ca in ("ca", "other"):
+        run("req", "-x509", "-newkey", "rsa:2048", "-nodes", "-keyout", f"{ca}.key", "-out", f"{ca}.pem", "-days", "2",
+            "-subj", f"/CN={ca}")
+    run("req", "-newkey", "rsa:2048", "-nodes", "-keyout", "router.key", "-out", "router.csr", "-subj", "/CN=router")
+    (tmp_path / "ext.cnf").write_text("subjectAltName=DNS:localhost,IP:127.0.0.1\n")
+    run("x509", "-req", "-in", "router.csr", "-CA", "ca.pem", "-CAkey", "ca.key", "-CAcreateserial", "-out",
+        "router.pem", "-days", "2", "-extfile", "ext.cnf")
+    return {name: str(tmp_path / name) for name in ("ca.pem", "other.pem", "router.pem", "router.key")}
+
+
+@pytest.mark.hil
+def test_tls_router_refuses_a_client_with_the_wrong_ca(tmp_path):
+    pki = _pki(tmp_path)
+    router = RouterProcess(tmp_path, [f"router.tls_certificate_file={pki['router.pem']}",
+                                      f"router.tls_private_key_file={pki['router.key']}"],
+                           listen=f"tls/127.0.0.1:{free_port()}")
+    sessions = []
+    try:
+        good = link_session(_link(router.endpoint, tls_root_ca_file=pki["ca.pem"]))
+        sessions.append(good)
+        watch = Collector(good, "fleet/router/stats")
+        watch.wait(lambda s: len(s) >= 1, TIMEOUT_S, "the router's stats over TLS")
+        with pytest.raises(ConnectionError, match="cannot open a session"):
+            link_session(_link(router.endpoint, tls_root_ca_file=pki["other.pem"]))
+        with pytest.raises(ValueError, match="tls_root_ca_file"):
+            link_session(_link(router.endpoint))  # a tls/ endpoint without a CA is a config error, said so
+    finally:
+        for session in sessions:
+            session.close()
+        router.close()
+
+
+@pytest.mark.hil
+def test_clients_come_back_by_themselves_after_a_router_restart(tmp_path):
+    router = RouterProcess(tmp_path)
+    a, b = client(router.endpoint), client(router.endpoint)
+    try:
+        got = Collector(b, "vessel/v1/**")
+        publisher = a.declare_publisher("vessel/v1/telemetry")
+        assert wait_for_subscribers(publisher, TIMEOUT_S)
+        publisher.put(b"before")
+        got.wait(lambda s: len(s) == 1, TIMEOUT_S, "a sample before the restart")
+        router.kill()  # no goodbye: as a crash or a power cut
+        router.start()  # same endpoint; neither client is restarted
+
+        def delivered():
+            publisher.put(b"after")
+            return any(p == b"after" for _, p in got.samples)
+        wait_for(delivered, 60.0, "samples through the restarted router")
+    finally:
+        a.close()
+        b.close()
+        router.close()
