@@ -13,8 +13,8 @@ import zenoh
 from autopilot.fleet.acl import fleet_acl
 from autopilot.fleet.router import parse_denial
 from drivers.zenoh_session import link_session, wait_for_subscribers
-from tests.hil_support import free_port
-from tests.fleet_rig import USERS, Collector, RouterProcess, client, credentials, router_stats, wait_for
+from testing.hil_support import free_port
+from testing.fleet_rig import USERS, Collector, RouterProcess, client, credentials, router_stats, wait_for
 
 TIMEOUT_S = 30.0
 FLOOD = 300

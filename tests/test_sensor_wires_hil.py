@@ -10,9 +10,11 @@ import signal
 
 import pytest
 
-from autopilot.guidance import CircleGuidance
-from tests.hil_support import free_udp_port, stop
+from autopilot.guidance.legs import Arc
+from testing.hil_support import free_udp_port, stop
 from tests.test_hil import Bench
+
+pytestmark = pytest.mark.hil
 
 # The simulator's fixes claim HDOP 0.6; this UERE makes that the 1 cm the Zenoh path assumes.
 UERE = "gnss.uere_m=0.0167"
@@ -48,7 +50,7 @@ def test_the_circle_over_a_sensor_wire(tmp_path, case):
     try:
         start = bench.wait_active()
         t0 = start["guidance_t0_s"]
-        guidance = CircleGuidance(radius_m=10.0, speed_mps=0.2)
+        guidance = Arc.circle(radius_m=10.0, speed_mps=0.2)
         assert bench.truth.wait_for(lambda s: s["t_s"] >= t0 + 20.0, 60.0) is not None, bench.logs()
         errors = [math.hypot(s["eta"][0] - guidance.reference(s["t_s"] - t0).eta_d[0],
                              s["eta"][1] - guidance.reference(s["t_s"] - t0).eta_d[1])

@@ -12,7 +12,7 @@ import zenoh
 from autopilot.fleet.acl import acl_text
 from autopilot.fleet.router import STATS_KEY
 from drivers.zenoh_session import Security, zenoh_config
-from tests.hil_support import START_TIMEOUT_S, free_port, spawn, stop
+from testing.hil_support import START_TIMEOUT_S, free_port, spawn, stop
 
 USERS = {"v1": "pw-v1", "v2": "pw-v2", "shore": "pw-shore"}
 
