@@ -2,7 +2,9 @@
 from __future__ import annotations
 
 import json
+import os
 import subprocess
+import sys
 import threading
 import time
 from pathlib import Path
@@ -12,7 +14,7 @@ import zenoh
 from autopilot.fleet.acl import acl_text
 from autopilot.fleet.router import STATS_KEY
 from drivers.zenoh_session import Security, zenoh_config
-from testing.hil_support import START_TIMEOUT_S, free_port, spawn, stop
+from testing.hil_support import ROOT, START_TIMEOUT_S, bench_overrides, free_port, spawn, stop
 
 USERS = {"v1": "pw-v1", "v2": "pw-v2", "shore": "pw-shore"}
 
@@ -44,8 +46,9 @@ def link_sets(tmp_path: Path, user: str) -> list[str]:
 class RouterProcess:
     """`autopilot router` on 127.0.0.1:<free port> (or the given listen endpoint)."""
 
-    def __init__(self, tmp_path: Path, extra=(), listen: str | None = None, name: str = "router"):
-        self.tmp_path, self.extra, self.name = Path(tmp_path), list(extra), name
+    def __init__(self, tmp_path: Path, extra=(), listen: str | None = None, name: str = "router",
+                 netns: str | None = None):
+        self.tmp_path, self.extra, self.name, self.netns = Path(tmp_path), list(extra), name, netns
         self.listen = listen or f"tcp/127.0.0.1:{free_port()}"
         self.runs = 0
         self.process: subprocess.Popen | None = None
@@ -59,7 +62,7 @@ class RouterProcess:
         self.runs += 1
         self.log = self.tmp_path / f"{self.name}{self.runs}.log"
         self.report = self.tmp_path / f"{self.name}{self.runs}.json"
-        self.process = spawn("autopilot.cli", ["router", "--report", str(self.report)],
+        self.process = spawn_in(self.netns, "autopilot.cli", ["router", "--report", str(self.report)],
                              [f'router.listen=["{self.listen}"]', "router.stats_period_s=0.2", *self.extra], self.log)
         wait_for(lambda: "listening on" in self.log.read_text() or self.process.poll() is not None,
                  START_TIMEOUT_S, "the router to listen")
@@ -113,3 +116,47 @@ class Collector:
 
 def router_stats(shore) -> Collector:
     return Collector(shore, STATS_KEY)
+
+
+def vessel_sets(tmp_path: Path, vessel_id: str, system_id: int, router: str, *, remote: bool = False,
+                extra=()) -> list[str]:
+    """A vessel (simulator and daemon) that is a client of `router` as user `vessel_id`."""
+    return bench_overrides([f"link.vessel_id={vessel_id}", f"mavlink.system_id={system_id}", f"link.router={router}",
+                            f"link.allow_remote={'true' if remote else 'false'}", "autopilot.guidance=station_keeping",
+                            *link_sets(tmp_path, vessel_id), *extra],
+                           state_dir=tmp_path / f"state-{vessel_id}-{system_id}")
+
+
+def spawn_in(netns: str | None, module: str, args, overrides, log_path: Path) -> subprocess.Popen:
+    """spawn(), inside a network namespace when one is given (`ip netns exec` execs the command
+    itself, so the process is Python and signals reach it)."""
+    if netns is None:
+        return spawn(module, args, overrides, log_path)
+    sets = [a for o in overrides for a in ("--set", o)]
+    log = open(log_path, "w")
+    return subprocess.Popen(["ip", "netns", "exec", netns, sys.executable, "-m", module, *args, *sets], stdout=log,
+                            stderr=subprocess.STDOUT, cwd=ROOT, env=dict(os.environ, PYTHONUNBUFFERED="1"))
+
+
+class VesselProcesses:
+    """One vessel: a simulator and a daemon (with --report), optionally in a network namespace."""
+
+    def __init__(self, tmp_path: Path, name: str, overrides, netns: str | None = None, simulator: bool = True):
+        self.tmp_path, self.name, self.overrides, self.netns = Path(tmp_path), name, list(overrides), netns
+        self.simulator = spawn_in(netns, "simulator.cli", ["run"], self.overrides,
+                                  self.tmp_path / f"{name}-simulator.log") if simulator else None
+        self.report = self.tmp_path / f"{name}-daemon.json"
+        self.log = self.tmp_path / f"{name}-daemon.log"
+        self.daemon = spawn_in(netns, "autopilot.cli", ["run", "--report", str(self.report)], self.overrides, self.log)
+
+    def logs(self) -> str:
+        return "\n".join(f"--- {p.name}\n{p.read_text()[-3000:]}" for p in sorted(self.tmp_path.glob(f"{self.name}-*.log")))
+
+    def stop_daemon(self) -> dict:
+        assert stop(self.daemon) == 0, self.logs()
+        return json.loads(self.report.read_text())
+
+    def close(self) -> None:
+        for process in (self.daemon, self.simulator):
+            if process is not None and process.poll() is None:
+                stop(process)
