@@ -138,7 +138,8 @@ def _fleet(args) -> int:
         return run_status(load_config(args.config, overrides=args.overrides), once=args.once, period_s=args.period)
     from autopilot.offline.fleet import run_fleet
 
-    return run_fleet(args.vessels, args.duration or 60.0, args.out or Path("out/fleet"), args.config, args.overrides)
+    return run_fleet(args.vessels, args.duration or 60.0, args.out or Path("out/fleet"), args.config, args.overrides,
+                     gcs_port=args.gcs_port)
 
 
 def _run_demo(args) -> int:
@@ -252,6 +253,8 @@ def build_parser() -> argparse.ArgumentParser:
     fleet.add_argument("--duration", type=float, help="run: seconds of missions (default 60)")
     fleet.add_argument("--out", type=Path, help="run: where fleet.json and the figure go (default out/fleet); "
                        "acl: the file to write (default: stdout)")
+    fleet.add_argument("--gcs-port", type=int, default=14550, help="run: every daemon also sends to "
+                       "udp 127.0.0.1:PORT, where a ground station sees the whole fleet (default 14550)")
     fleet.add_argument("--vessel", action="append", default=[], metavar="ID", help="acl: a vessel id (repeatable)")
     fleet.add_argument("--shore-user", default="shore", help="acl: the shore station's user name")
     fleet.add_argument("--once", action="store_true", help="status: print once and exit")

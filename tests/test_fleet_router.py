@@ -33,6 +33,7 @@ def test_the_engine_refusal_log_line_parses():
     assert parse_denial(line.replace("unauthorized", "authorized")) is None
     assert parse_denial(line.replace("(ingress)", "(egress)")) is None  # the engine's own check on the way out
     assert parse_denial(line.replace("Put", "Declare Subscriber")) is None  # a declaration, not a message
+    assert parse_denial(line.replace("vessel/v2/telemetry", "vessel")) is None  # a declared prefix's check
 
 
 def test_acl_ids_must_be_plain_and_unique():

@@ -51,6 +51,8 @@ def parse_denial(line: str) -> tuple[str, str, str] | None:
     match = _DENIED.search(line) or _ANY_USER.search(line)
     if match is None or match.group("flow") != "ingress" or match.group("what") not in COUNTED:
         return None
+    if "/" not in match.group("key"):  # a bare prefix ("vessel"): the engine's check of a declared key
+        return None  # expression's prefix, never a sample (no vessel publishes on a one-chunk key)
     user = match.groupdict().get("user") or "(no user)"
     return user, match.group("what"), match.group("key")
 
