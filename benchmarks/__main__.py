@@ -19,7 +19,7 @@ from testing.benchmark_keys import KEY_GROUP, REQUIRED_KEYS
 from benchmarks.common import ROOT, Context, machine
 
 # In run order: cheap and CPU-bound first, the long real-time runs last.
-GROUPS = ("controller", "tick", "experiments", "can_load", "hil", "memory", "mavlink", "flood")
+GROUPS = ("controller", "tick", "experiments", "can_load", "hil", "memory", "mavlink", "flood", "fleet")
 # The keys the issue asks for; every run writes each of them (null, with a note, if not measured).
 def _group_of(key: str) -> str:
     return next(g for prefix, g in KEY_GROUP.items() if key.startswith(prefix))
@@ -88,7 +88,7 @@ def main(argv=None) -> int:
     for key in REQUIRED_KEYS:
         if key not in {f.key for f in figures}:
             print(f"{key:<{width}}  {'null':>10}  {'':<8}  [{notes[key]}]")
-    for module in ("experiments", "can_load"):
+    for module in ("experiments", "can_load", "fleet"):
         if module in selected and module not in errors:
             for line in importlib.import_module(f"benchmarks.{module}").format_tables(ctx.tables):
                 print(line)

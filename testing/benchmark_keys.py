@@ -7,7 +7,8 @@ REQUIRED_KEYS = (
     "hil_200hz_lateness_p99_ms", "sensor_to_command_ms_p99", "mission_upload_500_s", "can_bus_load_fraction",
     "daemon_rss_mb_start", "daemon_rss_mb_10min",
     "noflood_lateness_p99_ms", "flood_lateness_p99_ms", "noflood_gcs_rtt_p95_ms", "flood_gcs_rtt_p95_ms",
+    "fleet_100hz_vessels_carried", "fleet_router_alone_vessels",
 )
 KEY_GROUP = {"controller_step": "controller", "estimator": "controller", "tick": "tick", "circle": "experiments",
              "river": "experiments", "hil": "hil", "sensor_to_command": "hil", "mission": "mavlink",
-             "can": "can_load", "daemon_rss": "memory", "flood": "flood", "noflood": "flood"}
+             "can": "can_load", "daemon_rss": "memory", "flood": "flood", "noflood": "flood", "fleet": "fleet"}

@@ -157,3 +157,30 @@ def test_clients_come_back_by_themselves_after_a_router_restart(tmp_path):
         a.close()
         b.close()
         router.close()
+
+
+@pytest.mark.parametrize("live, clash", [
+    ([], ""), ([("v2", 2)], ""), ([("v1", 3)], "vessel id 'v1'"), ([("v9", 1)], "system id 1"),
+    ([("v2", 2), ("v9", 1)], "system id 1")])
+def test_the_duplicate_check_names_what_clashes(live, clash):
+    from autopilot.fleet.presence import LiveVessel, clashes, parse_alive
+    problems = clashes("v1", 1, [LiveVessel(*v) for v in live])
+    assert (clash in " ".join(problems)) if clash else problems == []
+    assert parse_alive("vessel/v1/alive/7") == ("v1", 7) and parse_alive("vessel/v1/telemetry") is None
+
+
+def test_session_security_is_checked_before_anything_opens(tmp_path):
+    from drivers.zenoh_session import Security, link_security, validate_endpoint, zenoh_config
+    assert validate_endpoint("tls/127.0.0.1:7450") == "tls/127.0.0.1:7450"
+    with pytest.raises(ValueError, match="not a loopback"):
+        validate_endpoint("tls/10.217.0.1:7450")
+    assert validate_endpoint("tls/10.217.0.1:7450", allow_remote=True)
+    with pytest.raises(ValueError, match="no such file"):
+        zenoh_config(connect=["tls/127.0.0.1:7450"], mode="client", security=Security(tls_root_ca_file=str(tmp_path / "no.pem")))
+    with pytest.raises(ValueError, match="needs link.password_file"):
+        link_security(_link("tcp/127.0.0.1:7450", "v1"))
+    (tmp_path / "empty").write_text("\n")
+    with pytest.raises(ValueError, match="first line is empty"):
+        link_security(_link("tcp/127.0.0.1:7450", "v1", str(tmp_path / "empty")))
+    with pytest.raises(ValueError, match="certificate needs its private key"):
+        zenoh_config(security=Security(tls_certificate_file=str(tmp_path / "empty")))

@@ -26,8 +26,11 @@ def _rule(rule_id: str, messages: list[str], keys: list[str], flows=("ingress", 
     return {"id": rule_id, "messages": messages, "flows": list(flows), "permission": "allow", "key_exprs": keys}
 
 
-def fleet_acl(vessel_ids: list[str], shore_user: str = SHORE_USER) -> dict:
-    for vessel_id in (*vessel_ids, shore_user):
+def fleet_acl(vessel_ids: list[str], shore_user: str = SHORE_USER, owner: dict[str, str] | None = None) -> dict:
+    """owner: vessel id -> the user that publishes for it (default: the vessel id itself; a bridge or
+    a benchmark's synthetic vessels may speak for several)."""
+    owner = owner or {}
+    for vessel_id in (*vessel_ids, shore_user, *owner.values()):
         if not _ID.match(vessel_id):
             raise ValueError(f"{vessel_id!r} cannot be a vessel id or user: letters, digits, '_', '.', '-' only")
     if len(set(vessel_ids)) != len(vessel_ids) or shore_user in vessel_ids:
@@ -39,13 +42,16 @@ def fleet_acl(vessel_ids: list[str], shore_user: str = SHORE_USER) -> dict:
              # That someone (the shore) subscribes to vessel keys: without it a vessel's publishers never
              # see a match (Zenoh matches a declaration only within a rule key that includes it whole).
              _rule("hear subscribers", ["declare_subscriber"], ["vessel/**"], flows=("egress",))]
-    subjects = [{"id": shore_user, "usernames": [shore_user]}]
-    policies = [{"rules": ["shore"], "subjects": [shore_user]}]
+    subjects = [{"id": f"user {shore_user}", "usernames": [shore_user]}]
+    policies = [{"rules": ["shore"], "subjects": [f"user {shore_user}"]}]
+    users: dict[str, list[str]] = {}
     for vessel_id in vessel_ids:
         rules.append(_rule(f"own {vessel_id}", OWN, [f"vessel/{vessel_id}/**"]))
-        subjects.append({"id": vessel_id, "usernames": [vessel_id]})
-        policies.append({"rules": [f"own {vessel_id}", "ask alive", "hear alive", "hear subscribers"],
-                         "subjects": [vessel_id]})
+        users.setdefault(owner.get(vessel_id, vessel_id), []).append(vessel_id)
+    for user, owned in users.items():
+        subjects.append({"id": f"user {user}", "usernames": [user]})
+        policies.append({"rules": [*(f"own {v}" for v in owned), "ask alive", "hear alive", "hear subscribers"],
+                         "subjects": [f"user {user}"]})
     return {"enabled": True, "default_permission": "deny", "rules": rules, "subjects": subjects, "policies": policies}
 
 

@@ -59,17 +59,22 @@ def mission_for(number: int, centre_n_m: float, centre_e_m: float) -> list[mi.Mi
 
 
 class _Shore:
-    """The shore station: every vessel's telemetry through the router."""
+    """The shore station: every vessel's samples through the router (counted), its telemetry kept."""
 
     def __init__(self, router: str, password: str):
         self.session = zenoh.open(zenoh_config(connect=[router], mode="client",
                                                security=Security(user=SHORE_USER, password=password)))
         self.tracks: dict[str, list[dict]] = {}
+        self.samples = 0  # every vessel/** sample the router delivered here
         self._lock = threading.Lock()
-        self._sub = self.session.declare_subscriber("vessel/*/telemetry", self._on)
+        self._sub = self.session.declare_subscriber("vessel/**", self._on)
 
     def _on(self, sample) -> None:
-        vessel = str(sample.key_expr).split("/")[1]
+        key = str(sample.key_expr)
+        self.samples += 1  # one callback thread: no lock needed for the count
+        if not key.endswith("/telemetry"):
+            return
+        vessel = key.split("/")[1]
         try:
             row = json.loads(sample.payload.to_bytes())
         except ValueError:
@@ -144,6 +149,24 @@ def plot_fleet(tracks: dict[str, list[dict]], path: Path) -> None:
 
 def run_fleet(n_vessels: int, duration_s: float, out_dir: Path, config=None, overrides=(),
               gcs_port: int = 14550) -> int:
+    """The command: run, write DIR/fleet.json and DIR/fleet.png, print one line per vessel."""
+    try:
+        payload = fleet_run(n_vessels, duration_s, out_dir, config, overrides, gcs_port)
+    except ClientError as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 1
+    for r in payload["vessels"]:
+        print(f"{r['vessel']}: system {r['system_id']}, mean error {r['rse_mean_m']:.3f} m, {r['ticks']} ticks, "
+              f"{r['overruns']} overruns, lateness p99 {r['lateness_p99_ms']:.3f} ms, {len(r['faults'])} faults")
+    print(f"router: {payload['router_cpu_fraction']:.1%} of a core, {payload['router_messages_per_s']:.0f} "
+          f"vessel samples/s delivered to the shore, {payload['router_denied_total']} refused")
+    print(f"fleet: {Path(out_dir) / 'fleet.json'}, {Path(out_dir) / 'fleet.png'}")
+    return 0
+
+
+def fleet_run(n_vessels: int, duration_s: float, out_dir: Path, config=None, overrides=(),
+              gcs_port: int = 14550) -> dict:
+    """Run the fleet; its payload (also DIR/fleet.json)."""
     if not 1 <= n_vessels <= 254:
         raise ValueError(f"--vessels must be 1-254, got {n_vessels}")
     out_dir = Path(out_dir)
@@ -197,12 +220,14 @@ def run_fleet(n_vessels: int, duration_s: float, out_dir: Path, config=None, ove
             gcs.set_mode(Mode.AUTO)
             print(f"vessel {v['id']} (system {v['system_id']}): {'circles' if v['n'] % 2 else 'squares'} "
                   f"around (0, {v['centre'][1]:g}) m, AUTO", flush=True)
-        t_end = time.monotonic() + duration_s
+        samples0, t0 = shore.samples, time.monotonic()
+        t_end = t0 + duration_s
         while time.monotonic() < t_end:
             for v in vessels:
                 if v["daemon"].poll() is not None:
                     raise RuntimeError(f"{v['id']}'s daemon exited:\n{v['log'].read_text()[-2000:]}")
             time.sleep(min(1.0, max(0.0, t_end - time.monotonic())))
+        messages_per_s = (shore.samples - samples0) / (time.monotonic() - t0)
         results = []
         for v in vessels:
             _stop(v["daemon"])
@@ -210,10 +235,10 @@ def run_fleet(n_vessels: int, duration_s: float, out_dir: Path, config=None, ove
             results.append({"vessel": v["id"], "system_id": v["system_id"],
                             "rse_mean_m": rse_mean_m(shore.tracks.get(v["id"], []), skip_s=min(20.0, duration_s / 3)),
                             "ticks": report["ticks"], "overruns": report["overruns"],
+                            "overrun_fraction": report["overrun_fraction"],
+                            "lateness_p99_ms": report["tick_lateness_p99_ms"],
+                            "cpu_fraction_of_one_core": report["cpu_fraction_of_one_core"],
                             "faults": report["faults"], "telemetry_samples": len(shore.tracks.get(v["id"], []))})
-    except ClientError as exc:
-        print(f"error: {exc}", file=sys.stderr)
-        return 1
     finally:
         for gcs in clients:
             gcs.close()
@@ -223,14 +248,12 @@ def run_fleet(n_vessels: int, duration_s: float, out_dir: Path, config=None, ove
             _stop(process)
     router_report = json.loads((out_dir / "router.json").read_text()) if (out_dir / "router.json").exists() else {}
     payload = {"vessels": results, "duration_s": duration_s, "router": router_ep,
-               "router_denied_total": router_report.get("denied_total"), "router_cpu_s": router_report.get("cpu_s")}
+               "router_denied_total": router_report.get("denied_total"), "router_cpu_s": router_report.get("cpu_s"),
+               "router_cpu_fraction": router_report.get("cpu_s", math.nan) / max(router_report.get("uptime_s", 1.0), 1e-9),
+               "router_messages_per_s": messages_per_s}
     write_json(out_dir / "fleet.json", payload)
     plot_fleet(shore.tracks, out_dir / "fleet.png")
-    for r in results:
-        print(f"{r['vessel']}: system {r['system_id']}, mean error {r['rse_mean_m']:.3f} m, {r['ticks']} ticks, "
-              f"{r['overruns']} overruns, {len(r['faults'])} faults")
-    print(f"fleet: {out_dir / 'fleet.json'}, {out_dir / 'fleet.png'}")
-    return 0
+    return payload
 
 
 def _free_udp_port() -> int:
