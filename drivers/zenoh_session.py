@@ -131,8 +131,8 @@ class Security:
             role = "listen" if mode == "router" else "connect"
             tls[f"{role}_certificate"] = _existing(self.tls_certificate_file, "TLS certificate")
             tls[f"{role}_private_key"] = _existing(self.tls_private_key_file, "TLS private key")
-        if self.tls_mutual:
-            tls["enable_mtls"] = True
+        if self.tls_mutual or (mode != "router" and self.tls_certificate_file):
+            tls["enable_mtls"] = True  # a client sends its certificate only with this on too
         usrpwd: dict = {}
         if self.user:
             if not self.password:

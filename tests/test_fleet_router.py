@@ -111,7 +111,14 @@ def _pki(tmp_path):
     (tmp_path / "ext.cnf").write_text("subjectAltName=DNS:localhost,IP:127.0.0.1\n")
     run("x509", "-req", "-in", "router.csr", "-CA", "ca.pem", "-CAkey", "ca.key", "-CAcreateserial", "-out",
         "router.pem", "-days", "2", "-extfile", "ext.cnf")
-    return {name: str(tmp_path / name) for name in ("ca.pem", "other.pem", "router.pem", "router.key")}
+    # Client certificates for mutual TLS (X.509 v3: rustls refuses v1), one from each CA.
+    (tmp_path / "client.cnf").write_text("basicConstraints=CA:FALSE\nextendedKeyUsage=clientAuth\n")
+    for name, ca in (("v1", "ca"), ("rogue", "other")):
+        run("req", "-newkey", "rsa:2048", "-nodes", "-keyout", f"{name}.key", "-out", f"{name}.csr", "-subj", "/CN=v1")
+        run("x509", "-req", "-in", f"{name}.csr", "-CA", f"{ca}.pem", "-CAkey", f"{ca}.key", "-CAcreateserial", "-out",
+            f"{name}.pem", "-days", "2", "-extfile", "client.cnf")
+    return {name: str(tmp_path / name) for name in ("ca.pem", "other.pem", "router.pem", "router.key", "v1.pem",
+                                                     "v1.key", "rogue.pem", "rogue.key")}
 
 
 @pytest.mark.hil
@@ -133,6 +140,27 @@ def test_tls_router_refuses_a_client_with_the_wrong_ca(tmp_path):
     finally:
         for session in sessions:
             session.close()
+        router.close()
+
+
+@pytest.mark.hil
+def test_mutual_tls_router_refuses_clients_without_a_certificate_of_its_ca(tmp_path):
+    pki = _pki(tmp_path)
+    router = RouterProcess(tmp_path, [f"router.tls_certificate_file={pki['router.pem']}",
+                                      f"router.tls_private_key_file={pki['router.key']}", "router.tls_mutual=true",
+                                      f"link.tls_root_ca_file={pki['ca.pem']}"], listen=f"tls/127.0.0.1:{free_port()}")
+    try:
+        good = link_session(_link(router.endpoint, tls_root_ca_file=pki["ca.pem"], tls_certificate_file=pki["v1.pem"],
+                                  tls_private_key_file=pki["v1.key"]))
+        try:
+            wait_for(lambda: " as v1" in router.log.read_text(), TIMEOUT_S, "the router to log the certificate's name")
+        finally:
+            good.close()
+        for cert, key in (("", ""), (pki["rogue.pem"], pki["rogue.key"])):  # none; the same name from another CA
+            with pytest.raises(ConnectionError, match="cannot open a session"):
+                link_session(_link(router.endpoint, tls_root_ca_file=pki["ca.pem"], tls_certificate_file=cert,
+                                   tls_private_key_file=key))
+    finally:
         router.close()
 
 
