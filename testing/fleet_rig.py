@@ -143,11 +143,24 @@ class VesselProcesses:
 
     def __init__(self, tmp_path: Path, name: str, overrides, netns: str | None = None, simulator: bool = True):
         self.tmp_path, self.name, self.overrides, self.netns = Path(tmp_path), name, list(overrides), netns
-        self.simulator = spawn_in(netns, "simulator.cli", ["run"], self.overrides,
-                                  self.tmp_path / f"{name}-simulator.log") if simulator else None
-        self.report = self.tmp_path / f"{name}-daemon.json"
-        self.log = self.tmp_path / f"{name}-daemon.log"
-        self.daemon = spawn_in(netns, "autopilot.cli", ["run", "--report", str(self.report)], self.overrides, self.log)
+        self.runs = {"simulator": 0, "daemon": 0}
+        self.simulator = self.start_simulator() if simulator else None
+        self.daemon = self.start_daemon()
+
+    def _log(self, what: str) -> Path:
+        return self.tmp_path / f"{self.name}-{what}{'' if self.runs[what] == 1 else self.runs[what]}.log"
+
+    def start_simulator(self) -> subprocess.Popen:
+        self.runs["simulator"] += 1
+        self.simulator = spawn_in(self.netns, "simulator.cli", ["run"], self.overrides, self._log("simulator"))
+        return self.simulator
+
+    def start_daemon(self) -> subprocess.Popen:
+        self.runs["daemon"] += 1
+        self.report = self.tmp_path / f"{self.name}-daemon{self.runs['daemon']}.json"
+        self.log = self._log("daemon")
+        self.daemon = spawn_in(self.netns, "autopilot.cli", ["run", "--report", str(self.report)], self.overrides, self.log)
+        return self.daemon
 
     def logs(self) -> str:
         return "\n".join(f"--- {p.name}\n{p.read_text()[-3000:]}" for p in sorted(self.tmp_path.glob(f"{self.name}-*.log")))

@@ -65,3 +65,36 @@ def test_router_restart_remote_sensors_fault_and_recover_local_ones_keep_control
     assert any("stale" in f["reason"] or "position" in f["reason"] for f in reports["remote"]["faults"])
     assert reports["local"]["faults"] == [], reports["local"]["faults"]  # its sensors never went through the router
     assert reports["local"]["state"] == "active" and reports["local"]["armed"]
+
+
+def test_a_vessel_that_disconnects_and_returns(tmp_path):
+    from autopilot.fleet.presence import live_vessels
+    from testing.fleet_rig import Collector, client
+
+    router = RouterProcess(tmp_path)
+    vessel = VesselProcesses(tmp_path, "v1", vessel_sets(tmp_path, "v1", 1, router.endpoint, extra=NO_AUTH))
+    shore = client(router.endpoint)
+    try:
+        telemetry = Collector(shore, "vessel/v1/telemetry")
+        telemetry.wait(lambda s: len(s) > 0, TIMEOUT_S, "telemetry")
+        assert [v.vessel_id for v in live_vessels(shore)] == ["v1"]
+        vessel.daemon.kill()  # a crash: its session ends without a goodbye
+        vessel.daemon.wait()
+        wait_for(lambda: live_vessels(shore) == [], TIMEOUT_S, "the router to drop the crashed vessel's token")
+        seen = len(telemetry.samples)
+        vessel.start_daemon()  # back with the same id: not a duplicate of its former self
+        telemetry.wait(lambda s: len(s) > seen, TIMEOUT_S, "telemetry from the returned daemon")
+        assert [v.vessel_id for v in live_vessels(shore)] == ["v1"]
+        # Its sensor side (the simulator) drops out and returns: the daemon faults, then recovers.
+        wait_for(lambda: _controlling(vessel), TIMEOUT_S, "the returned daemon controlling")
+        vessel.simulator.kill()
+        vessel.simulator.wait()
+        wait_for(lambda: "fault" in vessel.log.read_text().lower(), TIMEOUT_S, "the fault without sensors")
+        vessel.start_simulator()
+        wait_for(lambda: "fresh data again" in vessel.log.read_text(), TIMEOUT_S, "recovery with the simulator back")
+        report = vessel.stop_daemon()
+    finally:
+        shore.close()
+        vessel.close()
+        router.close()
+    assert report["state"] == "active" and report["faults"]
