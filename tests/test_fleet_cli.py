@@ -53,6 +53,9 @@ def test_fleet_of_two_seen_by_one_ground_station_and_by_fleet_status(tmp_path):
     assert status is not None and status.returncode == 0, status and status.stderr
     rows = {line.split()[0]: line for line in status.stdout.splitlines()[1:]}
     assert set(rows) == {"cybership2", "cybership2-2"}, status.stdout
+    for vessel, row in rows.items():  # live (its token), heard (its telemetry), and where it is
+        fields = row.split()
+        assert "gone" not in row and fields[2] in ("active", "waiting") and fields[1] in ("1", "2"), row
     fleet = json.loads((out / "fleet.json").read_text())
     by_id = {v["vessel"]: v for v in fleet["vessels"]}
     assert set(by_id) == {"cybership2", "cybership2-2"}
