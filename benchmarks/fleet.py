@@ -3,7 +3,8 @@
 Vessels: `autopilot fleet` (autopilot/offline/fleet.py) with N = 1, 2, 4, ... vessels, each a
 simulator and a daemon with its own mission, all clients of one router with users and the fleet's
 ACL, at loop.rate_hz 100 and again at 20. Per N: the worst vessel's tick lateness p99 and overrun
-fraction (from the daemons' reports), the router's CPU (its process time over its uptime) and the
+fraction (from the daemons' reports: over each daemon's whole run, so the start-up of the others,
+N Python processes importing at once, counts against it), the router's CPU (its process time over its uptime) and the
 vessel samples per second the router delivered to the shore station (every sensor, truth and
 telemetry sample of every vessel). N doubles until a vessel misses p99 < 1 ms or overruns < 0.1 %;
 the largest N that met both is what the machine carries at that rate.
@@ -32,10 +33,11 @@ from benchmarks.common import ROOT, Context, Figure
 from drivers.zenoh_session import Security, zenoh_config
 
 P99_MS, OVERRUNS = 1.0, 0.001
-SECONDS = {"full": 40.0, "quick": 20.0, "smoke": 5.0}
+SECONDS = {"full": 60.0, "quick": 20.0, "smoke": 5.0}  # long enough to dilute the start-up of the others
+SYNTH_SECONDS = {"full": 20.0, "quick": 10.0, "smoke": 5.0}
 RATES_HZ = {"full": (100, 20), "quick": (100, 20), "smoke": (100,)}
-MAX_N = {"full": 16, "quick": 8, "smoke": 1}
-SYNTH_MAX_N = {"full": 256, "quick": 64, "smoke": 2}
+MAX_N = {"full": 8, "quick": 4, "smoke": 1}
+SYNTH_MAX_N = {"full": 128, "quick": 32, "smoke": 2}
 SYNTH_PROCESSES = 2  # publisher processes (one per core): the publishers, not the router, limit first otherwise
 
 
@@ -94,7 +96,7 @@ def _synthetic_run(ctx: Context, n: int) -> dict:
                                         security=Security(user=SHORE_USER, password=passwords[SHORE_USER])))
         got = [0]
         sub = shore.declare_subscriber("vessel/**", lambda s: got.__setitem__(0, got[0] + 1))
-        duration_s = SECONDS[ctx.mode]
+        duration_s = SYNTH_SECONDS[ctx.mode]
         publishers = [subprocess.Popen([sys.executable, "-m", "benchmarks.fleet_synthetic", endpoint, user,
                                         passwords[user], str(duration_s), *[v for v in ids if owner[v] == user]],
                                        cwd=ROOT, stdout=subprocess.PIPE, text=True) for user in users]
