@@ -11,7 +11,7 @@ import pytest
 import zenoh
 
 from autopilot.fleet.acl import fleet_acl
-from autopilot.fleet.router import parse_denial
+from autopilot.fleet.router import parse_denial, parse_identity
 from drivers.zenoh_session import link_session, wait_for_subscribers
 from testing.hil_support import free_port
 from testing.fleet_rig import USERS, Collector, RouterProcess, client, credentials, router_stats, wait_for
@@ -34,6 +34,7 @@ def test_the_engine_refusal_log_line_parses():
     assert parse_denial(line.replace("(ingress)", "(egress)")) is None  # the engine's own check on the way out
     assert parse_denial(line.replace("Put", "Declare Subscriber")) is None  # a declaration, not a message
     assert parse_denial(line.replace("vessel/v2/telemetry", "vessel")) is None  # a declared prefix's check
+    assert parse_identity(line) == ("ac6f", "v1")
 
 
 def test_acl_ids_must_be_plain_and_unique():
@@ -90,7 +91,9 @@ def test_users_and_access_control_at_a_real_router(tmp_path):
                      _link(router.endpoint, "intruder", str(tmp_path / "wrong.password")), _link(router.endpoint)):
             with pytest.raises(ConnectionError, match="cannot open a session with the Zenoh router"):
                 link_session(link)
-        stats.wait(lambda s: (stats.latest_json() or {}).get("clients") == 4, TIMEOUT_S, "shore, shore2, v1, v2")
+        def users():  # who is who, as the access control named them
+            return sorted(link.get("user", "") for link in (stats.latest_json() or {}).get("links", []))
+        stats.wait(lambda s: users() == ["shore", "shore", "v1", "v2"], TIMEOUT_S, "shore, shore2, v1, v2 by name")
     finally:
         for session in sessions:
             session.close()

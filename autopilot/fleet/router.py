@@ -41,6 +41,14 @@ _ANY_USER = re.compile(r" on (?P<who>\S+) is unauthorized to (?P<what>.+?) \((?P
 # Samples a client sends. Queries are refused too but not counted: the engine checks every message
 # kind once when a key expression is declared, and a vessel's own publisher would count as a query.
 COUNTED = ("Put", "Delete")
+_WHO = re.compile(r"(?P<zid>[0-9a-f]+) on \S*Username\((?P<user>[^)]*)\)")
+
+
+def parse_identity(line: str) -> tuple[str, str] | None:
+    """(zid, user name) from an ACL decision line: usrpwd leaves the link's identity empty, the
+    access control knows who it decided for."""
+    match = _WHO.search(_ANSI.sub("", line))
+    return (match.group("zid"), match.group("user")) if match else None
 
 
 def parse_denial(line: str) -> tuple[str, str, str] | None:
@@ -81,8 +89,9 @@ def router_config(cfg) -> zenoh.Config:
 class _LogPipe:
     """The engine writes its log to fd 1: read it from a pipe, count the refusals, pass the rest on."""
 
-    def __init__(self, on_denial):
-        self.on_denial = on_denial
+    def __init__(self, on_denial, on_identity):
+        self.on_denial, self.on_identity = on_denial, on_identity
+        self._known: set[str] = set()
         self.out = os.fdopen(os.dup(1), "w", buffering=1)  # where the lines go on
         read_fd, write_fd = os.pipe()
         sys.stdout.flush()
@@ -96,6 +105,10 @@ class _LogPipe:
     def _run(self) -> None:
         for line in self._reader:
             if ACL_TARGET in line and "authorized to" in line:
+                who = parse_identity(line)
+                if who is not None and who[0] not in self._known:
+                    self._known.add(who[0])
+                    self.on_identity(*who)
                 denial = parse_denial(line)
                 if denial is not None:
                     self.on_denial(denial)
@@ -108,13 +121,14 @@ class Router:
         self.cfg = cfg
         self.denied: Counter = Counter()
         self.links: dict[str, dict] = {}  # zid -> who
+        self.users: dict[str, str] = {}  # zid -> user name, as the access control names it
         self.connects = self.disconnects = 0
         self._lock = threading.Lock()
         config = router_config(cfg)  # every bad file or endpoint fails here, before anything runs
         self._pipe = None
         if cfg.router.count_denied and cfg.router.acl_file:
             os.environ["RUST_LOG"] = f"{os.environ.get('RUST_LOG') or 'warn'},{ACL_TARGET}=trace"
-            self._pipe = _LogPipe(self._on_denial)
+            self._pipe = _LogPipe(self._on_denial, self._on_identity)
             zenoh.try_init_log_from_env()
         self.session = zenoh.open(config)
         self._listener = self.session.info.declare_link_events_listener(self._on_link, history=True)
@@ -131,12 +145,20 @@ class Router:
         if first:
             log.warning("access control refused %s's %s on %s (counting the rest)", *denial)
 
+    def _on_identity(self, zid: str, user: str) -> None:
+        with self._lock:
+            self.users[zid] = user
+            if zid in self.links:
+                self.links[zid]["user"] = user
+        log.info("client %s is user %s", zid, user)
+
     def _on_link(self, event) -> None:
         link = event.link
         who = {"zid": str(link.zid), "address": str(link.dst), "interfaces": list(link.interfaces),
                "identity": str(link.auth_identifier) if link.auth_identifier is not None else ""}
         with self._lock:
             if event.kind == zenoh.SampleKind.PUT:
+                who["user"] = self.users.get(who["zid"], "")
                 self.links[who["zid"]] = who
                 self.connects += 1
             else:
