@@ -152,7 +152,7 @@ def run_fleet(n_vessels: int, duration_s: float, out_dir: Path, config=None, ove
     """The command: run, write DIR/fleet.json and DIR/fleet.png, print one line per vessel."""
     try:
         payload = fleet_run(n_vessels, duration_s, out_dir, config, overrides, gcs_port)
-    except ClientError as exc:
+    except (ClientError, RuntimeError) as exc:  # a vehicle that never answered, a process that died
         print(f"error: {exc}", file=sys.stderr)
         return 1
     for r in payload["vessels"]:
