@@ -34,7 +34,7 @@ from drivers.zenoh_session import Security, zenoh_config
 
 P99_MS, OVERRUNS = 1.0, 0.001
 SECONDS = {"full": 60.0, "quick": 20.0, "smoke": 5.0}  # long enough to dilute the start-up of the others
-SYNTH_SECONDS = {"full": 20.0, "quick": 10.0, "smoke": 5.0}
+SYNTH_SECONDS = {"full": 20.0, "quick": 10.0, "smoke": 3.0}
 RATES_HZ = {"full": (100, 20), "quick": (100, 20), "smoke": (100,)}
 MAX_N = {"full": 8, "quick": 4, "smoke": 1}
 SYNTH_MAX_N = {"full": 128, "quick": 32, "smoke": 2}

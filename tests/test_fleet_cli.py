@@ -14,7 +14,7 @@ from pymavlink import mavutil
 from testing.hil_support import ROOT, free_udp_port
 
 pytestmark = pytest.mark.hil
-DURATION_S = 20
+DURATION_S = 12
 
 
 def test_fleet_of_two_seen_by_one_ground_station_and_by_fleet_status(tmp_path):

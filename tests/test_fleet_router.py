@@ -215,3 +215,17 @@ def test_session_security_is_checked_before_anything_opens(tmp_path):
         link_security(_link("tcp/127.0.0.1:7450", "v1", str(tmp_path / "empty")))
     with pytest.raises(ValueError, match="certificate needs its private key"):
         zenoh_config(security=Security(tls_certificate_file=str(tmp_path / "empty")))
+
+
+def test_a_bad_router_config_is_a_clear_error_before_anything_listens(tmp_path):
+    from autopilot.config import load_config
+    from autopilot.fleet.router import router_config
+    (tmp_path / "bad.json5").write_text('{"enabled": true, "rules": "not a list"}')
+    for sets, why in ((["router.acl_file=" + str(tmp_path / "bad.json5")], "not a Zenoh access_control section"),
+                      (["router.acl_file=" + str(tmp_path / "none.json5")], "cannot read it"),
+                      (["router.users_file=" + str(tmp_path / "none.txt")], "users file .* no such file"),
+                      (['router.listen=["tcp/10.217.0.1:7450"]'], "not a loopback address"),
+                      (['router.listen=["tls/127.0.0.1:7450"]'], "needs its certificate"),
+                      (["router.listen=[]"], "router.listen is empty")):
+        with pytest.raises(ValueError, match=why):
+            router_config(load_config(overrides=sets))
