@@ -58,10 +58,12 @@ def test_users_and_access_control_at_a_real_router(tmp_path):
         v2 = client(router.endpoint, "v2", USERS["v2"])
         sessions += [shore, v1, v2]
         seen, stats = Collector(shore, "vessel/**"), router_stats(shore)
+        at_v2 = Collector(v2, "vessel/v2/**")  # what reaches the vessel whose keys are attacked
         own, theirs, v2_own = (v1.declare_publisher("vessel/v1/telemetry"), v1.declare_publisher("vessel/v2/telemetry"),
                                v2.declare_publisher("vessel/v2/telemetry"))
         for publisher in (own, v2_own):
             assert wait_for_subscribers(publisher, TIMEOUT_S)
+        shore.put("vessel/v2/sensors/heading", b"shore spoof")  # the shore reads all, writes only its own keys
         for i in range(FLOOD):
             v1.put("vessel/v2/sensors/position", b"spoof")  # v1 floods v2's keys: each sample decided, counted
             theirs.put(b"spoof")  # a declared publisher: decided once, then dropped silently
@@ -70,10 +72,12 @@ def test_users_and_access_control_at_a_real_router(tmp_path):
         seen.wait(lambda s: {p for _, p in s} >= {b"v1 own", b"v2 own"}, TIMEOUT_S, "each vessel's own sample")
         stats.wait(lambda s: (stats.latest_json() or {}).get("denied_total", 0) >= FLOOD, TIMEOUT_S, "the refusals counted")
         assert b"spoof" not in {p for _, p in seen.samples}
+        assert {p for _, p in at_v2.samples} <= {b"v2 own"}  # v2 heard itself only: no spoof of either kind
         denied = {(d["user"], d["message"], d["key"]): d["count"] for d in stats.latest_json()["denied"]}
         assert denied[("v1", "Put", "vessel/v2/sensors/position")] >= FLOOD
         assert denied[("v1", "Put", "vessel/v2/telemetry")] >= 1
-        assert not any(user in ("v2", "shore") for user, _, _ in denied)
+        assert denied[("shore", "Put", "vessel/v2/sensors/heading")] == 1
+        assert not any(user == "v2" for user, _, _ in denied)
 
         # Only the shore station sends requests: a vessel's query gets no answer, the shore's does.
         answers = shore.declare_queryable("fleet/shore/echo", lambda q: q.reply("fleet/shore/echo", b"pong"))
