@@ -60,11 +60,23 @@ def live_vessels(session, timeout_s: float = QUERY_TIMEOUT_S) -> list[LiveVessel
     return sorted(set(found))
 
 
-def claim_identity(session, vessel_id: str, system_id: int, timeout_s: float = QUERY_TIMEOUT_S):
+class Claim:
+    """This vessel's token, held until close() (or the session's end)."""
+
+    def __init__(self, token):
+        self._token = token
+
+    def close(self) -> None:
+        if self._token is not None:
+            self._token.undeclare()
+            self._token = None
+
+
+def claim_identity(session, vessel_id: str, system_id: int, timeout_s: float = QUERY_TIMEOUT_S) -> Claim:
     """Refuse (DuplicateVessel) if another live vessel has this id or system id; else declare this
-    vessel's token and return it (it lives as long as the session)."""
+    vessel's token. Keep the Claim: a token Zenoh no longer holds a reference to is undeclared."""
     problems = clashes(vessel_id, system_id, live_vessels(session, timeout_s))
     if problems:
         raise DuplicateVessel("refusing to start: " + "; ".join(problems) + ". Give each vessel its own "
                               "vessel.number (or link.vessel_id and mavlink.system_id), or stop the other one")
-    return session.liveliness().declare_token(alive_key(vessel_id, system_id))
+    return Claim(session.liveliness().declare_token(alive_key(vessel_id, system_id)))
