@@ -35,7 +35,7 @@ from autopilot.offline.gcs_client import ClientError, GroundClient
 from drivers.zenoh_session import Security, zenoh_config
 
 SPACING_M = 30.0
-RADIUS_M = 4.0
+RADIUS_M = 2.5  # a lap of the circle in about 80 s at the default 0.2 m/s
 START_TIMEOUT_S = 90.0
 
 
