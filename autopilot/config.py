@@ -552,6 +552,19 @@ class StorageConfig:
 
 
 @dataclass(frozen=True)
+class LogConfig:
+    """The onboard flight log: DataFlash .bin files in storage.state_dir/logs (docs/logging.md)."""
+
+    when: str = param("armed", "", "when a log is written: one file per arming (ArduPilot's default), one per "
+                      "start of the daemon, or none", choices=("armed", "always", "off"))
+    max_total_mb: float = param(500.0, "MB", "bound on the logs' total size: the oldest files are removed first; "
+                                "a single log that reaches it stops logging", gt=0, le=1e6)
+    queue_kb: int = param(1024, "kB", "the writer thread's queue: records beyond it are dropped and counted "
+                          "(log_dropped), never waited for", ge=16, le=1_000_000)
+    learned_rate_hz: float = param(10.0, "Hz", "rate of the learned-state records (LRN)", gt=0, le=1000)
+
+
+@dataclass(frozen=True)
 class SimulatorConfig:
     """The real-time simulator process (`simulator run`)."""
 
@@ -605,6 +618,7 @@ class Config:
     mavlink: MavlinkConfig = field(default_factory=MavlinkConfig)
     mission: MissionConfig = field(default_factory=MissionConfig)
     storage: StorageConfig = field(default_factory=StorageConfig)
+    log: LogConfig = field(default_factory=LogConfig)
     simulator: SimulatorConfig = field(default_factory=SimulatorConfig)
 
 

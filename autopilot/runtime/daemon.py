@@ -37,6 +37,7 @@ from autopilot import vehicle as v
 from autopilot.allocation import NonFiniteDemand, PseudoInverseAllocator, saturate, thrust_to_shaft_speed
 from autopilot.battery import BatteryFailsafe, battery_reading
 from autopilot.controllers import ESTIMATORS, estimator_for, make_controller
+from autopilot.flightlog.recorder import FlightRecorder
 from autopilot.integrity import make_checked_estimator
 from autopilot.mavlink.params import ParamStore, apply_stored
 from autopilot.mission.geo import LocalFrame
@@ -164,6 +165,8 @@ class Daemon:
         self._manual = _ManualMap(cfg)
         self.snapshots: Mailbox = Mailbox()
         self.requests, self.events = v.Inbox(), v.Inbox()
+        self.flightlog = FlightRecorder(cfg, self.clock, self.boot_t_s, say=self._say)  # docs/logging.md
+        self.events = self.flightlog.tap(self.events)  # STATUSTEXTs and items reached go into the log too
         if mission_problem:
             self._say(4, mission_problem)
         # The ground link first: a bad endpoint or signing key fails here with a clear error,
@@ -246,6 +249,7 @@ class Daemon:
 
     # -- the control task --------------------------------------------------------------------
     def control(self, now_s: float) -> None:
+        started_s = self.clock.now_s()
         self._note_can(now_s)
         samples = {name: self.mailboxes[name].get() for name in SENSORS}
         health = assess(now_s, samples, self.driver.status_times(), sensor_timeout_s=self.sensor_timeout_s,
@@ -287,6 +291,10 @@ class Daemon:
         self._note_capacity(now_s, beyond_capacity)
         self.navigator.note_capacity(beyond_capacity, self.dt_s)  # the path-speed governor
         self._publish_events()
+        self.flightlog.tick(now_s, now_s - getattr(self.loop, "due_s", now_s), started_s, self.state, self.armed,
+                            self.navigator.mode, beyond_capacity, nav, self._last["ref"] if nav is not None else None,
+                            self._last["n_rps"], self.pipeline and self.pipeline.controller, self.intake,
+                            self.driver.esc_status, self.faults)
 
     def _check_estimate(self, now_s: float):
         """The estimator's glitch and reset events as STATUSTEXT, and its health now."""
@@ -336,6 +344,7 @@ class Daemon:
             self._command_zero(self.state)
             return False
         self._control_fault = False
+        self.flightlog.control(out)
         self._send(out.n_rps)
         sent_s = self.clock.now_s()
         self.latency.answered(self._fresh_t_s, sent_s)
@@ -346,12 +355,16 @@ class Daemon:
         self._fresh_t_s, self._fresh_arrival_s = [], []
         if fix is not self._used["position"]:
             self.pipeline.on_position(fix)
+            self.flightlog.position(fix, math.nan if fix_arrival_s is None else fix_arrival_s,
+                                    self.pipeline.estimator.position)
             self._used["position"] = fix
             self._fresh_t_s.append(fix.t_s)
             if fix_arrival_s is not None:
                 self._fresh_arrival_s.append(fix_arrival_s)
         if heading is not self._used["heading"]:
             self.pipeline.on_heading(heading)
+            self.flightlog.heading(heading, math.nan if heading_arrival_s is None else heading_arrival_s,
+                                   self.pipeline.estimator.heading)
             self._used["heading"] = heading
             self._fresh_t_s.append(heading.t_s)
             if heading_arrival_s is not None:
@@ -400,6 +413,7 @@ class Daemon:
         eta = np.array([fix.x_n_m, fix.y_e_m, heading.psi_rad])
         estimator = make_checked_estimator(self.cfg.estimator, auto=ESTIMATORS[self.cfg.controller.type])
         estimator.reset(max(fix.t_s, heading.t_s), eta)
+        self.flightlog.restarted(estimator.position, estimator.heading)
         if self.pipeline is None:
             self.pipeline = ControlPipeline(estimator, None, make_controller(self.cfg, self.dt_s))
             self.navigator.home_xy = (float(eta[0]), float(eta[1]))  # as ArduPilot: home at the first fix
@@ -415,6 +429,7 @@ class Daemon:
     # -- requests from the ground station (and the start mode), applied between ticks --------
     def _apply_requests(self, now_s: float, nav) -> None:
         for request in self.requests.drain():
+            self.flightlog.request(now_s, request)
             try:
                 self._apply(request, now_s, nav)
             except Exception:  # a request that cannot be applied must not stop the loop
@@ -468,6 +483,7 @@ class Daemon:
             if nav is not None:
                 self.navigator.home_xy = (float(nav.eta[0]), float(nav.eta[1]))
         self.armed = r.armed
+        self.flightlog.arm(now_s, r.armed, r.why, r.force)
         self.mode_log.append({"t_s": now_s, "mode": self.navigator.mode.name, "armed": self.armed, "why": r.why})
         self._say(6 if r.armed else 5, f"{'Armed' if r.armed else 'Disarmed'} ({r.why})")
         if r.armed:  # the mode starts afresh from where the vessel is now
@@ -485,6 +501,7 @@ class Daemon:
             self.navigator.guidance = None  # (re)entered when armed
         self.guidance_t0_s = now_s
         self.mode_log.append({"t_s": now_s, "mode": mode.name, "armed": self.armed, "why": why})
+        self.flightlog.mode(now_s, mode, why)
         if mode != previous:
             self._say(6, f"Mode {mode.name} ({why})")
 
@@ -500,6 +517,7 @@ class Daemon:
         """A parameter set over MAVLink, between ticks: every running object takes what it uses
         from the new configuration (PX4's updateParams()); the supervisor reads self.cfg each tick."""
         self.cfg = cfg
+        self.flightlog.params(self.clock.now_s(), cfg)
         self._set_timeouts(cfg)
         for part in (self.pipeline, self.navigator, self.gcs_failsafe, self.battery_failsafe, self.ground):
             if part is not None:
@@ -754,6 +772,7 @@ class Daemon:
             self.cpu_fraction = (time.process_time() - cpu0_s) / wall_s if wall_s > 0 else None
             self.notifier.stopping()
             self.driver.stop()
+            self.flightlog.close()
             if self.ground is not None:
                 self.ground.stop()
             log.info("thrusters commanded to zero; schedule:\n%s", self.loop.format_table())
@@ -786,7 +805,7 @@ class Daemon:
             "beyond_capacity_ticks": self.beyond_capacity_ticks, "beyond_capacity_episodes": self.capacity_episodes,
             "triggered_ticks": stats["triggered_ticks"], "cpu_fraction_of_one_core": getattr(self, "cpu_fraction", None),
             **self._battery_fields(),
-            "params_in_use": self.params_in_use(),
+            "params_in_use": self.params_in_use(), **self.flightlog.report(),
         }
 
     def _battery_fields(self) -> dict:
@@ -800,5 +819,6 @@ class Daemon:
         for part in (self.wire, self.can_sensors, self.subscriber, self.telemetry, self.driver, self.session):
             if part is not None:
                 part.close()
+        self.flightlog.close()
         if self.ground is not None:
             self.ground.link.close()

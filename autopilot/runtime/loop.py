@@ -207,6 +207,7 @@ class FixedRateLoop:
             due_s = self._wait(deadline_s)
             if stop.is_set():                    # set while we slept: stop within one period
                 break
+            self.due_s = due_s                   # this tick's due time, for the flight log's lateness
             wake_s = t_s = clock.now_s()
             for i, task in enumerate(self.tasks):
                 if k < next_due[i]:

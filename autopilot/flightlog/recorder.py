@@ -1,0 +1,290 @@
+"""The daemon's flight recorder: one object built from config, a one-line call at each place
+the daemon does something worth keeping, one `write()` underneath.
+
+Records are packed here (on the caller's thread, a microsecond or two each) and queued to the
+writer thread (writer.py). With `log.when = armed` a file starts at each arming and ends at the
+disarm after it; with `always` one file covers the daemon's whole run; `off` writes nothing.
+Each file starts with the configuration (CFG, every key) and the MAVLink parameters (PARM), so
+each is complete on its own.
+"""
+from __future__ import annotations
+
+import logging
+import math
+from pathlib import Path
+from typing import Callable
+
+from autopilot.config import Config, get_value, iter_params, mavlink_params
+from autopilot.flightlog import records as r
+from autopilot.flightlog.dataflash import LogFormatError, header
+from autopilot.flightlog.store import LogStore
+from autopilot.flightlog.writer import LogWriter
+
+log = logging.getLogger("autopilot.flightlog")
+NAN = math.nan
+FAILSAFE_REASONS = ("ground station lost", "battery low")
+STATES = r.STATES
+DEFAULTS = Config()
+
+
+def log_folder(cfg) -> Path:
+    return Path(cfg.storage.state_dir).expanduser() / "logs"
+
+
+def _param_value(cfg, p) -> float:
+    value = get_value(cfg, p.key)
+    if isinstance(value, str):
+        choices = p.values or ()
+        return float(choices.index(value)) if value in choices else NAN
+    return float(value)
+
+
+class _Tap:
+    """The daemon's event inbox, seen by the log on its way: STATUSTEXT and items reached."""
+
+    def __init__(self, inbox, recorder: "FlightRecorder"):
+        self._inbox, self._recorder = inbox, recorder
+
+    def put(self, event) -> None:
+        self._recorder.event(event)
+        self._inbox.put(event)
+
+    def drain(self) -> list:
+        return self._inbox.drain()
+
+
+class FlightRecorder:
+    def __init__(self, cfg, clock, boot_t_s: float, say: Callable[[int, str], None] = lambda sev, text: None):
+        self.cfg, self.clock, self.boot_t_s, self._say = cfg, clock, boot_t_s, say
+        self.when = cfg.log.when
+        self.store = LogStore(log_folder(cfg))
+        self.writer: LogWriter | None = None
+        self.active = False  # a file is open (or being opened) and takes records
+        n = len(cfg.thrusters.names)
+        self._thr_nan = (NAN,) * n
+        try:
+            self.thr, self.lrn = r.per_thruster(n)
+            self._header = header(r.all_types(n))
+        except LogFormatError as exc:  # more thrusters than a record has columns for
+            log.error("flight log off: %s", exc)
+            self.when = "off"
+        self._learned_period_s = 1.0 / cfg.log.learned_rate_hz
+        self._learned_due_s = -math.inf
+        self._out = None  # this tick's ControlOutput, if the controller ran
+        self._closing = False
+        self._batch: list[bytes] = []  # this tick's records until tick() queues them
+        self._faults_seen = 0
+        self._rejected_seen = 0
+        self._esc_seen: list = []  # each ESC mailbox's put count last logged
+        self._accepted_seen = {"position": 0, "heading": 0}
+        if self.when == "always":
+            self._open(clock.now_s())
+
+    # -- one write ----------------------------------------------------------------------------
+    def write(self, msg, *values) -> None:
+        if self.active:
+            self.writer.put(msg.pack(*values))
+
+    def write_text(self, msg, *values) -> None:
+        if self.active:
+            self.writer.put(msg.pack_text(*values))
+
+    def _us(self, t_s: float) -> int:
+        return max(0, round((t_s - self.boot_t_s) * 1e6))
+
+    # -- files --------------------------------------------------------------------------------
+    def _open(self, now_s: float) -> None:
+        if self.writer is None:
+            self.writer = LogWriter(self.store, self._header, max_queue_bytes=self.cfg.log.queue_kb * 1024,
+                                    max_total_bytes=int(self.cfg.log.max_total_mb * 1e6),
+                                    time_us=lambda: self._us(self.clock.now_s()), on_error=self._failed)
+        if self.writer.error is not None:
+            return
+        self.writer.open()
+        self.active = True
+        self._start_records(now_s)
+
+    def _failed(self, why: str) -> None:
+        # The writer thread's: the loop goes on, the ground station hears it once.
+        self.active = False
+        log.error("flight log stopped: %s", why)
+        self._say(2, f"Log: {why}; logging stopped"[:50])
+
+    def _start_records(self, now_s: float) -> None:
+        us = self._us(now_s)
+        c = self.cfg
+        self.write_text(r.SRC, us, c.gnss.source, c.heading.source, c.controller.type, c.estimator.type)
+        for info in iter_params():
+            self.write_text(r.CFG, us, info.key, repr(get_value(c, info.key)))
+        self.params(now_s, c, everything=True)
+
+    def close(self) -> None:
+        """End the current file and the writer thread (at the daemon's stop)."""
+        self.active = False
+        if self.writer is not None:
+            self.writer.stop()
+
+    # -- events -------------------------------------------------------------------------------
+    def tap(self, inbox) -> _Tap:
+        return _Tap(inbox, self)
+
+    def event(self, event) -> None:
+        text = getattr(event, "text", None)
+        now_us = self._us(self.clock.now_s())
+        if text is not None:
+            self.write_text(r.MSG, now_us, f"{event.severity} {text}")
+        elif hasattr(event, "seq"):
+            self.write(r.MISR, now_us, event.seq)
+
+    def arm(self, now_s: float, armed: bool, why: str, forced: bool = False) -> None:
+        if armed and self.when == "armed" and not self.active:
+            self._open(now_s)
+        self.write(r.ARM, self._us(now_s), int(armed), 0, int(forced), r.MODE_REASONS.get(why, 0))
+        # The file ends with this tick's records (the "Disarmed" STATUSTEXT is among them).
+        self._closing = not armed and self.when == "armed" and self.active
+
+    def mode(self, now_s: float, mode, why: str) -> None:
+        reason = next((n for k, n in r.MODE_REASONS.items() if why.startswith(k)), 0)
+        self.write(r.MODE, self._us(now_s), int(mode), int(mode), reason)
+
+    def params(self, now_s: float, cfg, everything: bool = False) -> None:
+        """PARM for each MAVLink parameter that changed (all of them at a file's start), as
+        ArduPilot writes them: name, value, default."""
+        old, self.cfg = self.cfg, cfg
+        us = self._us(now_s)
+        for p in mavlink_params():
+            value = _param_value(cfg, p)
+            if everything or value != _param_value(old, p):
+                self.write_text(r.PARM, us, p.name, value, _param_value(DEFAULTS, p))
+
+    def request(self, now_s: float, req) -> None:
+        kind = type(req).__name__
+        a = b = c = NAN
+        text = getattr(req, "why", "")
+        if kind == "Arm":
+            a, b = float(req.armed), float(req.force)
+        elif kind == "SetMode":
+            a = float(int(req.mode))
+        elif kind == "SetMissionCurrent":
+            a = float(req.seq)
+        elif kind == "GuidedTarget":
+            a, b, c = req.x_n_m, req.y_e_m, req.psi_rad
+        elif kind == "ChangeSpeed":
+            a = req.speed_mps
+        elif kind == "ManualSticks":
+            a, b, c, text = req.surge, req.sway, req.yaw, repr(req.t_s)
+        elif kind == "NewConfig":
+            text = req.key
+        elif kind == "NewMission":
+            a = float(len(req.items))
+        us = self._us(now_s)
+        self.write_text(r.REQ, us, now_s, kind, a, b, c, text)
+        if kind == "NewMission":
+            n = len(req.items)
+            for item in req.items:
+                self.write(r.CMD, us, n, item.seq, item.command, item.param1, item.param2, item.param3, item.param4,
+                           item.x, item.y, item.z, item.frame)
+
+    # -- samples ------------------------------------------------------------------------------
+    def position(self, fix, arrival_s: float, channel) -> None:
+        """A fix offered to the estimator; `channel` is its gate (accepted count, innovation, ratio)."""
+        used = channel.accepted != self._accepted_seen["position"]
+        self._accepted_seen["position"] = channel.accepted
+        innovation = channel.innovation if len(channel.innovation) == 2 else (NAN, NAN)
+        if not self.active:
+            return
+        self._batch.append(r.SPOS.pack(self._us(arrival_s), fix.t_s, arrival_s, fix.x_n_m, fix.y_e_m, fix.std_m,
+                   fix.fix_type, max(-128, min(127, fix.satellites)), used, innovation[0], innovation[1],
+                   channel.test_ratio))
+
+    def heading(self, sample, arrival_s: float, channel) -> None:
+        used = channel.accepted != self._accepted_seen["heading"]
+        self._accepted_seen["heading"] = channel.accepted
+        if self.active:
+            self._batch.append(r.SHDG.pack(self._us(arrival_s), sample.t_s, arrival_s, sample.psi_rad,
+                                           sample.std_rad, used, channel.innovation[0], channel.test_ratio))
+
+    def restarted(self, channel_position, channel_heading) -> None:
+        """A new estimator (its counters start again)."""
+        self._accepted_seen = {"position": channel_position.accepted, "heading": channel_heading.accepted}
+
+    def control(self, out) -> None:
+        self._out = out
+
+    # -- the tick -----------------------------------------------------------------------------
+    def tick(self, now_s: float, late_s: float, started_s: float, state: str, armed: bool, mode, beyond: bool,
+             nav, ref, n_rps, controller, intake, esc_mailboxes, faults) -> None:
+        """The control tick's records: what it believed, wanted and sent, and what came in.
+        Packed into one batch and queued at once (one lock a tick)."""
+        if not self.active:
+            self._out, self._batch = None, []
+            self._faults_seen = len(faults)
+            return
+        us = max(0, round((now_s - self.boot_t_s) * 1e6))
+        batch, self._batch = self._batch, []  # the samples fed this tick first
+        add = batch.append
+        if len(faults) != self._faults_seen:
+            for fault in faults[self._faults_seen:]:
+                reason = fault["reason"]
+                add(r.FLT.pack_text(us, int(reason in FAILSAFE_REASONS), reason))
+            self._faults_seen = len(faults)
+        if any(intake.latest_rejection.values()):
+            self._rejections(us, intake, add)
+        seen = self._esc_seen
+        if len(seen) != len(esc_mailboxes):
+            seen[:] = [0] * len(esc_mailboxes)
+        for i, mailbox in enumerate(esc_mailboxes):
+            if mailbox.count != seen[i]:
+                seen[i] = mailbox.count
+                status, t_s = mailbox.get()
+                if status is not None:
+                    add(r.ESC.pack(round((t_s - self.boot_t_s) * 1e6), i, status.rpm, status.voltage_v,
+                                   status.current_a, status.temperature_k - 273.15, t_s))
+        if nav is not None:
+            bias = nav.accel_bias_ned
+            add(r.EST.pack(us, *nav.eta.tolist(), *nav.nu.tolist(),
+                           *(bias.tolist() if bias is not None else (NAN, NAN, NAN))))
+        if ref is not None:
+            add(r.REF.pack(us, *ref.eta_d.tolist(), *ref.eta_d_dot.tolist()))
+        out, self._out = self._out, None
+        if out is not None:
+            add(r.CTRL.pack(us, *out.tau_n.tolist()))
+            add(self.thr.pack(us, *out.thrust_n.tolist(), *n_rps.tolist()))
+        else:
+            add(self.thr.pack(us, *self._thr_nan, *(float(x) for x in n_rps)))
+        if controller is not None and now_s >= self._learned_due_s:
+            self._learned_due_s = now_s + self._learned_period_s
+            add(self._learned(us, controller))
+        add(r.TICK.pack(us, now_s, late_s, self.clock.now_s() - started_s, STATES.get(state, 255), armed,
+                        int(mode), beyond))
+        self.writer.put_many(batch)
+        if self._closing:
+            self._closing = self.active = False
+            self.writer.close_file()
+
+    def _rejections(self, us: int, intake, add) -> None:
+        total = intake.samples_rejected
+        if total != self._rejected_seen:
+            self._rejected_seen = total
+            for sensor, reason in intake.latest_rejection.items():
+                if reason is not None:
+                    add(r.REJ.pack_text(us, sensor, reason))
+
+    def _learned(self, us: int, controller) -> None:
+        n = len(self._thr_nan)
+        weights = getattr(controller, "weights", None)
+        norms = ((weights * weights).sum(axis=0) ** 0.5).tolist() if weights is not None else self._thr_nan
+        forward = getattr(controller, "gain_forward", None)
+        reverse = getattr(controller, "gain_reverse", None)
+        bias = getattr(controller, "held_bias_ned", None)
+        return self.lrn.pack(us, *norms[:n], *(forward.tolist() if forward is not None else self._thr_nan),
+                   *(reverse.tolist() if reverse is not None else self._thr_nan),
+                   *(tuple(bias) if bias is not None else (NAN, NAN, NAN)))
+
+    # -- what the report says -----------------------------------------------------------------
+    def report(self) -> dict:
+        w = self.writer
+        return {"log_file": None if w is None or w.path is None else str(w.path),
+                "log_files": [] if w is None else [str(p) for p in w.paths],
+                "log_records": 0 if w is None else w.records_written, "log_dropped": 0 if w is None else w.dropped,
+                "log_bytes": 0 if w is None else w.bytes_written, "log_error": None if w is None else w.error}
