@@ -124,6 +124,12 @@ class FlightRecorder:
         if self.writer is not None:
             self.writer.stop()
 
+    def transfer(self):
+        """The MAVLink log-download handler over this recorder's files."""
+        from autopilot.mavlink.log_protocol import LogTransfer
+
+        return LogTransfer(self.store, current=lambda: self.writer.path if self.active else None)
+
     # -- events -------------------------------------------------------------------------------
     def tap(self, inbox) -> _Tap:
         return _Tap(inbox, self)
@@ -137,6 +143,10 @@ class FlightRecorder:
             self.write(r.MISR, now_us, event.seq)
 
     def arm(self, now_s: float, armed: bool, why: str, forced: bool = False) -> None:
+        if armed and self._closing:  # disarmed and armed again within one tick: still a new file
+            self._flush_batch()
+            self._closing = self.active = False
+            self.writer.close_file()
         if armed and self.when == "armed" and not self.active:
             self._open(now_s)
         self.write(r.ARM, self._us(now_s), int(armed), 0, int(forced), r.MODE_REASONS.get(why, 0))
@@ -207,6 +217,11 @@ class FlightRecorder:
     def restarted(self, channel_position, channel_heading) -> None:
         """A new estimator (its counters start again)."""
         self._accepted_seen = {"position": channel_position.accepted, "heading": channel_heading.accepted}
+
+    def _flush_batch(self) -> None:
+        batch, self._batch = self._batch, []
+        if batch and self.active:
+            self.writer.put_many(batch)
 
     def control(self, out) -> None:
         self._out = out

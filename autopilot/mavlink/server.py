@@ -25,6 +25,7 @@ from autopilot.mavlink import commands, telemetry
 from autopilot.mavlink.failures import FailureCounter
 from autopilot.mavlink.external_nav import MESSAGES as EXTERNAL_NAV_MESSAGES
 from autopilot.mavlink.link import MavlinkLink, Received, mavlink as mv
+from autopilot.mavlink.log_protocol import MESSAGES as LOG_MESSAGES
 from autopilot.mavlink.mission_protocol import MissionServer, Out
 from autopilot.mavlink.params import ParamServer
 from autopilot.mavlink.prearm import PrearmTexts
@@ -54,6 +55,7 @@ class GroundLink:
         self.cfg, self.link, self.frame = cfg, link, frame
         self.signing_store = signing_store  # keeps the streams' timestamps across restarts
         self.external_nav = None  # an ExternalNavSource where position or heading come over MAVLink
+        self.logs = None  # a LogTransfer (log_protocol.py) where the daemon keeps a flight log
         self._signing_saved_s = -math.inf
         self._answers = KeyedBuckets(cfg.mavlink.answers_per_s, cfg.mavlink.answers_per_s)
         self._param_lists = KeyedBuckets(PARAM_LISTS_PER_S, 2.0)
@@ -175,6 +177,9 @@ class GroundLink:
             self.requests.put(ManualSticks(now_s, *(max(-1.0, min(1.0, v / 1000.0)) for v in values)))
         elif name == "MISSION_ACK":
             pass  # the end of a download: nothing to do
+        elif name in LOG_MESSAGES and self.logs is not None:
+            snapshot = self._snapshot()
+            self._send_outs(self.logs.handle(name, msg, source, now_s, snapshot is not None and snapshot.armed))
         elif name in EXTERNAL_NAV_MESSAGES and self.external_nav is not None:
             self.external_nav.on_message(msg, rec.signed, now_s)
         else:
@@ -334,6 +339,8 @@ class GroundLink:
 
     def _periodic(self, now_s: float) -> None:
         self._send_outs(self.mission.poll(now_s))
+        if self.logs is not None:
+            self._send_outs(self.logs.poll(now_s))
         for event in self.events.drain():
             if isinstance(event, StatusText):
                 self.statustext(event.severity, event.text)
@@ -384,4 +391,5 @@ class GroundLink:
                 "mavlink_rx_over_budget": c.rx_over_budget, "mavlink_peers_refused": c.peers_refused,
                 "mavlink_ignored": dict(self.ignored), "mavlink_stream_errors": dict(self.failures.counts),
                 "mission": dict(self.mission.counters),
-                "params": dict(self.params.counters)}
+                "params": dict(self.params.counters),
+                "logs": None if self.logs is None else dict(self.logs.counters)}

@@ -224,6 +224,7 @@ class Daemon:
         ground = GroundLink(self.cfg, link, self.frame, mission, params, self.snapshots, self.requests,
                             self.events, self.clock, signing_store=signing_store)
         ground.external_nav = self._external_nav(key is not None)
+        ground.logs = self.flightlog.transfer()  # log download (LOG_REQUEST_LIST, ...)
         return ground
 
     def _external_nav(self, signing: bool):
