@@ -7,6 +7,7 @@ from __future__ import annotations
 import os
 import queue
 import shutil
+import signal
 import subprocess
 import sys
 import threading
@@ -76,7 +77,7 @@ def test_a_log_per_arming_reads_back_with_dataflash_reader(logged_vessel):
     assert len(ticks) > 100
     t = [m["T"] for m in ticks]
     assert all(b > a for a, b in zip(t, t[1:])), "one TICK a tick, in order"
-    assert {m["Armed"] for m in ticks} == {1}, "armed ticks only in a log per arming"
+    assert {m["Armed"] for m in ticks[:-1]} == {1}, "armed ticks only in a log per arming (and the disarm's)"
     assert [m["ArmState"] for m in got["ARM"]] == [1, 0]
     assert any("Armed" in m["Message"] for m in got["MSG"]) and any("Disarmed" in m["Message"] for m in got["MSG"])
     params = {m["Name"]: m["Value"] for m in got["PARM"]}
@@ -175,9 +176,11 @@ def test_bad_requests_get_the_protocols_answers_and_erase_keeps_nothing_closed(l
         reply = data(**fields)
         assert reply is not None and reply.count == 0 and reply.id == fields["id"], fields
     # The last bytes of the file, then its end said at once (MAVProxy's finish without a retry).
-    client._send("log_request_data", id=1, ofs=(size // 90) * 90, count=0xFFFFFFFF)
+    last = (size - 1) // 90 * 90
+    client._send("log_request_data", id=1, ofs=last, count=0xFFFFFFFF)
     tail = client.recv({"LOG_DATA"}, 5.0)
-    assert tail.count == size % 90 and bytes(tail.data[:tail.count]) == (folder / "00000001.BIN").read_bytes()[-tail.count:]
+    assert (tail.ofs, tail.count) == (last, size - last)
+    assert bytes(tail.data[:tail.count]) == (folder / "00000001.BIN").read_bytes()[last:]
     client._send("log_request_list", start=5, end=9)
     assert "No logs 5-9" in client.recv({"STATUSTEXT"}, 5.0, lambda m: "No logs" in m.text).text
     # Armed, every request is refused, as ArduPilot refuses it.
@@ -191,3 +194,20 @@ def test_bad_requests_get_the_protocols_answers_and_erase_keeps_nothing_closed(l
     entry = client.recv({"LOG_ENTRY"}, 5.0)
     assert entry.num_logs == 0 and entry.id == 0
     assert rig.daemon.poll() is None, rig.logs()
+
+
+def test_sigkill_loses_at_most_the_last_second_and_the_rest_parses(logged_vessel):
+    rig, client, folder = logged_vessel
+    set_armed(client, True)
+
+    def newest():
+        files = sorted(folder.glob("*.BIN"))
+        return files[-1] if files else None
+
+    wait_until(lambda: newest() is not None and newest().stat().st_size > 100_000, what="a log to grow")
+    killed_s = time.monotonic()  # the daemon's clock is CLOCK_MONOTONIC too
+    rig.daemon.send_signal(signal.SIGKILL)
+    rig.daemon.wait(timeout=10)
+    got = records(newest())
+    assert got["TICK"][-1]["T"] >= killed_s - 1.0, (got["TICK"][-1]["T"], killed_s)
+    assert got["ARM"][-1]["ArmState"] == 1  # it never disarmed: the file simply stops

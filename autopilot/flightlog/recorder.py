@@ -101,6 +101,7 @@ class FlightRecorder:
         if self.writer.error is not None:
             return
         self.writer.open()
+        self.writer.start()
         self.active = True
         self._start_records(now_s)
 

@@ -67,13 +67,17 @@ class LogWriter:
             self.records += len(batch)
 
     def open(self) -> None:
-        """Start a new file (its header first); the thread starts with the first one."""
+        """Start a new file (its header first) with the records queued after this."""
         with self._lock:
             self._pending.append(("open",))
-            if self._thread is None:
-                self._thread = threading.Thread(target=self._run, name="flightlog", daemon=True)
-                self._thread.start()
         self._wake.set()
+
+    def start(self) -> None:
+        """Start the thread (once; again after stop())."""
+        if self._thread is None or not self._thread.is_alive():
+            self._stop = False
+            self._thread = threading.Thread(target=self._run, name="flightlog", daemon=True)
+            self._thread.start()
 
     def close_file(self) -> None:
         with self._lock:
@@ -145,12 +149,17 @@ class LogWriter:
             self.path = path
             self.paths.append(path)
             self._file_bytes = 0
+            self._others_bytes = self._total_of_others()
             self._write([self.header], counted=False)
         except OSError as exc:
             self._fail(f"cannot open a log in {self.store.folder}: {exc.strerror or exc}")
 
     def _write(self, chunk: list[bytes], counted: bool = True) -> None:
-        if not chunk or self._file is None:
+        if not chunk:
+            return
+        if self._file is None:  # no file to take them (none opened, or it failed)
+            if counted:
+                self.dropped += len(chunk)
             return
         data = b"".join(chunk)
         if self._file_bytes + len(data) > self.max_total_bytes:
@@ -170,8 +179,12 @@ class LogWriter:
         self.bytes_written += len(data)
         if counted:
             self.records_written += len(chunk)
-        if self._file_bytes > self.max_total_bytes * 0.5:  # the others make room as this one grows
+        if self._others_bytes + self._file_bytes > self.max_total_bytes:  # the others make room as this grows
             self.store.prune(self.max_total_bytes, keep=self.path)
+            self._others_bytes = self._total_of_others()
+
+    def _total_of_others(self) -> int:
+        return sum(f.size_bytes for f in self.store.files() if f.path != self.path)
 
     def _sync(self) -> None:
         if self._file is not None:
