@@ -170,6 +170,33 @@ def _mission(args) -> int:
     return 0
 
 
+def _log(args) -> int:
+    from autopilot.offline import logtools
+
+    if args.log_command == "list":
+        from autopilot.flightlog.recorder import log_folder
+
+        print(logtools.list_logs(args.dir or log_folder(load_config(args.config, overrides=args.overrides))))
+        return 0
+    try:
+        log = logtools.load(args.file)
+    except logtools.CorruptLog as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 2
+    if args.log_command == "summary":
+        s = logtools.summary(log)
+        print(logtools.format_summary(s))
+        if args.json:
+            write_json(args.json, s)
+    elif args.log_command == "plot":
+        for path in logtools.plot(log, args.out):
+            print(f"plot: {path}")
+    else:
+        paths = logtools.export_csv(log, args.csv)
+        print(f"{len(paths)} CSV files in {args.csv}: {', '.join(p.name for p in paths)}")
+    return 0
+
+
 def _show_config(args) -> int:
     sys.stdout.write(to_toml(load_config(args.config, overrides=args.overrides)))
     return 0
@@ -235,6 +262,23 @@ def build_parser() -> argparse.ArgumentParser:
         if name == "upload":
             sub.add_argument("--start", action="store_true", help="then arm and switch to AUTO")
         sub.set_defaults(handler=_mission)
+
+    flightlog = commands.add_parser("log", help="the flight logs (DataFlash .bin): list, summarise, plot, export")
+    log_commands = flightlog.add_subparsers(dest="log_command", required=True)
+    log_list = log_commands.add_parser("list", help="the logs in the state dir (storage.state_dir/logs)")
+    log_list.add_argument("--dir", type=Path, help="another folder of logs (e.g. downloaded ones)")
+    _add_config_arguments(log_list)
+    log_summary = log_commands.add_parser("summary", help="duration, modes, faults, errors, tracking error")
+    log_summary.add_argument("file", type=Path)
+    log_summary.add_argument("--json", type=Path, help="write the summary as JSON here too")
+    log_plot = log_commands.add_parser("plot", help="the demo's four panels from the log, and the innovations")
+    log_plot.add_argument("file", type=Path)
+    log_plot.add_argument("--out", type=Path, required=True, help="folder for tracking.png and innovations.png")
+    log_export = log_commands.add_parser("export", help="one CSV per record type")
+    log_export.add_argument("file", type=Path)
+    log_export.add_argument("--csv", type=Path, required=True, help="folder for the CSV files")
+    for sub in (log_list, log_summary, log_plot, log_export):
+        sub.set_defaults(handler=_log)
 
     config = commands.add_parser("config", help="print the effective configuration as TOML")
     _add_config_arguments(config)

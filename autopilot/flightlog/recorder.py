@@ -143,13 +143,17 @@ class FlightRecorder:
         elif hasattr(event, "seq"):
             self.write(r.MISR, now_us, event.seq)
 
-    def arm(self, now_s: float, armed: bool, why: str, forced: bool = False) -> None:
+    def arm(self, now_s: float, armed: bool, why: str, forced: bool = False, mode=None) -> None:
+        """Arming or disarming; with log.when = armed a file starts here (with the mode it is in,
+        as ArduPilot writes MODE at a log's start) and ends with the disarm's tick."""
         if armed and self._closing:  # disarmed and armed again within one tick: still a new file
             self._flush_batch()
             self._closing = self.active = False
             self.writer.close_file()
         if armed and self.when == "armed" and not self.active:
             self._open(now_s)
+            if mode is not None:
+                self.mode(now_s, mode, "")
         self.write(r.ARM, self._us(now_s), int(armed), 0, int(forced), r.MODE_REASONS.get(why, 0))
         # The file ends with this tick's records (the "Disarmed" STATUSTEXT is among them).
         self._closing = not armed and self.when == "armed" and self.active

@@ -499,7 +499,7 @@ class Daemon:
             if nav is not None:
                 self.navigator.home_xy = (float(nav.eta[0]), float(nav.eta[1]))
         self.armed = r.armed
-        self.flightlog.arm(now_s, r.armed, r.why, r.force)
+        self.flightlog.arm(now_s, r.armed, r.why, r.force, self.navigator.mode)
         self.mode_log.append({"t_s": now_s, "mode": self.navigator.mode.name, "armed": self.armed, "why": r.why})
         self._say(6 if r.armed else 5, f"{'Armed' if r.armed else 'Disarmed'} ({r.why})")
         if r.armed:  # the mode starts afresh from where the vessel is now

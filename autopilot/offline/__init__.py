@@ -1,0 +1,1 @@
+"""Tools that run on the ground, never onboard: reading flight logs (logtools.py)."""
