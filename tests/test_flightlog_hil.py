@@ -58,6 +58,8 @@ def logged_vessel(tmp_path_factory):
     client = rig.client(0)
     try:
         client.arm_when_ready(START_TIMEOUT_S)
+        client._send("param_set", param_id=b"PID_KD", param_value=1.5, param_type=mv.MAV_PARAM_TYPE_REAL32)
+        assert client.recv({"PARAM_VALUE"}, 10.0, lambda m: m.param_id == "PID_KD") is not None
         wait_until(lambda: (folder / "00000001.BIN").exists() and (folder / "00000001.BIN").stat().st_size > 60_000,
                    what="log 1 to grow")
         client.arm(False)
@@ -80,8 +82,13 @@ def test_a_log_per_arming_reads_back_with_dataflash_reader(logged_vessel):
     assert {m["Armed"] for m in ticks[:-1]} == {1}, "armed ticks only in a log per arming (and the disarm's)"
     assert [m["ArmState"] for m in got["ARM"]] == [1, 0]
     assert any("Armed" in m["Message"] for m in got["MSG"]) and any("Disarmed" in m["Message"] for m in got["MSG"])
-    params = {m["Name"]: m["Value"] for m in got["PARM"]}
+    params = {m["Name"]: m["Value"] for m in got["PARM"]}  # the last value of each
     assert params["ANN_K"] == 500.0 and "FS_GCS_TIMEOUT" in params
+    # A parameter set over MAVLink is a PARM record of its own, as ArduPilot writes it, and the
+    # request that applied it a REQ record; so are the arming requests.
+    assert [m["Value"] for m in got["PARM"] if m["Name"] == "PID_KD"] == [1.0, 1.5]
+    assert any(m["Kind"] == "NewConfig" and m["Text"] == "pid.k_d" for m in got["REQ"])
+    assert 0.0 in [m["A"] for m in got["REQ"] if m["Kind"] == "Arm"]  # the disarm (the arm opened the file)
     assert {m["Key"] for m in got["CFG"]} >= {"controller.type", "log.when", "loop.rate_hz"}
     assert len(got["SPOS"]) > 50 and len(got["SHDG"]) > 50 and len(got["ESC"]) > 50
     assert {m["Instance"] for m in got["ESC"]} == {0, 1, 2, 3}
