@@ -8,6 +8,7 @@ import math
 import subprocess
 import sys
 import time
+from pathlib import Path
 
 import pytest
 
@@ -209,6 +210,9 @@ def test_the_demo_sails_its_mission_over_mavlink(tmp_path):
     assert any(m["mode"] == "AUTO" and m["armed"] for m in report["modes"])
     # The circle over MAVLink in separate processes tracks like the in-process run (measured 1.00x at 30 s).
     assert report["rse_ratio_to_inprocess"] < 2.0 and report["truth_samples"] > 500
+    # The daemon's flight log of the run (one per arming), whole: `autopilot log plot` reads it.
+    assert report["log_dropped"] == 0 and report["log_records"] > 1000
+    assert Path(report["log_file"]).stat().st_size > 0 and Path(report["log_file"]).parent == out / "state" / "logs"
 
 
 @pytest.mark.parametrize("settings, message", [

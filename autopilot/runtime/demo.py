@@ -179,7 +179,8 @@ def run_demo(duration_s: float, out_dir: Path, config: Path | None, overrides: l
           f"{report['inprocess_rse_mean_m']:.4f} m); loop {report['loop_rate_hz']:g} Hz, {report['ticks']} ticks, "
           f"{report['overruns']} overruns, lateness p99 {report['tick_lateness_p99_ms']:.3f} ms; "
           f"CAN tx {report['can_frames_tx']} rx {report['can_frames_rx']}; faults {len(report['faults'])}")
-    print(f"report: {out_dir / 'report.json'}, plot: {out_dir / 'circle_hil.png'}")
+    print(f"report: {out_dir / 'report.json'}, plot: {out_dir / 'circle_hil.png'}; flight log: {report['log_file']} "
+          f"({report['log_records']} records, {report['log_dropped']} dropped; `autopilot log plot` draws it)")
     return 0
 
 
@@ -225,7 +226,8 @@ def _report(cfg, watcher, daemon_report, t0_s, duration_s) -> dict:
                                                   "skipped_ticks", "tick_lateness_p50_ms", "tick_lateness_p99_ms",
                                                   "tick_lateness_max_ms", "can_frames_tx", "can_frames_rx",
                                                   "can_bad_frames", "sensor_samples_rx", "sensor_samples_malformed",
-                                                  "faults", "warnings", "modes", "reached")}
+                                                  "faults", "warnings", "modes", "reached",
+                                                  "log_file", "log_records", "log_dropped")}
     report.update(sensor_source=cfg.gnss.source, heading_source=cfg.heading.source,
                   rse_mean_m=summary["rse_steady_mean_m"], rse_steady_max_m=summary["rse_steady_max_m"],
                   rse_max_m=summary["rse_max_m"], steady_start_s=summary["steady_start_s"], duration_s=duration_s,
