@@ -181,3 +181,10 @@ def test_a_full_disk_stops_the_log_and_control_goes_on(tmp_path):
     path = Path(report["log_file"])
     assert path.stat().st_size <= 200_000
     assert any(m.get_type() == "TICK" for m in read_all(path))
+
+
+def test_docs_logging_documents_every_record_type_and_column():
+    doc = (ROOT / "docs" / "logging.md").read_text()
+    assert r.records_markdown() in doc, "regenerate: python -m autopilot.flightlog.records (docs/logging.md's end)"
+    for t in r.all_types(4):
+        assert t.doc and f"### {t.name} " in doc

@@ -68,3 +68,23 @@ def per_thruster(n: int) -> tuple[MessageType, MessageType]:
 
 def all_types(n_thrusters: int) -> tuple[MessageType, ...]:
     return (*FIXED, *per_thruster(n_thrusters))
+
+
+def records_markdown(n_thrusters: int = 4) -> str:
+    """The reference table of docs/logging.md: every record type, column, unit (a test checks it)."""
+    from autopilot.flightlog.dataflash import MULTIPLIERS, SELF_DESCRIPTION, UNITS
+
+    lines = []
+    for t in (*SELF_DESCRIPTION, *all_types(n_thrusters)):
+        lines += [f"### {t.name} (type {t.type_id}, {t.length} bytes)", "", t.doc + ".", "",
+                  "| column | format | unit |", "|---|---|---|"]
+        for c in t.columns:
+            unit = UNITS[c.unit]
+            mult = MULTIPLIERS[c.mult]
+            lines.append(f"| {c.label} | {c.format} | {unit if mult in (0.0, 1.0) or not unit else f'{mult:g} {unit}'} |")
+        lines.append("")
+    return "\n".join(lines)
+
+
+if __name__ == "__main__":
+    print(records_markdown(), end="")
