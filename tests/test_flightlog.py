@@ -71,7 +71,7 @@ def test_every_type_reads_back_with_its_units_and_exact_doubles(tmp_path):
     parm = {m.Name: (m.Value, m.Default) for m in by_type["PARM"]}
     assert parm["ANN_K"] == (500.0, 500.0)
     thr = next(f for f in DFReader.DFReader_binary(str(rec.writer.path)).formats.values() if f.name == "THR")
-    assert thr.columns == ["TimeUS", "F1", "F2", "F3", "F4", "N1", "N2", "N3", "N4"]
+    assert thr.columns == ["TimeUS", "TX", "TY", "TN", "F1", "F2", "F3", "F4", "N1", "N2", "N3", "N4"]
 
 
 def test_declarations_the_format_cannot_carry_are_refused():

@@ -203,21 +203,26 @@ class FlightRecorder:
     # -- samples ------------------------------------------------------------------------------
     def position(self, fix, arrival_s: float, channel) -> None:
         """A fix offered to the estimator; `channel` is its gate (accepted count, innovation, ratio)."""
-        used = channel.accepted != self._accepted_seen["position"]
-        self._accepted_seen["position"] = channel.accepted
-        innovation = channel.innovation if len(channel.innovation) == 2 else (NAN, NAN)
         if not self.active:
             return
-        self._batch.append(r.SPOS.pack(self._us(arrival_s), fix.t_s, arrival_s, fix.x_n_m, fix.y_e_m, fix.std_m,
-                   fix.fix_type, max(-128, min(127, fix.satellites)), used, innovation[0], innovation[1],
-                   channel.test_ratio))
+        accepted = channel.accepted
+        used = accepted != self._accepted_seen["position"]
+        self._accepted_seen["position"] = accepted
+        innovation = channel.innovation
+        ix, iy = innovation if len(innovation) == 2 else (NAN, NAN)
+        us = int((arrival_s - self.boot_t_s) * 1e6) if arrival_s == arrival_s else 0  # (NaN: not known)
+        self._batch.append((r.SPOS, (us, fix.t_s, arrival_s, fix.x_n_m, fix.y_e_m, fix.std_m, fix.fix_type,
+                                     max(-128, min(127, fix.satellites)), used, ix, iy, channel.test_ratio)))
 
     def heading(self, sample, arrival_s: float, channel) -> None:
-        used = channel.accepted != self._accepted_seen["heading"]
-        self._accepted_seen["heading"] = channel.accepted
-        if self.active:
-            self._batch.append(r.SHDG.pack(self._us(arrival_s), sample.t_s, arrival_s, sample.psi_rad,
-                                           sample.std_rad, used, channel.innovation[0], channel.test_ratio))
+        if not self.active:
+            return
+        accepted = channel.accepted
+        used = accepted != self._accepted_seen["heading"]
+        self._accepted_seen["heading"] = accepted
+        us = int((arrival_s - self.boot_t_s) * 1e6) if arrival_s == arrival_s else 0
+        self._batch.append((r.SHDG, (us, sample.t_s, arrival_s, sample.psi_rad, sample.std_rad, used,
+                                     channel.innovation[0], channel.test_ratio)))
 
     def restarted(self, channel_position, channel_heading) -> None:
         """A new estimator (its counters start again)."""
@@ -240,7 +245,7 @@ class FlightRecorder:
             self._out, self._batch = None, []
             self._faults_seen = len(faults)
             return
-        us = max(0, round((now_s - self.boot_t_s) * 1e6))
+        us = int((now_s - self.boot_t_s) * 1e6)
         batch, self._batch = self._batch, []  # the samples fed this tick first
         add = batch.append
         if len(faults) != self._faults_seen:
@@ -258,25 +263,25 @@ class FlightRecorder:
                 seen[i] = mailbox.count
                 status, t_s = mailbox.get()
                 if status is not None:
-                    add(r.ESC.pack(round((t_s - self.boot_t_s) * 1e6), i, status.rpm, status.voltage_v,
-                                   status.current_a, status.temperature_k - 273.15, t_s))
+                    add((r.ESC, (round((t_s - self.boot_t_s) * 1e6), i, status.rpm, status.voltage_v,
+                                 status.current_a, status.temperature_k - 273.15, t_s)))
+        # (MessageType, values) pairs: the writer thread packs them, off this thread's time.
         if nav is not None:
             bias = nav.accel_bias_ned
-            add(r.EST.pack(us, *nav.eta.tolist(), *nav.nu.tolist(),
-                           *(bias.tolist() if bias is not None else (NAN, NAN, NAN))))
+            add((r.EST, (us, *nav.eta.tolist(), *nav.nu.tolist(),
+                         *(bias.tolist() if bias is not None else (NAN, NAN, NAN)))))
         if ref is not None:
-            add(r.REF.pack(us, *ref.eta_d.tolist(), *ref.eta_d_dot.tolist()))
+            add((r.REF, (us, *ref.eta_d.tolist(), *ref.eta_d_dot.tolist())))
         out, self._out = self._out, None
         if out is not None:
-            add(r.CTRL.pack(us, *out.tau_n.tolist()))
-            add(self.thr.pack(us, *out.thrust_n.tolist(), *n_rps.tolist()))
+            add((self.thr, (us, *out.tau_n.tolist(), *out.thrust_n.tolist(), *n_rps.tolist())))
         else:
-            add(self.thr.pack(us, *self._thr_nan, *(float(x) for x in n_rps)))
+            add((self.thr, (us, NAN, NAN, NAN, *self._thr_nan, *(float(x) for x in n_rps))))
         if controller is not None and now_s >= self._learned_due_s:
             self._learned_due_s = now_s + self._learned_period_s
             add(self._learned(us, controller))
-        add(r.TICK.pack(us, now_s, late_s, self.clock.now_s() - started_s, STATES.get(state, 255), armed,
-                        int(mode), beyond))
+        add((r.TICK, (us, now_s, late_s, self.clock.now_s() - started_s, STATES.get(state, 255), armed,
+                      int(mode), beyond)))
         self.writer.put_many(batch)
         if self._closing:
             self._closing = self.active = False
@@ -297,9 +302,9 @@ class FlightRecorder:
         forward = getattr(controller, "gain_forward", None)
         reverse = getattr(controller, "gain_reverse", None)
         bias = getattr(controller, "held_bias_ned", None)
-        return self.lrn.pack(us, *norms[:n], *(forward.tolist() if forward is not None else self._thr_nan),
+        return (self.lrn, (us, *norms[:n], *(forward.tolist() if forward is not None else self._thr_nan),
                    *(reverse.tolist() if reverse is not None else self._thr_nan),
-                   *(tuple(bias) if bias is not None else (NAN, NAN, NAN)))
+                   *(tuple(bias) if bias is not None else (NAN, NAN, NAN))))
 
     # -- what the report says -----------------------------------------------------------------
     def report(self) -> dict:

@@ -27,7 +27,6 @@ EST = message(41, "EST", f"{T},X:f:m,Y:f:m,Psi:f:r,U:f:n,V:f:n,R:f:E,BX:f:o,BY:f
               "(local frame; NaN: the estimator has none)")
 REF = message(42, "REF", f"{T},X:f:m,Y:f:m,Psi:f:r,VX:f:n,VY:f:n,VPsi:f:E",
               "the reference pose eta_d and its rate, each tick the mode has one")
-CTRL = message(43, "CTRL", f"{T},TX:f:N,TY:f:N,TN:f:T", "the controller's force demand tau (body frame)")
 SPOS = message(45, "SPOS", f"{T},T:d:s,Arr:d:s,X:d:m,Y:d:m,Std:f:m,Fix:B,NSat:b,Used:B,IX:f:m,IY:f:m,TR:f",
                "a position sample offered to the estimator: its stamp, arrival, value, quality, whether the "
                "gate used it, its innovation and test ratio")
@@ -47,17 +46,19 @@ DSF = message(52, "DSF", f"{T},Dp:I,Blk:H,Bytes:I,FMn:I,FMx:I,FAv:I",
               "space (min, max, mean, bytes) since the last DSF")
 SRC = message(53, "SRC", f"{T},Pos:N,Hdg:N,Ctrl:N,Est:N", "where the samples come from and what runs on them")
 
-FIXED = (PARM, MSG, MODE, ARM, FLT, MISR, CFG, TICK, EST, REF, CTRL, SPOS, SHDG, REJ, ESC, REQ, CMD, DSF, SRC)
+FIXED = (PARM, MSG, MODE, ARM, FLT, MISR, CFG, TICK, EST, REF, SPOS, SHDG, REJ, ESC, REQ, CMD, DSF, SRC)
 
 STATES = {"waiting": 0, "active": 1, "fault": 2}
 MODE_REASONS = {"unknown": 0, "ground station": 1, "autopilot.guidance": 2, "GCS failsafe": 3, "battery failsafe": 4}
 
 
 def per_thruster(n: int) -> tuple[MessageType, MessageType]:
-    """THR (allocated thrusts and shaft-speed commands) and LRN (learned state) for n thrusters."""
-    thr = message(44, "THR", ",".join([T, *(f"F{i}:f:N" for i in range(1, n + 1)),
+    """THR (force demand, allocated thrusts, shaft-speed commands) and LRN (learned state) for n
+    thrusters (n <= 6: a record has at most 16 columns)."""
+    thr = message(44, "THR", ",".join([T, "TX:f:N", "TY:f:N", "TN:f:T", *(f"F{i}:f:N" for i in range(1, n + 1)),
                                        *(f"N{i}:d:R" for i in range(1, n + 1))]),
-                  "the allocated thrust of each thruster (F1..) and the shaft-speed command sent (N1.., exact)")
+                  "each tick: the controller's force demand tau (body frame; NaN when it did not run), the "
+                  "allocated thrust of each thruster (F1..) and the shaft-speed command sent (N1.., exact)")
     lrn = message(49, "LRN", ",".join([T, *(f"W{i}:f" for i in range(1, n + 1)), *(f"GF{i}:f" for i in range(1, n + 1)),
                                        *(f"GR{i}:f" for i in range(1, n + 1)), "BX:f:o", "BY:f:o", "BN:f:L"]),
                   "the learned state, at log.learned_rate_hz: the NN's weight norm per thruster (W), the robust "

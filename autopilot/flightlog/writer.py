@@ -1,8 +1,10 @@
 """The writer thread: records go into a bounded queue and reach the disk from here, so the
 control loop never waits on a disk.
 
-`put()` appends a packed record to the pending buffer (a lock held for an append); past
-`max_queue_bytes` pending the record is dropped and counted. Every FLUSH_PERIOD_S the thread
+`put()` appends a packed record to the pending buffer (a lock held for an append), and
+`put_many()` a tick's records, each packed bytes or a `(MessageType, values)` pair that this
+thread packs (struct work off the control thread); past `max_queue_bytes` pending (by each
+record's size) they are dropped and counted. Every FLUSH_PERIOD_S the thread
 writes what is pending, flushes and fsyncs: a SIGKILL or a power loss costs at most that much,
 and a record is only ever written whole, so what is on disk parses. A write that fails (a full
 disk, a read-only folder, a file-size limit) stops logging: `on_error` says why, once, and
@@ -10,7 +12,9 @@ everything after is dropped and counted; the control loop goes on.
 """
 from __future__ import annotations
 
+import logging
 import os
+import struct
 import threading
 from pathlib import Path
 from typing import Callable
@@ -18,8 +22,22 @@ from typing import Callable
 from autopilot.flightlog import records
 from autopilot.flightlog.store import LogStore
 
+log = logging.getLogger("autopilot.flightlog")
+
 FLUSH_PERIOD_S = 0.5  # what a kill or power loss may lose
 DSF_PERIOD_S = 1.0
+
+
+class _Marker:
+    def __init__(self, name: str):
+        self.name = name
+
+
+OPEN, CLOSE = _Marker("open"), _Marker("close")
+
+
+def _size(item) -> int:
+    return item[0].length if type(item) is tuple else len(item)
 
 
 class LogWriter:
@@ -29,7 +47,7 @@ class LogWriter:
         self.max_queue_bytes, self.max_total_bytes = max_queue_bytes, max_total_bytes
         self.time_us, self.on_error = time_us, on_error
         self._lock = threading.Lock()
-        self._pending: list = []  # bytes, or ("open",) / ("close",) markers in order
+        self._pending: list = []  # bytes, (MessageType, values), or OPEN / CLOSE, in order
         self._pending_bytes = 0
         self._wake = threading.Event()
         self._stop = False
@@ -42,6 +60,7 @@ class LogWriter:
         self.dropped = 0  # records dropped: queue full, or logging stopped by an error
         self.bytes_written = 0
         self.error: str | None = None
+        self.bad_values = 0  # records whose values their columns could not hold (dropped)
         self._free = [max_queue_bytes, 0, 0, 0]  # min, max, sum, samples since the last DSF
         self._dsf_us = 0
 
@@ -55,9 +74,9 @@ class LogWriter:
             self._pending_bytes += len(record)
             self.records += 1
 
-    def put_many(self, batch: list[bytes]) -> None:
+    def put_many(self, batch: list) -> None:
         """A tick's records at once: all of them, or (the queue full) none, counted."""
-        size = sum(map(len, batch))
+        size = sum(map(_size, batch))
         with self._lock:
             if self.error is not None or self._pending_bytes + size > self.max_queue_bytes:
                 self.dropped += len(batch)
@@ -69,7 +88,7 @@ class LogWriter:
     def open(self) -> None:
         """Start a new file (its header first) with the records queued after this."""
         with self._lock:
-            self._pending.append(("open",))
+            self._pending.append(OPEN)
         self._wake.set()
 
     def start(self) -> None:
@@ -81,7 +100,7 @@ class LogWriter:
 
     def close_file(self) -> None:
         with self._lock:
-            self._pending.append(("close",))
+            self._pending.append(CLOSE)
         self._wake.set()
 
     def stop(self, timeout_s: float = 5.0) -> None:
@@ -108,15 +127,25 @@ class LogWriter:
     def _drain(self) -> None:
         with self._lock:
             pending, self._pending, self._pending_bytes = self._pending, [], 0
-        self._note_free(self.max_queue_bytes - sum(len(p) for p in pending if isinstance(p, bytes)))
+        self._note_free(self.max_queue_bytes - sum(_size(p) for p in pending if not isinstance(p, _Marker)))
         chunk: list[bytes] = []
         for item in pending:
-            if isinstance(item, bytes):
+            kind = type(item)
+            if kind is bytes:
                 chunk.append(item)
+                continue
+            if kind is tuple:
+                try:
+                    chunk.append(item[0].pack(*item[1]))
+                except (struct.error, TypeError) as exc:  # a value its column cannot hold: that record only
+                    self.dropped += 1
+                    if not self.bad_values:
+                        log.warning("flight log: a %s record not written: %s", item[0].name, exc)
+                    self.bad_values += 1
                 continue
             self._write(chunk)
             chunk = []
-            if item[0] == "open":
+            if item is OPEN:
                 self._close()
                 self._open()
             else:
@@ -205,8 +234,8 @@ class LogWriter:
         with self._lock:
             first = self.error is None
             self.error = why
-            self.dropped += sum(1 for p in self._pending if isinstance(p, bytes))
-            self._pending, self._pending_bytes = [p for p in self._pending if not isinstance(p, bytes)], 0
+            self.dropped += sum(1 for p in self._pending if not isinstance(p, _Marker))
+            self._pending, self._pending_bytes = [p for p in self._pending if isinstance(p, _Marker)], 0
         self._close()
         if first:
             self.on_error(why)

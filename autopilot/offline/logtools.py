@@ -202,6 +202,7 @@ def plot(log: Log, out_dir: Path, thruster_names=None) -> list[Path]:
     if not est.rows or not ref.rows:
         raise ValueError(f"{log.path}: no estimate and reference records to plot (was the vessel armed?)")
     n = sum(1 for c in thr.columns if c.startswith("N"))
+    f0 = thr.columns.index("F1")
     names = list(thruster_names or [f"thruster {i}" for i in range(1, n + 1)])
     est_at = {row[0]: row for row in est.rows}
     thr_at = {row[0]: row for row in thr.rows}
@@ -214,9 +215,9 @@ def plot(log: Log, out_dir: Path, thruster_names=None) -> list[Path]:
         rec.t_s.append((row[0] - t0) * 1e-6)
         rec.eta.append(list(e[1:4]))
         rec.eta_d.append(list(row[1:4]))
-        rec.n_cmd_rps.append(list(u[1 + n:1 + 2 * n]))
-        rec.n_rps.append(list(u[1 + n:1 + 2 * n]))
-        rec.thrust_n.append(list(u[1:1 + n]))
+        rec.n_cmd_rps.append(list(u[f0 + n:f0 + 2 * n]))
+        rec.n_rps.append(list(u[f0 + n:f0 + 2 * n]))
+        rec.thrust_n.append(list(u[f0:f0 + n]))
         rec.error_m.append(max(math.hypot(e[1] - row[1], e[2] - row[2]), 1e-6))
     tracking = out_dir / "tracking.png"
     plot_run(rec, tracking, f"{log.path.name}: estimate against reference (from the flight log)", names)
