@@ -25,7 +25,7 @@ from autopilot.flightlog.store import LogStore
 from autopilot.flightlog.writer import LogWriter
 from autopilot.modes import Mode
 from autopilot.runtime.clock import SimulatedClock
-from tests.hil_support import ROOT
+from testing.hil_support import ROOT
 
 
 class Intake:
@@ -157,7 +157,7 @@ class Catch(logging.Handler):
     def emit(self, record):
         said.append(record.getMessage())
 logging.getLogger("autopilot").addHandler(Catch())
-from benchmarks.tick import run_ticks
+from testing.closed_loop_daemon import run_ticks
 sent = []
 durations, daemon = run_ticks(20.0, extra=["log.when=always"], on_tick=lambda d: sent.append(d.commands_sent))
 print(json.dumps({"report": daemon.flightlog.report(), "said": said, "state": daemon.state,

@@ -18,8 +18,8 @@ import pytest
 from pymavlink import DFReader
 
 from autopilot.mavlink.link import mavlink as mv
-from tests.hil_support import START_TIMEOUT_S
-from tests.mavlink_rig import Vessel
+from testing.hil_support import START_TIMEOUT_S
+from testing.mavlink_rig import Vessel
 
 pytestmark = pytest.mark.hil
 TIMEOUT_S = 30.0

@@ -10,7 +10,7 @@ import pytest
 from pymavlink import DFReader
 
 from autopilot.cli import main
-from benchmarks.tick import run_ticks
+from testing.closed_loop_daemon import run_ticks
 
 
 @pytest.fixture(scope="module")

@@ -193,8 +193,8 @@ def plot(log: Log, out_dir: Path, thruster_names=None) -> list[Path]:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    from autopilot.experiments.plots import plot_run
-    from autopilot.experiments.runner import Recording
+    from autopilot.offline.experiments.plots import plot_run
+    from autopilot.offline.experiments.runner import Recording
 
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
