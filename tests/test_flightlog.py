@@ -52,7 +52,7 @@ def test_every_type_reads_back_with_its_units_and_exact_doubles(tmp_path):
     rec.mode(0.0, Mode.AUTO, "ground station")
     rec.arm(0.25, True, "ground station", forced=True)
     t = 1.0 / 3.0  # not a round number in binary: a double must come back bit for bit
-    rec.write(r.TICK, 333_333, t, 1e-4, 2e-4, 1, 1, 10, 0)
+    rec.write(r.TICK, 333_333, t, 1e-4, 2e-4, 1, 1, 10, 0, math.nan)
     rec.write_text(r.REQ, 1, t, "GuidedTarget", 1.5, -2.25, math.pi, "why")
     rec.close()
     got = read_all(rec.writer.path)
@@ -105,10 +105,10 @@ def test_the_queue_is_bounded_and_counts_what_it_drops(tmp_path):
     store = LogStore(tmp_path)
     writer = LogWriter(store, header([r.TICK]), max_queue_bytes=16 * 1024, max_total_bytes=10**7,
                        time_us=lambda: 0, on_error=lambda why: None)
-    record = r.TICK.pack(0, 0.0, 0.0, 0.0, 1, 1, 10, 0)
+    record = r.TICK.pack(0, 0.0, 0.0, 0.0, 1, 1, 10, 0, 0.0)
     writer.open()
     for k in range(1000):  # the thread is not running yet: nothing drains the queue
-        writer.put(r.TICK.pack(k, float(k), 0.0, 0.0, 1, 1, 10, 0))
+        writer.put(r.TICK.pack(k, float(k), 0.0, 0.0, 1, 1, 10, 0, 0.0))
     fits = 16 * 1024 // len(record)
     assert (writer.records, writer.dropped) == (fits, 1000 - fits)
     writer.start()
@@ -125,7 +125,7 @@ def test_the_oldest_logs_go_first_and_the_total_stays_bounded(tmp_path):
     for k in range(8):  # eight arming, each log about 33 kB (the configuration) plus its records
         rec.arm(float(k), True, "ground station")
         for i in range(100):
-            rec.write(r.TICK, i, float(i), 0.0, 0.0, 1, 1, 10, 0)
+            rec.write(r.TICK, i, float(i), 0.0, 0.0, 1, 1, 10, 0, 0.0)
         rec.arm(float(k) + 0.5, False, "ground station")
         rec.tick(float(k) + 0.5, 0.0, float(k) + 0.5, "active", False, Mode.HOLD, False, None, None,
                  np.zeros(4), None, Intake(), [], [])  # the disarm's tick ends the file
@@ -142,7 +142,7 @@ def test_a_folder_that_cannot_hold_the_log_stops_it_with_a_fault_statustext(tmp_
     (tmp_path / "logs").write_text("a file where the log folder should be")  # (root ignores chmod)
     said = []
     rec, clock = recorder(tmp_path, "log.when=always", say=lambda sev, text: said.append((sev, text)))
-    rec.write(r.TICK, 1, 0.0, 0.0, 0.0, 1, 1, 10, 0)
+    rec.write(r.TICK, 1, 0.0, 0.0, 0.0, 1, 1, 10, 0, 0.0)
     rec.close()
     assert said and said[0][0] == 2 and said[0][1].startswith("Log: cannot open a log")
     assert rec.report()["log_error"] and rec.report()["log_file"] is None

@@ -80,6 +80,7 @@ def test_a_log_per_arming_reads_back_with_dataflash_reader(logged_vessel):
     t = [m["T"] for m in ticks]
     assert all(b > a for a, b in zip(t, t[1:])), "one TICK a tick, in order"
     assert {m["Armed"] for m in ticks[:-1]} == {1}, "armed ticks only in a log per arming (and the disarm's)"
+    assert ticks[-1]["GcsT"] > ticks[0]["T"] - 5.0, "the GCS failsafe's input: the ground station's heartbeat"
     assert [m["ArmState"] for m in got["ARM"]] == [1, 0]
     assert any("Armed" in m["Message"] for m in got["MSG"]) and any("Disarmed" in m["Message"] for m in got["MSG"])
     params = {m["Name"]: m["Value"] for m in got["PARM"]}  # the last value of each

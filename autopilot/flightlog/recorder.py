@@ -238,7 +238,7 @@ class FlightRecorder:
 
     # -- the tick -----------------------------------------------------------------------------
     def tick(self, now_s: float, late_s: float, started_s: float, state: str, armed: bool, mode, beyond: bool,
-             nav, ref, n_rps, controller, intake, esc_mailboxes, faults) -> None:
+             nav, ref, n_rps, controller, intake, esc_mailboxes, faults, gcs_heard_s=None) -> None:
         """The control tick's records: what it believed, wanted and sent, and what came in.
         Packed into one batch and queued at once (one lock a tick)."""
         if not self.active:
@@ -281,7 +281,7 @@ class FlightRecorder:
             self._learned_due_s = now_s + self._learned_period_s
             add(self._learned(us, controller))
         add((r.TICK, (us, now_s, late_s, self.clock.now_s() - started_s, STATES.get(state, 255), armed,
-                      int(mode), beyond)))
+                      int(mode), beyond, NAN if gcs_heard_s is None else gcs_heard_s)))
         self.writer.put_many(batch)
         if self._closing:
             self._closing = self.active = False

@@ -19,9 +19,10 @@ ARM = message(35, "ARM", f"{T},ArmState:B,ArmChecks:I,Forced:B,Method:B", "armin
 FLT = message(36, "FLT", f"{T},Kind:B,Text:Z", "a fault or failsafe starting (Kind 0 fault, 1 failsafe) or cleared (2)")
 MISR = message(37, "MISR", f"{T},Seq:H", "a mission item reached (MISSION_ITEM_REACHED)")
 CFG = message(38, "CFG", f"{T},Key:Z,Value:Z", "one configuration key and its value, all of them at the log's start")
-TICK = message(40, "TICK", f"{T},T:d:s,Late:f:s,Dur:f:s,State:B,Armed:B,Mode:B,BCap:B",
+TICK = message(40, "TICK", f"{T},T:d:s,Late:f:s,Dur:f:s,State:B,Armed:B,Mode:B,BCap:B,GcsT:d:s",
                "one control tick: its clock, lateness and duration, the daemon's state (STATES), armed, mode, "
-               "and whether the force demand was beyond the thrusters' capacity")
+               "whether the force demand was beyond the thrusters' capacity, and when a ground station's "
+               "heartbeat was last heard (the GCS failsafe's input; NaN: never)")
 EST = message(41, "EST", f"{T},X:f:m,Y:f:m,Psi:f:r,U:f:n,V:f:n,R:f:E,BX:f:o,BY:f:o,BN:f:L",
               "the estimate each tick: pose (north, east, heading), body velocity, and the bias acceleration "
               "(local frame; NaN: the estimator has none)")

@@ -310,7 +310,7 @@ class Daemon:
         self.flightlog.tick(now_s, now_s - getattr(self.loop, "due_s", now_s), started_s, self.state, self.armed,
                             self.navigator.mode, beyond_capacity, nav, self._last["ref"] if nav is not None else None,
                             self._last["n_rps"], self.pipeline and self.pipeline.controller, self.intake,
-                            self.driver.esc_status, self.faults)
+                            self.driver.esc_status, self.faults, self.ground and self.ground.gcs_last_heard_s)
 
     def _check_estimate(self, now_s: float):
         """The estimator's glitch and reset events as STATUSTEXT, and its health now."""
