@@ -158,6 +158,8 @@ def _tracking(log: Log, t_end: float) -> list[dict]:
              for row in ref.rows if row[0] in est_at]
     out = []
     for mode, a, b in _mode_segments(log, t_end):
+        if b - a < 1.0:  # a mode passed through (HOLD at the arming, then AUTO)
+            continue
         errors = [e for t, e in pairs if a + min(STEADY_AFTER_S, 0.25 * (b - a)) <= t <= b]
         if errors:
             out.append({"mode": mode, "from_s": round(a, 3), "samples": len(errors),
@@ -184,6 +186,19 @@ def format_summary(s: dict) -> str:
     return "\n".join(lines)
 
 
+def _config(log: Log) -> dict:
+    """The configuration the log starts with (CFG records: key, repr of the value)."""
+    import ast
+
+    out = {}
+    for row in log.get("CFG").rows:
+        try:
+            out[row[1]] = ast.literal_eval(row[2])
+        except (ValueError, SyntaxError):
+            out[row[1]] = row[2]
+    return out
+
+
 # -- plot ------------------------------------------------------------------------------------
 def plot(log: Log, out_dir: Path, thruster_names=None) -> list[Path]:
     """The demo's four panels (trajectory, error, shaft speeds, thrusts) from the logged ticks,
@@ -203,7 +218,7 @@ def plot(log: Log, out_dir: Path, thruster_names=None) -> list[Path]:
         raise ValueError(f"{log.path}: no estimate and reference records to plot (was the vessel armed?)")
     n = sum(1 for c in thr.columns if c.startswith("N"))
     f0 = thr.columns.index("F1")
-    names = list(thruster_names or [f"thruster {i}" for i in range(1, n + 1)])
+    names = list(thruster_names or _config(log).get("thrusters.names") or [f"thruster {i}" for i in range(1, n + 1)])
     est_at = {row[0]: row for row in est.rows}
     thr_at = {row[0]: row for row in thr.rows}
     rec = Recording(period_s=0.0)
