@@ -24,7 +24,9 @@ from autopilot.flightlog.recorder import FlightRecorder
 from autopilot.flightlog.store import LogStore
 from autopilot.flightlog.writer import LogWriter
 from autopilot.modes import Mode
+from autopilot.vehicle import Inbox, ItemReached, StatusText
 from autopilot.runtime.clock import SimulatedClock
+from testing.closed_loop_daemon import run_ticks
 from testing.hil_support import ROOT
 
 
@@ -54,6 +56,10 @@ def test_every_type_reads_back_with_its_units_and_exact_doubles(tmp_path):
     t = 1.0 / 3.0  # not a round number in binary: a double must come back bit for bit
     rec.write(r.TICK, 333_333, t, 1e-4, 2e-4, 1, 1, 10, 0, math.nan)
     rec.write_text(r.REQ, 1, t, "GuidedTarget", 1.5, -2.25, math.pi, "why")
+    events = rec.tap(Inbox())  # the daemon's event inbox, seen by the log on its way
+    events.put(StatusText(2, "Fault: position: stale: thrusters stopped"))
+    events.put(ItemReached(2))
+    assert len(events.drain()) == 2
     rec.close()
     got = read_all(rec.writer.path)
     by_type = {}
@@ -65,6 +71,8 @@ def test_every_type_reads_back_with_its_units_and_exact_doubles(tmp_path):
     assert by_type["REQ"][0].Kind == "GuidedTarget" and by_type["REQ"][0].C == math.pi
     assert (by_type["MODE"][0].Mode, by_type["MODE"][0].Rsn) == (10, 1)
     assert (by_type["ARM"][0].ArmState, by_type["ARM"][0].Forced) == (1, 1)
+    assert by_type["MSG"][0].Message == "2 Fault: position: stale: thrusters stopped"
+    assert by_type["MISR"][0].Seq == 2
     # Each file starts with the whole configuration and the MAVLink parameters, as ArduPilot's do.
     cfg_keys = {m.Key: m.Value for m in by_type["CFG"]}
     assert cfg_keys["log.when"] == "'always'" and cfg_keys["loop.rate_hz"] == "100.0"
@@ -188,3 +196,34 @@ def test_docs_logging_documents_every_record_type_and_column():
     assert r.records_markdown() in doc, "regenerate: python -m autopilot.flightlog.records (docs/logging.md's end)"
     for t in r.all_types(4):
         assert t.doc and f"### {t.name} " in doc
+
+
+def test_the_daemons_log_holds_the_commands_it_sent_bit_for_bit_and_what_it_saw(tmp_path):
+    """The real daemon's control task (in-process, simulated clock): every command it sent is in
+    THR exactly, each fix it fused in SPOS with its stamp, a sample its front end refused in REJ,
+    each esc.Status in ESC, each STATUSTEXT in MSG."""
+    from autopilot.messages import PositionFix
+
+    sent, fed = [], []
+
+    def probe(daemon):
+        sent.append(daemon._last["n_rps"].tolist() if daemon.state == "active" else None)
+        fix = daemon.mailboxes["position"].get()[0]
+        if fix is not None and (not fed or fed[-1] != fix.t_s):
+            fed.append(fix.t_s)
+        if len(sent) == 150:  # a fix from the past: the front end refuses it (too old)
+            daemon.intake.offer("position", PositionFix(daemon.clock.now_s() - 100.0, 0.0, 0.0))
+
+    _durations, daemon = run_ticks(3.0, on_tick=probe)
+    daemon.flightlog.close()
+    got: dict[str, list] = {}
+    for m in read_all(daemon.flightlog.report()["log_file"]):
+        got.setdefault(m.get_type(), []).append(m)
+    logged = [[m.N1, m.N2, m.N3, m.N4] for m in got["THR"]]
+    armed_sent = [s for s in sent if s is not None][-len(logged):]
+    assert logged == armed_sent and len(logged) > 250
+    assert [m.T for m in got["SPOS"]] == fed[-len(got["SPOS"]):]
+    assert [m.Why for m in got["REJ"]] == ["too old"] and got["REJ"][0].Sens == "position"
+    assert {(m.Volt, round(m.Temp, 3)) for m in got["ESC"]} == {(12.0, 20.0)} and {m.Instance for m in got["ESC"]} == {0, 1, 2, 3}
+    assert any("Armed" in m.Message for m in got["MSG"])
+    assert daemon.flightlog.report()["log_dropped"] == 0
