@@ -1,12 +1,11 @@
-"""One full control tick of the daemon: `Daemon.control`, the body of its 100 Hz task, minus
-real I/O.
+"""One full control tick of the daemon: `Daemon.control`, the body of its 100 Hz task, on its
+in-process ports (testing/closed_loop_daemon.py, simulator/inprocess.py): no socket, no free port.
 
-A real `Daemon` is built (its Zenoh session listens on a free loopback port nobody talks to)
-with `can.interface = virtual` and a simulated clock. Each tick the in-process plant's sensor
-samples and fresh esc.Status are put into the daemon's mailboxes as its receive threads
-would, then `control(now)` is timed: read mailboxes, supervise (failsafe assessment), fuse the
-fresh samples, estimate, guide, control, allocate, encode esc.RawCommand and hand the frame to
-python-can's virtual bus. The plant follows the daemon's command, so the loop is closed.
+A real `Daemon` is built on a simulated clock with the in-process plant and the simulated ESCs on
+a python-can `virtual` bus. Each tick the world's part runs (the ESCs take the last command, the
+plant steps, the sensors go through the daemon's intake, esc.Status at 20 Hz), then
+`control(now)` is timed: read, supervise, estimate, command, guide, control, allocate, encode
+esc.RawCommand and hand it to the bus. The world's part is timed apart.
 """
 from __future__ import annotations
 
@@ -21,21 +20,25 @@ def run(ctx: Context) -> list[Figure]:
     # log.when = off, in alternating runs so a neighbour's load falls on both alike.
     pairs = {"full": 3, "quick": 2, "smoke": 1}[ctx.mode]
     seconds = SECONDS[ctx.mode] / pairs
-    with_log, without, log_bytes, log_s, dropped = [], [], 0, 0.0, 0
+    with_log, without, world_us, log_bytes, log_s, dropped = [], [], [], 0, 0.0, 0
     for _ in range(pairs):
-        durations_us, daemon = run_ticks(seconds)
+        durations_us, daemon = run_ticks(seconds, world_us=world_us)
         assert daemon.state == "active", f"the daemon never became active (state {daemon.state})"
         report = daemon.flightlog.report()
         with_log += durations_us
         log_bytes, log_s, dropped = log_bytes + report["log_bytes"], log_s + seconds, dropped + report["log_dropped"]
         without += run_ticks(seconds, extra=["log.when=off"])[0]
     n = len(with_log)
-    how = (f"Daemon.control() with a virtual CAN bus: supervise, estimate, guide, control, encode and send "
-           f"esc.RawCommand, and write the flight log; {n} closed-loop ticks at 100 Hz in {pairs} runs")
+    how = (f"Daemon.control() on its in-process ports (virtual CAN bus, simulated ESCs): read, supervise, "
+           f"estimate, command, guide, control, encode and send esc.RawCommand, and write the flight log; "
+           f"{n} closed-loop ticks at 100 Hz in {pairs} runs")
     off, on = median(without), median(with_log)
     return [Figure("tick_us_median", on, "us", f"median of {how}"),
             Figure("tick_us_p99", percentile(with_log, 0.99), "us", "99th percentile of the same ticks"),
             Figure("tick_us_max", max(with_log), "us", "largest of the same ticks (a preemption shows here)"),
+            Figure("tick_world_us_median", median(world_us), "us",
+                   "median of the in-process world's part of the same ticks: the ESCs take the command, "
+                   "the plant steps (RK4), the sensors go through the intake, esc.Status at 20 Hz"),
             Figure("tick_nolog_us_median", off, "us", f"median of the same with log.when = off, {len(without)} "
                    "ticks in runs alternating with those"),
             Figure("tick_log_cost_fraction", (on - off) / off, "", "what the flight log adds to the median tick, "

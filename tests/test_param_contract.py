@@ -17,7 +17,7 @@ from autopilot.messages import NavState, Reference
 from autopilot.mission import items as mi
 from autopilot.guidance.executor import MissionExecutor, MissionSettings
 from autopilot.mission.geo import LocalFrame
-from autopilot.runtime.navigator import Navigator, mission_settings
+from autopilot.guidance.navigator import Navigator, mission_settings
 from autopilot.modes import Mode
 from testing.mavlink_rig import Vessel
 

@@ -73,6 +73,9 @@ class FlightRecorder:
         self._out = None  # this tick's ControlOutput, if the controller ran
         self._closing = False
         self._batch: list[bytes] = []  # this tick's records until tick() queues them
+        self._early: list[bytes] = []  # this tick's events while no file was open (one may start)
+        self._mode_seen = None  # the last commander mode_log entry logged
+        self._armed_seen = False
         self._faults_seen = 0
         self._rejected_seen = 0
         self._esc_seen: list = []  # each ESC mailbox's put count last logged
@@ -139,9 +142,15 @@ class FlightRecorder:
         text = getattr(event, "text", None)
         now_us = self._us(self.clock.now_s())
         if text is not None:
-            self.write_text(r.MSG, now_us, f"{event.severity} {text}")
+            record = r.MSG.pack_text(now_us, f"{event.severity} {text}")
         elif hasattr(event, "seq"):
-            self.write(r.MISR, now_us, event.seq)
+            record = r.MISR.pack(now_us, event.seq)
+        else:
+            return
+        if self.active:
+            self.writer.put(record)
+        elif self.when == "armed" and len(self._early) < 100:
+            self._early.append(record)
 
     def arm(self, now_s: float, armed: bool, why: str, forced: bool = False, mode=None) -> None:
         """Arming or disarming; with log.when = armed a file starts here (with the mode it is in,
@@ -238,13 +247,20 @@ class FlightRecorder:
 
     # -- the tick -----------------------------------------------------------------------------
     def tick(self, now_s: float, late_s: float, started_s: float, state: str, armed: bool, mode, beyond: bool,
-             nav, ref, n_rps, controller, intake, esc_mailboxes, faults, gcs_heard_s=None) -> None:
+             nav, ref, n_rps, controller, intake, esc_mailboxes, faults, gcs_heard_s=None, mode_log=None) -> None:
         """The control tick's records: what it believed, wanted and sent, and what came in.
-        Packed into one batch and queued at once (one lock a tick)."""
+        Queued at once (one lock a tick). mode_log: the commander's arm, disarm and mode changes
+        ({"t_s", "mode", "armed", "why"}); the new ones become ARM and MODE records (and, with
+        log.when = armed, start and end files)."""
+        if mode_log:
+            self._mode_changes(mode_log)
+        early, self._early = self._early, []
         if not self.active:
             self._out, self._batch = None, []
             self._faults_seen = len(faults)
             return
+        if early:  # this tick's events from before a file started in it (the "Armed" STATUSTEXT)
+            self.writer.put_many(early)
         us = int((now_s - self.boot_t_s) * 1e6)
         batch, self._batch = self._batch, []  # the samples fed this tick first
         add = batch.append
@@ -286,6 +302,25 @@ class FlightRecorder:
         if self._closing:
             self._closing = self.active = False
             self.writer.close_file()
+
+    def _mode_changes(self, mode_log) -> None:
+        last, new = self._mode_seen, []
+        for entry in reversed(mode_log):  # the entries after the last one seen (a bounded deque)
+            if entry is last:
+                break
+            new.append(entry)
+        if not new:
+            return
+        self._mode_seen = new[0]
+        from autopilot.modes import Mode
+
+        for entry in reversed(new):
+            mode = Mode[entry["mode"]]
+            if entry["armed"] != self._armed_seen:
+                self._armed_seen = entry["armed"]
+                self.arm(entry["t_s"], entry["armed"], entry["why"], mode=mode)
+            else:
+                self.mode(entry["t_s"], mode, entry["why"])
 
     def _rejections(self, us: int, intake, add) -> None:
         total = intake.samples_rejected
