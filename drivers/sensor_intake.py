@@ -56,6 +56,9 @@ class SampleIntake:
         self.received = dict.fromkeys(mailboxes, 0)
         self.rejected = {sensor: dict.fromkeys(REASONS, 0) for sensor in mailboxes}
         self.latest_rejection: dict[str, str | None] = dict.fromkeys(mailboxes)
+        # Every rejection, and the last one's (sensor, reason): read lock-free by the flight log.
+        self.rejections_total = 0
+        self.last_rejection: tuple[str, str] | None = None
         self._last_t_s: dict[str, float | None] = dict.fromkeys(mailboxes)
         self._lock = threading.Lock()
 
@@ -79,6 +82,7 @@ class SampleIntake:
                 return None
             self.rejected[sensor][reason] += 1
             self.latest_rejection[sensor] = reason
+            self.last_rejection, self.rejections_total = (sensor, reason), self.rejections_total + 1
             return reason
 
     def reject(self, sensor: str, reason: str) -> None:
@@ -86,6 +90,7 @@ class SampleIntake:
         with self._lock:
             self.rejected[sensor][reason] += 1
             self.latest_rejection[sensor] = reason
+            self.last_rejection, self.rejections_total = (sensor, reason), self.rejections_total + 1
 
     @property
     def samples_received(self) -> int:

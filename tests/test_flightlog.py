@@ -29,8 +29,8 @@ from testing.hil_support import ROOT
 
 
 class Intake:
-    latest_rejection = {"position": None, "heading": None}
-    samples_rejected = 0
+    rejections_total = 0
+    last_rejection = None
 
 
 def read_all(path) -> list:
@@ -202,9 +202,14 @@ def test_the_daemons_log_holds_the_commands_it_sent_bit_for_bit_and_what_it_saw(
     each esc.Status in ESC, each STATUSTEXT in MSG."""
     from autopilot.messages import PositionFix
 
-    sent, fed = [], []
+    sent, fed, statuses, counts = [], [], [], {}
 
     def probe(daemon):
+        for i, mailbox in enumerate(daemon.driver.esc_status):  # each esc.Status the control task saw
+            if mailbox.count != counts.get(i):
+                counts[i] = mailbox.count
+                status, t_s = mailbox.get()
+                statuses.append((i, status.voltage_v, t_s))
         sent.append(daemon._last["n_rps"].tolist() if daemon.state == "active" else None)
         fix = daemon.mailboxes["position"].get()[0]
         if fix is not None and (not fed or fed[-1] != fix.t_s):
@@ -221,7 +226,9 @@ def test_the_daemons_log_holds_the_commands_it_sent_bit_for_bit_and_what_it_saw(
     armed_sent = [s for s in sent if s is not None][-len(logged):]
     assert logged == armed_sent and len(logged) > 250
     assert [m.T for m in got["SPOS"]] == fed[-len(got["SPOS"]):]
-    assert [m.Why for m in got["REJ"]] == ["too old"] and got["REJ"][0].Sens == "position"
-    assert {(m.Volt, round(m.Temp, 3)) for m in got["ESC"]} == {(12.0, 20.0)} and {m.Instance for m in got["ESC"]} == {0, 1, 2, 3}
+    assert [(m.Sens, m.Why, m.N) for m in got["REJ"]] == [("position", "too old", 1)]
+    logged_esc = [(m.Instance, m.Volt, m.Arr) for m in got["ESC"]]
+    assert len(logged_esc) > 100 and logged_esc == [(i, pytest.approx(v, rel=1e-6), t) for i, v, t in
+                                                    statuses[-len(logged_esc):]]
     assert any("Armed" in m.Message for m in got["MSG"])
     assert daemon.flightlog.report()["log_dropped"] == 0

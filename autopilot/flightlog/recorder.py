@@ -269,8 +269,11 @@ class FlightRecorder:
                 reason = fault["reason"]
                 add(r.FLT.pack_text(us, int(reason in FAILSAFE_REASONS), reason))
             self._faults_seen = len(faults)
-        if any(intake.latest_rejection.values()):
-            self._rejections(us, intake, add)
+        total = intake.rejections_total
+        if total != self._rejected_seen:
+            sensor, reason = intake.last_rejection
+            add(r.REJ.pack_text(us, sensor, reason, total - self._rejected_seen))
+            self._rejected_seen = total
         seen = self._esc_seen
         if len(seen) != len(esc_mailboxes):
             seen[:] = [0] * len(esc_mailboxes)
@@ -321,14 +324,6 @@ class FlightRecorder:
                 self.arm(entry["t_s"], entry["armed"], entry["why"], mode=mode)
             else:
                 self.mode(entry["t_s"], mode, entry["why"])
-
-    def _rejections(self, us: int, intake, add) -> None:
-        total = intake.samples_rejected
-        if total != self._rejected_seen:
-            self._rejected_seen = total
-            for sensor, reason in intake.latest_rejection.items():
-                if reason is not None:
-                    add(r.REJ.pack_text(us, sensor, reason))
 
     def _learned(self, us: int, controller) -> None:
         n = len(self._thr_nan)

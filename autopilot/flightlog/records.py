@@ -33,7 +33,8 @@ SPOS = message(45, "SPOS", f"{T},T:d:s,Arr:d:s,X:d:m,Y:d:m,Std:f:m,Fix:B,NSat:b,
                "gate used it, its innovation and test ratio")
 SHDG = message(46, "SHDG", f"{T},T:d:s,Arr:d:s,Psi:d:r,Std:f:r,Used:B,IP:f:r,TR:f",
                "a heading sample offered to the estimator (as SPOS)")
-REJ = message(47, "REJ", f"{T},Sens:N,Why:N", "a sample the front end refused before the estimator (reason)")
+REJ = message(47, "REJ", f"{T},Sens:N,Why:N,N:I", "samples the front end refused before the estimator: the last "
+              "one's sensor and reason, and how many since the last REJ (at most one REJ a tick)")
 ESC = message(48, "ESC", f"{T},Instance:B:#,RPM:f:q,Volt:f:v,Curr:f:A,Temp:f:O,Arr:d:s",
               "an esc.Status believed, per ESC, with its arrival time")
 REQ = message(50, "REQ", f"{T},T:d:s,Kind:N,A:d,B:d,C:d,Text:Z",
