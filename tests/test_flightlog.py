@@ -232,3 +232,15 @@ def test_the_daemons_log_holds_the_commands_it_sent_bit_for_bit_and_what_it_saw(
                                                     statuses[-len(logged_esc):]]
     assert any("Armed" in m.Message for m in got["MSG"])
     assert daemon.flightlog.report()["log_dropped"] == 0
+
+
+def test_a_record_the_recorder_cannot_make_never_stops_the_caller(tmp_path):
+    from autopilot.vehicle import GuidedTarget
+
+    rec, clock = recorder(tmp_path, "log.when=always")
+    rec.request(1.0, GuidedTarget(1.0, 2.0))  # psi None: "keep the heading" is NaN in the record
+    rec.request(1.0, GuidedTarget(1.0, "not a number", 0.0))  # a bug's value: counted, not raised
+    rec.close()
+    reqs = [m for m in read_all(rec.writer.path) if m.get_type() == "REQ"]
+    assert len(reqs) == 1 and reqs[0].A == 1.0 and math.isnan(reqs[0].C)
+    assert rec.report()["log_recorder_errors"] == 1

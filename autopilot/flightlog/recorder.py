@@ -9,6 +9,7 @@ each is complete on its own.
 """
 from __future__ import annotations
 
+import functools
 import logging
 import math
 from pathlib import Path
@@ -25,6 +26,20 @@ NAN = math.nan
 FAILSAFE_REASONS = ("ground station lost", "battery low")
 STATES = r.STATES
 DEFAULTS = Config()
+
+
+def _never_raises(method):
+    """The log must never stop a tick: a record it cannot make is counted (`errors`) and logged
+    once, and the daemon goes on."""
+    @functools.wraps(method)
+    def guarded(self, *args, **kwargs):
+        try:
+            return method(self, *args, **kwargs)
+        except Exception:
+            self.errors += 1
+            if self.errors == 1:
+                log.exception("flight log: a record not made (counted; logged once)")
+    return guarded
 
 
 def log_folder(cfg) -> Path:
@@ -60,6 +75,7 @@ class FlightRecorder:
         self.store = LogStore(log_folder(cfg))
         self.writer: LogWriter | None = None
         self.active = False  # a file is open (or being opened) and takes records
+        self.errors = 0  # records the recorder could not make (a bug: see _never_raises)
         n = len(cfg.thrusters.names)
         self._thr_nan = (NAN,) * n
         try:
@@ -138,6 +154,7 @@ class FlightRecorder:
     def tap(self, inbox) -> _Tap:
         return _Tap(inbox, self)
 
+    @_never_raises
     def event(self, event) -> None:
         text = getattr(event, "text", None)
         now_us = self._us(self.clock.now_s())
@@ -152,6 +169,7 @@ class FlightRecorder:
         elif self.when == "armed" and len(self._early) < 100:
             self._early.append(record)
 
+    @_never_raises
     def arm(self, now_s: float, armed: bool, why: str, forced: bool = False, mode=None) -> None:
         """Arming or disarming; with log.when = armed a file starts here (with the mode it is in,
         as ArduPilot writes MODE at a log's start) and ends with the disarm's tick."""
@@ -167,10 +185,12 @@ class FlightRecorder:
         # The file ends with this tick's records (the "Disarmed" STATUSTEXT is among them).
         self._closing = not armed and self.when == "armed" and self.active
 
+    @_never_raises
     def mode(self, now_s: float, mode, why: str) -> None:
         reason = next((n for k, n in r.MODE_REASONS.items() if why.startswith(k)), 0)
         self.write(r.MODE, self._us(now_s), int(mode), int(mode), reason)
 
+    @_never_raises
     def params(self, now_s: float, cfg, everything: bool = False) -> None:
         """PARM for each MAVLink parameter that changed (all of them at a file's start), as
         ArduPilot writes them: name, value, default."""
@@ -181,6 +201,7 @@ class FlightRecorder:
             if everything or value != _param_value(old, p):
                 self.write_text(r.PARM, us, p.name, value, _param_value(DEFAULTS, p))
 
+    @_never_raises
     def request(self, now_s: float, req) -> None:
         kind = type(req).__name__
         a = b = c = NAN
@@ -192,7 +213,7 @@ class FlightRecorder:
         elif kind == "SetMissionCurrent":
             a = float(req.seq)
         elif kind == "GuidedTarget":
-            a, b, c = req.x_n_m, req.y_e_m, req.psi_rad
+            a, b, c = req.x_n_m, req.y_e_m, NAN if req.psi_rad is None else req.psi_rad
         elif kind == "ChangeSpeed":
             a = req.speed_mps
         elif kind == "ManualSticks":
@@ -210,6 +231,7 @@ class FlightRecorder:
                            item.x, item.y, item.z, item.frame)
 
     # -- samples ------------------------------------------------------------------------------
+    @_never_raises
     def position(self, fix, arrival_s: float, channel) -> None:
         """A fix offered to the estimator; `channel` is its gate (accepted count, innovation, ratio)."""
         if not self.active:
@@ -223,6 +245,7 @@ class FlightRecorder:
         self._batch.append((r.SPOS, (us, fix.t_s, arrival_s, fix.x_n_m, fix.y_e_m, fix.std_m, fix.fix_type,
                                      max(-128, min(127, fix.satellites)), used, ix, iy, channel.test_ratio)))
 
+    @_never_raises
     def heading(self, sample, arrival_s: float, channel) -> None:
         if not self.active:
             return
@@ -233,6 +256,7 @@ class FlightRecorder:
         self._batch.append((r.SHDG, (us, sample.t_s, arrival_s, sample.psi_rad, sample.std_rad, used,
                                      channel.innovation[0], channel.test_ratio)))
 
+    @_never_raises
     def restarted(self, channel_position, channel_heading) -> None:
         """A new estimator (its counters start again)."""
         self._accepted_seen = {"position": channel_position.accepted, "heading": channel_heading.accepted}
@@ -242,10 +266,12 @@ class FlightRecorder:
         if batch and self.active:
             self.writer.put_many(batch)
 
+    @_never_raises
     def control(self, out) -> None:
         self._out = out
 
     # -- the tick -----------------------------------------------------------------------------
+    @_never_raises
     def tick(self, now_s: float, late_s: float, started_s: float, state: str, armed: bool, mode, beyond: bool,
              nav, ref, n_rps, controller, intake, esc_mailboxes, faults, gcs_heard_s=None, mode_log=None) -> None:
         """The control tick's records: what it believed, wanted and sent, and what came in.
@@ -342,4 +368,5 @@ class FlightRecorder:
         return {"log_file": None if w is None or w.path is None else str(w.path),
                 "log_files": [] if w is None else [str(p) for p in w.paths],
                 "log_records": 0 if w is None else w.records_written, "log_dropped": 0 if w is None else w.dropped,
-                "log_bytes": 0 if w is None else w.bytes_written, "log_error": None if w is None else w.error}
+                "log_bytes": 0 if w is None else w.bytes_written, "log_error": None if w is None else w.error,
+                "log_recorder_errors": self.errors}
