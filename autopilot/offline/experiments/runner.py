@@ -64,8 +64,9 @@ def run_closed_loop(cfg, guidance, eta0, duration_s: float, record_period_s: flo
 
     dt_s = 1.0 / cfg.loop.rate_hz
     with tempfile.TemporaryDirectory(prefix="experiment-") as state:
-        # A state folder of its own: no stored mission or parameter of the user's comes in.
-        run_cfg = with_values(cfg, {"storage.state_dir": state}, source="experiment")
+        # A state folder of its own: no stored mission or parameter of the user's comes in. No
+        # flight log: an experiment keeps its own recording, and a log at 100x real time is work.
+        run_cfg = with_values(cfg, {"storage.state_dir": state, "log.when": "off"}, source="experiment")
         logging.getLogger("autopilot").setLevel(logging.WARNING)
         vessel = InProcessVessel(run_cfg, guidance="hold", clock=SimulatedClock(0.0), eta0=eta0)
         try:
