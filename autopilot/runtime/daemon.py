@@ -45,6 +45,7 @@ from autopilot.allocation import NonFiniteDemand
 from autopilot.battery import battery_reading
 from autopilot.controllers import make_controller
 from autopilot.estimation.registry import ESTIMATORS, estimator_for, make_checked_estimator
+from autopilot.flightlog.recorder import FlightRecorder
 from autopilot.guidance.governor import make_governor
 from autopilot.mavlink.params import ParamStore, apply_stored
 from autopilot.messages import Reference
@@ -131,6 +132,8 @@ class Daemon:
         self._zero = np.zeros(len(cfg.thrusters.names))
         self.snapshots: Mailbox = Mailbox()
         self.requests, self.events = v.Inbox(), v.Inbox()
+        self.flightlog = FlightRecorder(cfg, self.clock, self.boot_t_s, say=self._say)  # docs/logging.md
+        self.events = self.flightlog.tap(self.events)  # STATUSTEXTs and items reached go into the log too
         if mission_problem:
             self._say(4, mission_problem)
         # The ports: sensors, thrusters, ground link (sockets by default; in-process ones in
@@ -138,6 +141,8 @@ class Daemon:
         self.ports = (ports or socket_ports)(self)
         p = self.ports
         self.driver, self.telemetry, self.ground = p.driver, p.telemetry, p.ground
+        if self.ground is not None and hasattr(self.ground, "logs"):
+            self.ground.logs = self.flightlog.transfer()  # log download (LOG_REQUEST_LIST, ...)
         self.wire, self.can_sensors = p.wire, p.can_sensors
         if self.navigator.mission:
             log.info("stored mission: %d items (%s)", len(self.navigator.mission), self.mission_store.path)
@@ -166,6 +171,7 @@ class Daemon:
     def control(self, now_s: float) -> None:
         """One tick: read (ports, mailboxes, supervise, estimate) -> update (commander, the mode's
         update(), controller) -> write (the thrusters, once)."""
+        started_s = self.clock.now_s()
         if self.ports.read is not None:
             self.ports.read(now_s)
         self._note_can(now_s)
@@ -225,6 +231,10 @@ class Daemon:
         c.note_capacity(now_s, beyond_capacity)
         self.navigator.note_capacity(beyond_capacity, self.dt_s)  # the path-speed governor
         self._publish_events()
+        self.flightlog.tick(now_s, now_s - getattr(self.loop, "due_s", now_s), started_s, c.state, c.armed, c.mode,
+                            beyond_capacity, nav, self._last["ref"] if nav is not None else None, self._last["n_rps"],
+                            self.pipeline and self.pipeline.controller, self.intake, self.driver.esc_status, c.faults,
+                            self.ground and self.ground.gcs_last_heard_s, c.mode_log)
 
     def _check_estimate(self, now_s: float):
         """The estimator's glitch and reset events as STATUSTEXT, and its health now."""
@@ -258,6 +268,8 @@ class Daemon:
         except NonFiniteDemand:
             finite = False
         self.commander.note_control(self.clock.now_s(), finite)
+        if finite:
+            self.flightlog.control(out)
         if not finite:
             self.pipeline.controller.reset()
             return None, False
@@ -267,12 +279,16 @@ class Daemon:
         self._fresh_t_s, self._fresh_arrival_s = [], []
         if fix is not self._used["position"]:
             self.pipeline.on_position(fix)
+            self.flightlog.position(fix, math.nan if fix_arrival_s is None else fix_arrival_s,
+                                    self.pipeline.estimator.position)
             self._used["position"] = fix
             self._fresh_t_s.append(fix.t_s)
             if fix_arrival_s is not None:
                 self._fresh_arrival_s.append(fix_arrival_s)
         if heading is not self._used["heading"]:
             self.pipeline.on_heading(heading)
+            self.flightlog.heading(heading, math.nan if heading_arrival_s is None else heading_arrival_s,
+                                   self.pipeline.estimator.heading)
             self._used["heading"] = heading
             self._fresh_t_s.append(heading.t_s)
             if heading_arrival_s is not None:
@@ -297,6 +313,7 @@ class Daemon:
         eta = np.array([fix.x_n_m, fix.y_e_m, heading.psi_rad])
         estimator = make_checked_estimator(self.cfg.estimator, auto=ESTIMATORS[self.cfg.controller.type])
         estimator.reset(max(fix.t_s, heading.t_s), eta)
+        self.flightlog.restarted(estimator.position, estimator.heading)
         if self.pipeline is None:
             self.pipeline = ControlPipeline(estimator, None, make_controller(self.cfg, self.dt_s))
             self.navigator.home_xy = (float(eta[0]), float(eta[1]))  # as ArduPilot: home at the first fix
@@ -312,6 +329,7 @@ class Daemon:
     # -- requests from the ground station (and the start mode), applied between ticks --------
     def _apply_requests(self, now_s: float, nav) -> None:
         for request in self.requests.drain():
+            self.flightlog.request(now_s, request)
             try:
                 self._apply(request, now_s, nav)
             except Exception:  # a request that cannot be applied must not stop the loop
@@ -373,6 +391,7 @@ class Daemon:
         """A parameter set over MAVLink, between ticks: every running object takes what it uses
         from the new configuration (PX4's updateParams()); the supervisor reads self.cfg each tick."""
         self.cfg = cfg
+        self.flightlog.params(self.clock.now_s(), cfg)
         self._set_timeouts(cfg)
         for part in (self.pipeline, self.navigator, self.commander, self.ground):
             if part is not None:
@@ -501,6 +520,7 @@ class Daemon:
             self.cpu_fraction = (time.process_time() - cpu0_s) / wall_s if wall_s > 0 else None
             self.notifier.stopping()
             self.driver.stop()
+            self.flightlog.close()
             if self.ground is not None:
                 self.ground.stop()
             log.info("thrusters commanded to zero; schedule:\n%s", self.loop.format_table())
@@ -519,9 +539,10 @@ class Daemon:
             "modes": list(self.mode_log), "reached": list(self.reached),
             **counters.vehicle(self), **counters.counters(self, self.clock.now_s()),
             **self.latency.summary(), **self.latency_in_daemon.summary(),
-            "params_in_use": self.params_in_use(),
+            "params_in_use": self.params_in_use(), **self.flightlog.report(),
         }
 
     def close(self) -> None:
-        """Close the ports (whatever is open)."""
+        """Close the ports (whatever is open) and the flight log."""
         self.ports.close()
+        self.flightlog.close()
