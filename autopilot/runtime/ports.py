@@ -74,8 +74,9 @@ def socket_ports(daemon) -> Ports:
     from drivers.dronecan_sensors import open_can_sensors
     from drivers.sensor_link import Publisher, SensorSubscriber
     from drivers.sensor_sources import open_wire_source, zenoh_sensors
+    from autopilot.fleet.presence import claim_identity
     from drivers.thruster_driver import ThrusterDriver
-    from drivers.zenoh_session import open_session
+    from drivers.zenoh_session import link_session
 
     cfg = daemon.cfg
     # The ground link first: a bad endpoint or signing key fails here with a clear error,
@@ -83,8 +84,10 @@ def socket_ports(daemon) -> Ports:
     ground = open_ground_link(daemon) if cfg.mavlink.endpoints else None
     opened = Ports(driver=None, telemetry=None, ground=ground)
     try:
-        session = open_session(connect=[cfg.link.sensor_endpoint], listen=[cfg.link.telemetry_endpoint])
+        session = link_session(cfg.link, connect=[cfg.link.sensor_endpoint], listen=[cfg.link.telemetry_endpoint])
         opened.closers.append(session)
+        if cfg.link.router:  # a fleet: refuse to start beside a live vessel with this id or system id
+            opened.closers.insert(0, claim_identity(session, cfg.link.vessel_id, cfg.mavlink.system_id))
         opened.subscriber = SensorSubscriber(session, cfg.link.vessel_id, daemon.intake,
                                              max_payload_bytes=cfg.link.max_payload_bytes, sensors=zenoh_sensors(cfg))
         opened.wire = open_wire_source(cfg, daemon.frame, daemon.intake, daemon.clock)
