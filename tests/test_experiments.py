@@ -44,6 +44,7 @@ def assert_healthy(result, duration_s: float):
 # ---------------------------------------------------------------------------------------------
 # run_closed_loop
 
+@pytest.mark.scenario
 def test_adaptive_circle_tracks():
     cfg, result = run("circle", 30.0, ["controller.type=adaptive"])
     assert cfg.controller.type == "adaptive" and cfg.controller.update_sign == "corrected"
@@ -67,6 +68,7 @@ def test_printed_update_sign_diverges():
     assert result.recording.t_s[-1] <= result.diverged_at_s
 
 
+@pytest.mark.scenario
 def test_pid_circle_runs():
     cfg, result = run("circle", 30.0, ["controller.type=pid"])
     assert cfg.controller.type == "pid"
@@ -74,6 +76,7 @@ def test_pid_circle_runs():
     assert result.summary["rse_max_m"] < 5.0
 
 
+@pytest.mark.scenario
 def test_station_keeping_in_a_current():
     cfg, result = run("dp", 20.0)
     assert cfg.current.velocity_mps == (0.1, 0.1)
@@ -88,6 +91,7 @@ def test_station_keeping_current_can_be_overridden():
     assert cfg.current.velocity_mps == (0.0, 0.0)
 
 
+@pytest.mark.scenario
 def test_river_runs_on_the_synthetic_track():
     assert DEFAULT_RIVER_TRACK == REPO / "configs" / "river_synthetic_c70.csv"
     assert DEFAULT_RIVER_TRACK.is_file()
@@ -108,6 +112,7 @@ def test_realistic_preset_runs():
     assert isinstance(result.diverged, bool)
 
 
+@pytest.mark.scenario
 def test_runs_are_deterministic():
     _, a = run("circle", 10.0)
     _, b = run("circle", 10.0)
@@ -126,6 +131,7 @@ def test_progress_callback_reaches_one():
 # ---------------------------------------------------------------------------------------------
 # CLI
 
+@pytest.mark.scenario
 def test_cli_experiment_writes_json_and_png(tmp_path, capsys):
     json_path, png_path = tmp_path / "out" / "c.json", tmp_path / "c.png"
     code = cli.main(["experiment", "circle", "--duration", "20", "--json", str(json_path),
@@ -160,6 +166,7 @@ def test_cli_controller_flag(tmp_path):
     assert json.loads(path.read_text())["controller"] == "pid"
 
 
+@pytest.mark.scenario
 def test_cli_k_sweep(tmp_path):
     path = tmp_path / "k.json"
     assert cli.main(["experiment", "k-sweep", "--duration", "10", "--json", str(path)]) == 0

@@ -434,6 +434,7 @@ def test_a_mixed_mission_is_continuous():
 # ---------------------------------------------------------------------------------------------
 # closed loop
 
+@pytest.mark.scenario
 def test_closed_loop_mission_with_the_adaptive_controller():
     """Home, DO_CHANGE_SPEED 0.2, three waypoints 3 m apart, LOITER_TIME 10 s: the paper's
     controller in the ideal plant reaches every item (the pipeline calls observe() each tick)."""

@@ -24,6 +24,7 @@ def test_a_simulated_quarter_hour_of_dense_faults_breaks_no_invariant(tmp_path):
     assert result["mission_items_reached"] > 0 and result["armed_fraction"] > 0.3
 
 
+@pytest.mark.scenario
 def test_the_checks_catch_a_daemon_that_keeps_its_thrust_through_a_sensor_fault(tmp_path, monkeypatch):
     write = Daemon._write
 
@@ -40,6 +41,7 @@ def test_the_checks_catch_a_daemon_that_keeps_its_thrust_through_a_sensor_fault(
     assert first["seed"] == 5 and 130.5 < first["t_s"] < 131.0  # stale 0.5 s after the last fix
 
 
+@pytest.mark.scenario
 def test_the_command_line_writes_the_result_and_exits_non_zero_only_on_a_violation(tmp_path):
     out = tmp_path / "soak.json"
     done = subprocess.run([sys.executable, "-m", "autopilot.cli", "soak", "--days", "0.0003", "--seed", "7",
