@@ -109,6 +109,10 @@ def thrust_limits(gain_forward_n_per_rps2, gain_reverse_n_per_rps2, max_rps) -> 
 _INF = math.inf
 
 
+def _sized(values, n: int) -> bool:
+    return hasattr(values, "__len__") and len(values) == n
+
+
 class ConstrainedAllocator:
     """Thrust allocation within per-thruster limits lower_n <= f <= upper_n, lexicographically:
 
@@ -169,6 +173,8 @@ class ConstrainedAllocator:
         self.null_space = vt[3:].T.copy()
         # Same expression as PseudoInverseAllocator, so that unsaturated results are identical.
         self._pinv = T.T @ np.linalg.inv(T @ T.T)
+        self._pinv_rows = tuple(tuple(row) for row in self._pinv.tolist())
+        self._t_cols = tuple(tuple(col) for col in T.T.tolist())
 
         if m == 4:
             n = self.null_space[:, 0]
@@ -219,14 +225,49 @@ class ConstrainedAllocator:
         f0l = f0.tolist()
         if all(l_i <= x <= u_i for l_i, x, u_i in zip(lo, f0l, hi)):
             return self._result(tau, f0, True)
-        if m == 4:
-            f = self._along_null_line(f0l, lo, hi)
-            if f is not None:
-                return self._result(tau, np.array(f), True)
-        f, feasible = self._bounded_least_squares(t, f0l, lo, hi)
+        f, feasible = self._beyond_pseudo_inverse(t, f0l, lo, hi)
         return self._result(tau, np.array(f), feasible)
 
+    def allocate_floats(self, tau, lower_n, upper_n) -> tuple[list, list, bool]:
+        """`allocate` for a caller that works in floats (a control loop at 100 Hz, where numpy's
+        per-call overhead costs more than the arithmetic): tau a sequence of 3 floats, the
+        limits sequences of m floats. Returns (thrust_n, achieved_tau, feasible) as lists. The
+        products with T are summed in plain floats, so the answer equals `allocate`'s to a few
+        ulp (numpy's matrix-vector products round differently), not bit for bit."""
+        m = self.n_thrusters
+        if not (_sized(tau, 3) and _sized(lower_n, m) and _sized(upper_n, m)):
+            raise ValueError(f"tau must have 3 entries and the thrust limits {m} each, got {tau!r}, "
+                             f"{lower_n!r} and {upper_n!r}")
+        t0, t1, t2 = tau
+        if not (-_INF < t0 < _INF and -_INF < t1 < _INF and -_INF < t2 < _INF):  # (NaN fails)
+            raise NonFiniteDemand(f"tau must be finite, got [{t0}, {t1}, {t2}]")
+        f, inside = [], True
+        for (a, b, c), l_i, u_i in zip(self._pinv_rows, lower_n, upper_n):
+            if not (l_i <= u_i and l_i < _INF and u_i > -_INF):
+                raise ValueError(f"thrust limits need lower <= upper, lower < inf and upper > -inf; "
+                                 f"got {list(lower_n)} and {list(upper_n)}")
+            x = a * t0 + b * t1 + c * t2
+            inside = inside and l_i <= x <= u_i
+            f.append(x)
+        feasible = True
+        if not inside:
+            f, feasible = self._beyond_pseudo_inverse((t0, t1, t2), f, list(lower_n), list(upper_n))
+        x = y = n = 0.0
+        for (c0, c1, c2), f_i in zip(self._t_cols, f):
+            x += c0 * f_i
+            y += c1 * f_i
+            n += c2 * f_i
+        return f, [x, y, n], feasible
+
     # -- internals -----------------------------------------------------------------------------
+
+    def _beyond_pseudo_inverse(self, tau, f0, lo, hi) -> tuple[list, bool]:
+        """f0 leaves the box: the least-norm exact solution within it, else the least squares."""
+        if self.n_thrusters == 4:
+            f = self._along_null_line(f0, lo, hi)
+            if f is not None:
+                return f, True
+        return self._bounded_least_squares(tau, f0, lo, hi)
 
     def _result(self, tau, f, feasible) -> Allocation:
         achieved = self.configuration @ f

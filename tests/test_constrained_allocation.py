@@ -486,3 +486,38 @@ def test_all_free_set_operators_are_precomputed():
     # No factorisation happens on the control tick for m <= 8.
     for name, alloc in ALLOCATORS.items():
         assert len(alloc._ops) == 2 ** CONFIGS[name].shape[1]
+
+
+# -- 6. the float entry point (the robust controller's, once a tick) ---------------------------
+
+@settings(max_examples=400, deadline=None, derandomize=True)
+@given(problems(allow_unusual=True))
+def test_allocate_floats_is_allocate_to_rounding(problem):
+    name, tau, lower, upper = problem
+    allocator = ALLOCATORS[name]
+    reference = allocator.allocate(tau, lower, upper)
+    thrust, achieved, feasible = allocator.allocate_floats(tau.tolist(), lower.tolist(), upper.tolist())
+    assert all(type(v) is float for v in thrust + achieved)
+    assert feasible == reference.feasible
+    f = np.array(thrust)
+    assert np.all(f >= lower) and np.all(f <= upper)  # even exactly
+    scale = np.abs(tau).max() + np.abs(reference.thrust_n).max() + 1e-300
+    # The same method; only the products with T round differently (a few ulp).
+    np.testing.assert_allclose(f, reference.thrust_n, rtol=0.0, atol=1e-12 * scale)
+    np.testing.assert_allclose(achieved, reference.achieved_tau, rtol=0.0, atol=1e-12 * scale)
+
+
+@pytest.mark.parametrize("tau, lower, upper", [
+    ([np.nan, 0.0, 0.0], LOWER, UPPER),
+    ([0.0, np.inf, 0.0], LOWER, UPPER),
+    ([0.0, 0.0, 0.0], [0.1, -0.5, -0.2, -0.2], [0.0, 1.3, 0.4, 0.4]),  # lower > upper
+    ([0.0, 0.0, 0.0], [-0.5, -0.5, np.nan, -0.2], UPPER),
+    ([0.0, 0.0, 0.0], [np.inf] * 4, [np.inf] * 4),  # empty box
+    ([0.0, 0.0], LOWER, UPPER),  # wrong sizes
+    ([0.0, 0.0, 0.0], LOWER[:3], UPPER[:3]),
+    ([0.0, 0.0, 0.0], 0.0, 1.0),
+])
+def test_allocate_floats_rejects_what_allocate_rejects(tau, lower, upper):
+    as_list = (lambda v: v.tolist() if isinstance(v, np.ndarray) else v)
+    with pytest.raises(ValueError):
+        ALLOCATORS["eq69"].allocate_floats(as_list(tau), as_list(lower), as_list(upper))

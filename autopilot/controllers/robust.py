@@ -74,9 +74,14 @@ class KnownThrusterMap:
                     max_rps: float) -> tuple[list, list]:
         n2 = max_rps * max_rps
         lower, upper = [], []
+        # `0.0 if k < 0.0 else k` is max(k, 0.0) to the bit (NaN and -0.0 included), without the call.
         for g, u0, a_f, a_r in zip(self._gain, unloading_rps, gain_forward, gain_reverse):
-            upper.append(g / (a_f * a_f) * n2 * min(max(1.0 - u0 / max_rps, 0.0), 1.0))
-            lower.append(-g / (a_r * a_r) * n2 * min(max(1.0 + u0 / max_rps, 0.0), 1.0))
+            k = 1.0 - u0 / max_rps
+            k = 0.0 if k < 0.0 else k
+            upper.append(g / (a_f * a_f) * n2 * (1.0 if k > 1.0 else k))
+            k = 1.0 + u0 / max_rps
+            k = 0.0 if k < 0.0 else k
+            lower.append(-g / (a_r * a_r) * n2 * (1.0 if k > 1.0 else k))
         return lower, upper
 
     def shaft_speed(self, thrust_n, unloading_rps, gain_forward, gain_reverse) -> tuple[np.ndarray, np.ndarray]:
@@ -91,14 +96,13 @@ class KnownThrusterMap:
         speeds, slopes = [], []
         for f, g, u0, a_f, a_r in zip(thrust_n, self._gain, unloading_rps, gain_forward, gain_reverse):
             if f > 0.0:
-                a, u = a_f, max(u0, 0.0)
+                a, u, sign = a_f, (0.0 if u0 < 0.0 else u0), 1
             else:
-                a, u = a_r, max(-u0, 0.0)
+                a, u, sign = a_r, (0.0 if -u0 < 0.0 else -u0), -(f < 0.0)
             q = abs(f) * a * a / g  # |n|^2 - u0 |n|
             root = math.sqrt(u * u + 4.0 * q)
             speed = 0.5 * (u + root) if f != 0.0 else 0.0
             slope = 2.0 * q / (a * root) if root > 0.0 else 0.0
-            sign = (f > 0.0) - (f < 0.0)
             speeds.append(sign * speed)
             slopes.append(sign * slope)
         return speeds, slopes
@@ -108,7 +112,23 @@ def _floats(values) -> list:
     return np.asarray(values, dtype=float).tolist()
 
 
+def _rows(matrix) -> tuple[tuple[float, ...], ...]:
+    return tuple(tuple(row) for row in np.asarray(matrix, dtype=float).tolist())
+
+
+def _mv3(m, x: float, y: float, z: float) -> tuple[float, float, float]:
+    """A 3x3 matrix (rows of floats) times [x, y, z]."""
+    (a, b, c), (d, e, f), (g, h, i) = m
+    return a * x + b * y + c * z, d * x + e * y + f * z, g * x + h * y + i * z
+
+
 class RobustAdaptiveController:
+    """The force law, the allocation and the learned map of the module doc, in plain floats:
+    the operands are 3- and 4-vectors, and numpy's per-call overhead was most of a step (45 us
+    with numpy, 18 us in floats, on the circle's recorded inputs). The results are the same to
+    rounding: numpy's matrix products round a few ulp differently. The arrays it returns and
+    exposes are built at the edges."""
+
     def __init__(self, params, model: VesselModel, configuration: np.ndarray, diameter_m, rho_kgpm3: float,
                  limit_rps: float, allocator=None):
         self.model = model
@@ -121,6 +141,13 @@ class RobustAdaptiveController:
         self.thruster_map = KnownThrusterMap(self.gain_nominal, diameter_m, params.kt_zero_advance_ratio,
                                              params.wake_fraction)
         self.limit_rps = float(limit_rps)
+        self._mass_rows, self._mass_inv_rows = _rows(self.mass), _rows(self.mass_inv)
+        self._pinv_rows = _rows(self.pinv)
+        # Per thruster: the map's inflow factor and its column of T (u0 = factor * column . nu).
+        self._unloading_cols = tuple((k, *col) for k, col in
+                                     zip(np.broadcast_to(self.thruster_map.speed_to_rps,
+                                                         self.configuration.shape[1]).tolist(),
+                                         self.configuration.T.tolist()))
         self._set_gains(params)
         self.reset()
 
@@ -128,6 +155,7 @@ class RobustAdaptiveController:
         self.p = params
         self.k_v = np.array([params.k_v, params.k_v, params.heading_k_v])
         self.filter_s = np.array([params.force_filter_s, params.force_filter_s, params.moment_filter_s])
+        self._k_v, self._filter_s = self.k_v.tolist(), self.filter_s.tolist()
 
     def update_params(self, cfg) -> None:
         """New gains between ticks (PX4's updateParams()); the learned thruster gains and the
@@ -140,16 +168,34 @@ class RobustAdaptiveController:
 
     def reset(self) -> None:
         m = self.configuration.shape[1]
-        self.gain_forward = np.ones(m)  # a+ : true n per nominal n, ahead
-        self.gain_reverse = np.ones(m)  # a- : the same astern
-        self.tau_filtered: np.ndarray | None = None
-        self.previous_v_ff: np.ndarray | None = None
+        self._gain_forward = [1.0] * m  # a+ : true n per nominal n, ahead
+        self._gain_reverse = [1.0] * m  # a- : the same astern
+        self._tau_filtered: list | None = None
+        self.previous_v_ff: tuple[float, float, float] | None = None
         self.weathervane_psi: float | None = None
-        self.weathervane_force: np.ndarray | None = None
+        self.weathervane_force: tuple[float, float] | None = None  # local frame, N
         self.demand_beyond_capacity = False
         self.held_bias_ned: tuple[float, float, float] | None = None  # the bias the force law uses
 
-    def _heading_reference(self, ref: Reference, psi: float, force_body: np.ndarray | None, dt_s: float) -> float:
+    # The learned state, as arrays for whoever reads it (copies: the step keeps floats).
+    @property
+    def gain_forward(self) -> np.ndarray:
+        return np.array(self._gain_forward)
+
+    @property
+    def gain_reverse(self) -> np.ndarray:
+        return np.array(self._gain_reverse)
+
+    @property
+    def tau_filtered(self) -> np.ndarray | None:
+        """The filtered force demand [X N, Y N, N N m] before the bias; None before a step."""
+        return None if self._tau_filtered is None else np.array(self._tau_filtered)
+
+    @tau_filtered.setter
+    def tau_filtered(self, value) -> None:
+        self._tau_filtered = None if value is None else _floats(value)
+
+    def _heading_reference(self, ref: Reference, psi: float, force_body, dt_s: float) -> float:
         if not ref.heading_free:
             self.weathervane_psi = self.weathervane_force = None
             return float(ref.eta_d[2])
@@ -158,13 +204,13 @@ class RobustAdaptiveController:
         if force_body is not None:
             c, s = math.cos(psi), math.sin(psi)
             fx, fy = force_body[0], force_body[1]
-            force_ned = np.array([c * fx - s * fy, s * fx + c * fy])  # demanded force, local frame
+            fn, fe = c * fx - s * fy, s * fx + c * fy  # demanded force, local frame
             # Only the steady part says where the weather comes from; position corrections swing.
             if self.weathervane_force is None:
-                self.weathervane_force = force_ned
+                self.weathervane_force = (fn, fe)
             alpha = dt_s / (self.p.weathervane_filter_s + dt_s)
-            self.weathervane_force = self.weathervane_force + alpha * (force_ned - self.weathervane_force)
-            fn, fe = self.weathervane_force
+            wn, we = self.weathervane_force
+            self.weathervane_force = fn, fe = wn + alpha * (fn - wn), we + alpha * (fe - we)
             if math.hypot(fn, fe) > self.p.weathervane_min_force_n:
                 step = wrap_angle(math.atan2(fe, fn) - self.weathervane_psi)
                 if self.p.weathervane_either_end and abs(step) > 0.5 * math.pi:
@@ -181,68 +227,82 @@ class RobustAdaptiveController:
 
     def step(self, nav: NavState, ref: Reference, dt_s: float) -> ControlOutput:
         p = self.p
-        eta, nu = nav.eta, nav.nu
-        psi = float(eta[2])
+        x, y, psi = nav.eta.tolist()
+        u, v, r = nav.nu.tolist()
         c, s = math.cos(psi), math.sin(psi)
         bias_force = None
         if p.bias_feedforward and nav.accel_bias_ned is not None:
             bx, by, bpsi = self._integral_action(nav.accel_bias_ned, dt_s)
-            bias_force = self.mass @ np.array([c * bx + s * by, -s * bx + c * by, bpsi])
-        psi_d = self._heading_reference(ref, psi, self._weather_force(bias_force), dt_s)
-        dx, dy = float(ref.eta_d[0] - eta[0]), float(ref.eta_d[1] - eta[1])
+            bias_force = _mv3(self._mass_rows, c * bx + s * by, -s * bx + c * by, bpsi)
+        tau_f = self._tau_filtered
+        weather = None  # the force (body frame) the weathervane turns to: the steady part of the demand
+        if ref.heading_free and tau_f is not None:
+            weather = tau_f if bias_force is None else [f - b for f, b in zip(tau_f, bias_force)]
+        psi_d = self._heading_reference(ref, psi, weather, dt_s)
+        x_d, y_d, _ = ref.eta_d.tolist()
+        dx, dy = x_d - x, y_d - y
         dpsi = wrap_angle(psi_d - psi)
-        xd, yd, rd = (float(v) for v in ref.eta_d_dot)
-        v_ff = np.array([c * xd + s * yd, -s * xd + c * yd, rd])
-        v_d = v_ff + np.array([(c * dx + s * dy) / p.lookahead_s, (-s * dx + c * dy) / p.lookahead_s,
-                               dpsi / p.heading_lookahead_s])
-        e_s = v_d - nu
-        a_ff = np.zeros(3) if self.previous_v_ff is None else (v_ff - self.previous_v_ff) / dt_s
-        self.previous_v_ff = v_ff
-        hydro = self.model.hydro_force(nu)
-        tau_raw = self.mass @ (self.k_v * e_s + a_ff) + hydro
-        if self.tau_filtered is None:
-            self.tau_filtered = tau_raw
+        xd, yd, rd = ref.eta_d_dot.tolist()
+        vf_u, vf_v = c * xd + s * yd, -s * xd + c * yd
+        e_u = (vf_u + (c * dx + s * dy) / p.lookahead_s) - u
+        e_v = (vf_v + (-s * dx + c * dy) / p.lookahead_s) - v
+        e_r = (rd + dpsi / p.heading_lookahead_s) - r
+        previous = self.previous_v_ff
+        if previous is None:
+            af_u = af_v = af_r = 0.0
         else:
-            self.tau_filtered = self.tau_filtered + dt_s / (self.filter_s + dt_s) * (tau_raw - self.tau_filtered)
+            af_u, af_v, af_r = (vf_u - previous[0]) / dt_s, (vf_v - previous[1]) / dt_s, (rd - previous[2]) / dt_s
+        self.previous_v_ff = (vf_u, vf_v, rd)
+        h_x, h_y, h_n = self.model.hydro_force_xyn(u, v, r)
+        k_u, k_v, k_r = self._k_v
+        m_x, m_y, m_n = _mv3(self._mass_rows, k_u * e_u + af_u, k_v * e_v + af_v, k_r * e_r + af_r)
+        raw = (m_x + h_x, m_y + h_y, m_n + h_n)
+        if tau_f is None:
+            tau_f = list(raw)
+        else:
+            tau_f = [f + dt_s / (t_f + dt_s) * (w - f) for f, t_f, w in zip(tau_f, self._filter_s, raw)]
+        self._tau_filtered = tau_f
         # The bias is already a slow estimate: it is compensated after the filter, not through it.
-        tau = self.tau_filtered if bias_force is None else self.tau_filtered - bias_force
+        tau = tau_f if bias_force is None else [f - b for f, b in zip(tau_f, bias_force)]
 
-        unloading = self.thruster_map.unloading_rps(self.configuration.T @ nu).tolist()
-        gain_forward, gain_reverse = self.gain_forward.tolist(), self.gain_reverse.tolist()
+        unloading = [k * (a * u + b * v + t * r) for k, a, b, t in self._unloading_cols]
+        gain_forward, gain_reverse = self._gain_forward, self._gain_reverse
         thrust, achieved, at_limit = self._allocate(tau, unloading, gain_forward, gain_reverse)
-        n_cmd, slope = self.thruster_map.shaft_speed_lists(thrust.tolist(), unloading, gain_forward, gain_reverse)
+        n_cmd, slope = self.thruster_map.shaft_speed_lists(thrust, unloading, gain_forward, gain_reverse)
         limit = self.limit_rps
         # A thruster the allocator has put at its limit is as saturated as a clipped one: its
         # gain must not learn from an error it cannot act on (anti-windup).
         saturated = [abs(n) > limit or held for n, held in zip(n_cmd, at_limit)]
-        n_rps = [min(max(n, -limit), limit) for n in n_cmd]
+        n_rps = [limit if n > limit else (-limit if n < -limit else n) for n in n_cmd]  # (limit > 0)
 
-        drive = (self.pinv @ (self.mass @ e_s)).tolist()
+        d_x, d_y, d_n = _mv3(self._mass_rows, e_u, e_v, e_r)
         # Beyond capacity the error says nothing about the map: every thruster gives what the
         # allocation asked and the vessel still falls short. Without the bias (integral action)
         # a standing force leaves a standing error that the gains would integrate as if it were
         # thrust error: on the ideal river they wound up until the loop went unstable at speed.
         if not self.demand_beyond_capacity and bias_force is not None:
             rate = p.gamma * dt_s / p.n_ref_rps
-            for i, (clipped, d_n, d) in enumerate(zip(saturated, slope, drive)):
+            g_min, g_max = p.gain_min, p.gain_max
+            for i, (clipped, d_n_da, (a, b, k)) in enumerate(zip(saturated, slope, self._pinv_rows)):
                 if clipped:
                     continue
-                if d_n > 0.0:
-                    gain_forward[i] = min(max(gain_forward[i] + rate * d_n * d, p.gain_min), p.gain_max)
-                else:
-                    gain_reverse[i] = min(max(gain_reverse[i] + rate * d_n * d, p.gain_min), p.gain_max)
-        self.gain_forward, self.gain_reverse = np.array(gain_forward), np.array(gain_reverse)
+                drive = a * d_x + b * d_y + k * d_n  # T^+ M e_s
+                gains = gain_forward if d_n_da > 0.0 else gain_reverse
+                g = gains[i] + rate * d_n_da * drive
+                g = g_min if g < g_min else g  # min(max(g, g_min), g_max) to the bit
+                gains[i] = g_max if g > g_max else g
 
         # What the vessel is being asked to accelerate by, for an estimator that uses it.
-        a_body = self.mass_inv @ (achieved - hydro)
-        u, v, r = (float(x) for x in nu)
-        a_x, a_y = a_body[0] - r * v, a_body[1] + r * u
-        accel_ned = np.array([c * a_x - s * a_y, s * a_x + c * a_y, a_body[2]])
-        return ControlOutput(n_rps=np.array(n_rps), tau_n=tau, thrust_n=thrust, saturated=np.array(saturated),
-                             accel_cmd_ned=accel_ned, beyond_capacity=self.demand_beyond_capacity,
+        f_x, f_y, f_n = achieved
+        a_bx, a_by, a_bn = _mv3(self._mass_inv_rows, f_x - h_x, f_y - h_y, f_n - h_n)
+        a_x, a_y = a_bx - r * v, a_by + r * u
+        accel_ned = np.array([c * a_x - s * a_y, s * a_x + c * a_y, a_bn])
+        return ControlOutput(n_rps=np.array(n_rps), tau_n=np.array(tau), thrust_n=np.array(thrust),
+                             saturated=np.array(saturated), accel_cmd_ned=accel_ned,
+                             beyond_capacity=self.demand_beyond_capacity,
                              accel_cmd_std_ned=self._thrust_accel_std(achieved, c, s))
 
-    def _thrust_accel_std(self, achieved: np.ndarray, c: float, s: float) -> np.ndarray | None:
+    def _thrust_accel_std(self, achieved, c: float, s: float) -> np.ndarray | None:
         """1 sigma of the commanded acceleration: the thrust part is only as good as the map.
         Unmodelled, a thrust error that varies faster than the bias can follow (thrust x0.7
         against the paper's K_T is a factor of 2, reverse x0.3 of 7) drove the heading and
@@ -251,7 +311,7 @@ class RobustAdaptiveController:
         rel = self.p.thrust_uncertainty
         if rel == 0.0:
             return None
-        t_x, t_y, t_psi = (self.mass_inv @ achieved).tolist()  # body frame, m/s^2 and rad/s^2
+        t_x, t_y, t_psi = _mv3(self._mass_inv_rows, *achieved)  # body frame, m/s^2 and rad/s^2
         return np.array([rel * abs(c * t_x - s * t_y), rel * abs(s * t_x + c * t_y), rel * abs(t_psi)])
 
     def _integral_action(self, accel_bias_ned, dt_s: float) -> tuple[float, float, float]:
@@ -274,24 +334,16 @@ class RobustAdaptiveController:
         self.held_bias_ned = held
         return held
 
-    def _weather_force(self, bias_force: np.ndarray | None) -> np.ndarray | None:
-        """The force (body frame) the weathervane turns to: the steady part of the demand."""
-        if self.tau_filtered is None:
-            return None
-        return self.tau_filtered if bias_force is None else self.tau_filtered - bias_force
-
-    def _allocate(self, tau: np.ndarray, unloading_rps: list, gain_forward: list,
-                  gain_reverse: list) -> tuple[np.ndarray, np.ndarray, list]:
+    def _allocate(self, tau: list, unloading_rps: list, gain_forward: list,
+                  gain_reverse: list) -> tuple[list, list, list]:
         """Thrust per thruster, the force it gives, and which thrusters sit at a limit."""
-        m = self.configuration.shape[1]
         if self.allocator is None:
             self.demand_beyond_capacity = False
-            return self.pinv @ tau, tau, [False] * m
+            t0, t1, t2 = tau
+            return [a * t0 + b * t1 + k * t2 for a, b, k in self._pinv_rows], list(tau), [False] * len(self._pinv_rows)
         # The thrust each thruster has at its shaft-speed limit, by the map learned so far.
         lower, upper = self.thruster_map.limit_lists(unloading_rps, gain_forward, gain_reverse, self.limit_rps)
-        allocation = self.allocator.allocate(tau, lower, upper)
-        self.demand_beyond_capacity = not allocation.feasible
-        thrust = allocation.thrust_n
-        at_limit = [f >= hi * (1.0 - 1e-9) or f <= lo * (1.0 - 1e-9)
-                    for f, lo, hi in zip(thrust.tolist(), lower, upper)]
-        return thrust, allocation.achieved_tau, at_limit
+        thrust, achieved, feasible = self.allocator.allocate_floats(tau, lower, upper)
+        self.demand_beyond_capacity = not feasible
+        at_limit = [f >= hi * (1.0 - 1e-9) or f <= lo * (1.0 - 1e-9) for f, lo, hi in zip(thrust, lower, upper)]
+        return thrust, achieved, at_limit
