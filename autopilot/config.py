@@ -256,8 +256,9 @@ class LoopConfig:
                                          "position sample arrives at most this many loop periods before "
                                          "its deadline (PX4/ArduPilot run on the sample); 0: the fixed "
                                          "grid only. Experiments on the simulated clock keep the grid", ge=0, le=1)
-    sample_gather_s: float = param(0.001, "s", "a triggered tick waits this long after the first sample "
-                                   "for the others of the same sensor step (within the window)", ge=0, le=0.01)
+    sample_gather_s: float = param(0.001, "s", "a triggered tick waits at most this long after the first "
+                                   "sample for the other sensors due by their own interval (within the window); "
+                                   "it starts as soon as they are in", ge=0, le=0.01)
 
 
 @dataclass(frozen=True)

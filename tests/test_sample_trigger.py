@@ -12,20 +12,32 @@ from autopilot.runtime.mailbox import Mailbox
 
 
 class ArrivalsClock(SimulatedClock):
-    """Simulated time with samples arriving at given times: waiting on the trigger's event
-    jumps to the next arrival, if it comes before the deadline, and notifies it."""
+    """Simulated time with samples arriving at given times, each through its notifier: every
+    arrival is notified at its time, whether the loop sleeps, waits or works through it (work
+    takes no simulated time, so it is notified when the loop next sleeps or waits)."""
 
-    def __init__(self, trigger: SampleTrigger, arrivals_s):
+    def __init__(self, arrivals):
         super().__init__(0.0)
-        self.trigger, self.arrivals_s = trigger, sorted(arrivals_s)
+        self.arrivals = sorted(arrivals, key=lambda a: a[0])  # [(t_s, notify)]
+
+    def _deliver(self, t_s):
+        while self.arrivals and self.arrivals[0][0] <= t_s:
+            arrival_s, notify = self.arrivals.pop(0)
+            super().sleep_until(arrival_s)
+            notify(arrival_s)
+
+    def sleep_until(self, t_s):
+        self._deliver(t_s)
+        super().sleep_until(t_s)
 
     def wait_event_until(self, event, t_s):
-        pending = [a for a in self.arrivals_s if a >= self.now_s()]
-        if not event.is_set() and pending and pending[0] <= t_s:
-            self.sleep_until(pending[0])
-            self.arrivals_s.remove(pending[0])
-            self.trigger.notify(pending[0])
+        while not event.is_set() and self.arrivals and self.arrivals[0][0] <= t_s:
+            self._deliver(self.arrivals[0][0])
         return super().wait_event_until(event, t_s)
+
+
+def steps(notify, first_s, period_s, n):
+    return [(round(first_s + j * period_s, 9), notify) for j in range(n)]
 
 
 def _loop(clock, trigger, window_s, ticks=8):
@@ -38,13 +50,14 @@ def _loop(clock, trigger, window_s, ticks=8):
 
 def test_samples_start_their_tick_at_arrival_and_the_grid_stays():
     trigger = SampleTrigger()
-    stats, starts, slow = _loop(ArrivalsClock(trigger, [0.0153, 0.0371, 0.0565]), trigger, 0.004)
-    # 0.0153 is 4.7 ms before tick 2's deadline, outside a 4 ms window: tick 2 waits for 0.02.
-    # 0.0371 and 0.0565 are within the windows of ticks 4 and 6: those ticks start at arrival.
-    assert starts == [0.0, 0.01, 0.02, 0.03, 0.0371, 0.05, 0.0565, 0.07]
-    assert slow == [0.0, 0.02, 0.0371, 0.0565]  # every other tick, as on the fixed grid
-    assert stats.ticks == 8 and stats.triggered_ticks == 2 and stats.overruns == 0
-    assert stats.lateness_max_s == pytest.approx(0.0, abs=1e-12)  # due = arrival or deadline
+    clock = ArrivalsClock([(t, trigger.notify) for t in (0.0153, 0.0371, 0.0565)])
+    stats, starts, slow = _loop(clock, trigger, 0.004)
+    # 0.0153 comes after tick 1 and before tick 2's 4 ms window opens (0.016): tick 2 starts as
+    # it opens. 0.0371 and 0.0565 are within the windows of ticks 4 and 6: those start at arrival.
+    assert starts == [0.0, 0.01, 0.016, 0.03, 0.0371, 0.05, 0.0565, 0.07]
+    assert slow == [0.0, 0.016, 0.0371, 0.0565]  # every other tick, as on the fixed grid
+    assert stats.ticks == 8 and stats.triggered_ticks == 3 and stats.overruns == 0
+    assert stats.lateness_max_s == pytest.approx(0.0, abs=1e-12)  # due = arrival, opening or deadline
 
 
 def test_without_samples_the_triggered_loop_is_the_fixed_grid_bit_for_bit():
@@ -79,15 +92,63 @@ def test_a_sample_put_from_another_thread_wakes_the_real_time_loop_early():
     assert starts[3] >= t0 + 1.5  # and tick 3 is back on the grid
 
 
-def test_a_triggered_tick_gathers_the_rest_of_the_sensor_step():
+def _sensor_loop(arrivals, ticks, window_s=0.01, gather_s=0.001):
     trigger = SampleTrigger()
-    clock = ArrivalsClock(trigger, [0.0371, 0.0374])  # a fix, then the heading of the same step
+    notifiers = {name: trigger.notifier(name) for name in ("position", "heading")}
+    clock = ArrivalsClock([(t, notifiers[name]) for name, times in arrivals.items() for t in times])
     starts = []
     loop = FixedRateLoop(clock, 100.0, [Task("control", 100.0, 1.0, lambda now: starts.append(round(now, 6)))],
-                         trigger=trigger, trigger_window_s=0.004, trigger_gather_s=0.001)
-    stats = loop.run(max_ticks=7)
-    # Tick 4 starts 1 ms after the fix, with the heading in; tick 5 is back on the grid.
-    assert starts == [0.0, 0.01, 0.02, 0.03, 0.0381, 0.05, 0.06]
-    assert stats.triggered_ticks == 1
+                         trigger=trigger, trigger_window_s=window_s, trigger_gather_s=gather_s)
+    return loop.run(max_ticks=ticks), starts
+
+
+def test_a_triggered_tick_starts_once_every_due_sensor_has_delivered():
+    # A fix at 7.0 ms into each 10 ms step and the heading of the same step 0.3 ms later.
+    stats, starts = _sensor_loop({"position": [round(0.007 + 0.01 * j, 9) for j in range(8)],
+                                  "heading": [round(0.0073 + 0.01 * j, 9) for j in range(8)]}, ticks=9)
+    # Tick 0 runs at t0 on the grid. Until a sensor has an interval nobody knows it is due:
+    # tick 1 starts at the fix, and the heading it missed starts tick 2 as its window opens.
+    # From then on the heading is due with the fix and each tick starts when it arrives, 0.3 ms
+    # after the fix: no gather time spent waiting for nothing.
+    assert starts == [0.0, 0.007, 0.01, 0.0273, 0.0373, 0.0473, 0.0573, 0.0673, 0.0773]
+    assert stats.triggered_ticks == 8
+    assert stats.lateness_max_s == pytest.approx(0.0, abs=1e-12)
+
+
+def test_a_sensor_slower_than_the_loop_is_waited_for_only_when_it_is_due():
+    # Heading at 50 Hz, 0.5 ms after every other fix: once both intervals are known (tick 5 on)
+    # the ticks with a heading due wait for it, the ticks in between start at the fix alone.
+    _, starts = _sensor_loop({"position": [round(0.004 + 0.01 * j, 9) for j in range(10)],
+                              "heading": [round(0.0045 + 0.02 * j, 9) for j in range(5)]}, ticks=11)
+    assert starts[5:] == [0.0445, 0.054, 0.0645, 0.074, 0.0845, 0.094]
+    # A heading that stops (last at 34.5 ms) is waited for at most the gather time (1 ms), and
+    # not at all once it has been silent for two of its intervals.
+    _, starts = _sensor_loop({"position": [round(0.004 + 0.01 * j, 9) for j in range(10)],
+                              "heading": [round(0.0045 + 0.01 * j, 9) for j in range(4)]}, ticks=11)
+    assert starts[3:] == [0.0245, 0.0345, 0.045, 0.055, 0.064, 0.074, 0.084, 0.094]
+
+
+def test_a_sample_left_over_from_the_last_step_does_not_lock_the_ticks_a_step_behind():
+    # Fixes at 7.0 ms into each step. In step 3 a heading at 30.5 ms starts tick 4 before that
+    # step's fix (37.0 ms) arrives: the fix is left over when tick 5's window opens at 40 ms.
+    # Starting tick 5 on it would start every later tick as its window opens, on a fix one step
+    # old (the phase the daemon locked into in HIL: 4.7 ms from stamp to command instead of 2).
+    # Its successor is due within the window, so tick 5 waits for it, and so do the others.
+    fixes = [round(0.007 + 0.01 * j, 9) for j in range(9)]
+    stats, starts = _sensor_loop({"position": fixes, "heading": [0.0305]}, ticks=10)
+    assert starts == [0.0, 0.007, 0.017, 0.027, 0.0305, 0.047, 0.057, 0.067, 0.077, 0.087]
+    assert stats.triggered_ticks == 9
+
+
+def test_a_left_over_sample_starts_the_tick_when_its_window_opens_if_none_is_due_in_it():
+    # A fix every 20 ms (slower than the loop) that arrives 0.5 ms after a heading started the
+    # tick: no newer fix is due within the next window, so tick 4 starts on it as its window
+    # opens (30 ms) rather than leave it for its deadline.
+    _, starts = _sensor_loop({"position": [0.007, 0.027, 0.047], "heading": [0.0065, 0.0265, 0.0405]}, ticks=6)
+    assert starts == [0.0, 0.0065, 0.01, 0.0265, 0.03, 0.0405]
+
+
+def test_the_gather_time_is_bounded_by_the_window():
     with pytest.raises(ValueError):
-        FixedRateLoop(clock, 100.0, [], trigger=trigger, trigger_window_s=0.004, trigger_gather_s=0.005)
+        FixedRateLoop(SimulatedClock(), 100.0, [], trigger=SampleTrigger(), trigger_window_s=0.004,
+                      trigger_gather_s=0.005)

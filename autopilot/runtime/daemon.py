@@ -130,7 +130,7 @@ class Daemon:
         self.faults: list[dict] = []  # episodes: {"t_s", "reason"}
         self.warnings: set[str] = set()
         self.sample_trigger = SampleTrigger()  # a fresh fix or heading starts the tick (loop.sample_trigger_window)
-        self.mailboxes = {name: Mailbox(self.sample_trigger.notify if name in SENSORS else None)
+        self.mailboxes = {name: Mailbox(self.sample_trigger.notifier(name) if name in SENSORS else None)
                           for name in (*SENSORS, "yaw_rate")}
         self.intake = SampleIntake(self.mailboxes, self.clock, max_future_s=cfg.failsafe.max_future_s)
         self._set_timeouts(cfg)

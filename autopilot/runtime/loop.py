@@ -10,17 +10,19 @@ All timing goes through the injected `Clock`, so the loop runs unchanged on a `S
 
 Sample-triggered ticks (PX4 runs its estimator on the sample's arrival; ArduPilot waits for the
 IMU sample): with a `SampleTrigger` and a window W, tick k may start early, as soon as a sample
-is notified within [t_k - W, t_k], instead of at t_k, after a short gather time G for the
-samples sent with it (a fix and a heading from the same sensor step arrive a fraction of a
-millisecond apart). Only when each tick starts moves: one tick per grid slot, the same tick
-indices, the same schedule table, the same overrun rule. Lateness is measured from the tick's
-due time: the arrival plus G for a triggered tick.
+is notified within [t_k - W, t_k], instead of at t_k, once every other sensor that is due by its
+own interval has delivered too (a fix and a heading from the same sensor step arrive a fraction
+of a millisecond apart), waiting at most a gather time G for one that does not come. Only when
+each tick starts moves: one tick per grid slot, the same tick indices, the same schedule table,
+the same overrun rule. Lateness is measured from the tick's due time: for a triggered tick the
+arrival of the last sample it waited for (or the end of the gather).
 """
 from __future__ import annotations
 
 import math
 import threading
 from bisect import bisect_left
+from collections import deque
 from dataclasses import dataclass, field
 from itertools import accumulate
 from typing import Callable
@@ -122,26 +124,97 @@ class LoopStats:
         return "\n".join(lines)
 
 
+class _Arrivals:
+    """One sensor's arrivals: the latest, whether a tick has read it, its recent intervals."""
+
+    __slots__ = ("latest_s", "fresh", "intervals_s")
+
+    def __init__(self) -> None:
+        self.latest_s: float | None = None
+        self.fresh = False
+        self.intervals_s: deque[float] = deque(maxlen=3)
+
+    def interval_s(self) -> float | None:
+        """Its typical interval (median of the last three), None before two arrivals."""
+        n = len(self.intervals_s)
+        return None if n == 0 else sorted(self.intervals_s)[n // 2]
+
+
 class SampleTrigger:
-    """A fresh sample's arrival, for the loop to start its tick on. `notify(t_s)` may be called
-    from any thread (a receive thread), t_s on the loop's clock."""
+    """Fresh samples' arrivals, for the loop to start its tick on. Each sensor notifies through
+    its own `notifier(name)` (`notify(t_s)` is one unnamed sensor), from any thread, t_s on the
+    loop's clock. The loop asks two things (FixedRateLoop._wait):
+
+    - `gather_end_s`: may a tick start on what has arrived, and by when must it have started? A
+      sample that came before the window opened (after the last tick had read its mailbox) does
+      not start the tick when its sensor's next sample is due within the window: that one will
+      supersede it, and starting on the old one would start every later tick on a sample one
+      step old (measured: 4.7 ms from stamp to command instead of 2, once the phase slipped).
+    - `complete`: has every sensor that is due by its own interval delivered? Then the tick
+      starts at once; the gather time is only the longest wait for one that does not come.
+    """
 
     def __init__(self) -> None:
         self.event = threading.Event()
-        self._arrival_s: float | None = None
         self.notified = 0
+        self._lock = threading.Lock()
+        self._sensors: dict[str, _Arrivals] = {}
+        self.notify = self.notifier("sample")  # one sensor with no name
 
-    def notify(self, t_s: float) -> None:
-        self._arrival_s = t_s
-        self.notified += 1
-        self.event.set()
+    def notifier(self, sensor: str) -> Callable[[float], None]:
+        arrivals = self._sensors.setdefault(sensor, _Arrivals())
 
-    def take(self) -> float | None:
-        """The latest arrival since the last take (None if none), and re-arm."""
-        if not self.event.is_set():
+        def notify(t_s: float) -> None:
+            with self._lock:
+                if arrivals.latest_s is not None and t_s > arrivals.latest_s:
+                    arrivals.intervals_s.append(t_s - arrivals.latest_s)
+                arrivals.latest_s, arrivals.fresh = t_s, True
+                self.notified += 1
+            self.event.set()
+
+        return notify
+
+    def gather_end_s(self, opens_s: float, deadline_s: float, gather_s: float) -> float | None:
+        """The latest time the tick may start on the fresh samples (at most the deadline), or
+        None if none of them starts it."""
+        first_s = None
+        with self._lock:
+            for a in self._sensors.values():
+                if not a.fresh:
+                    continue
+                interval_s = a.interval_s()
+                if (a.latest_s < opens_s - gather_s and interval_s is not None
+                        and a.latest_s + interval_s <= deadline_s):
+                    continue  # a left-over whose successor is due within the window
+                if first_s is None or a.latest_s < first_s:
+                    first_s = a.latest_s
+        if first_s is None:
             return None
-        self.event.clear()
-        return self._arrival_s
+        return min(max(opens_s, first_s + gather_s), deadline_s)
+
+    def complete(self, now_s: float, period_s: float) -> float | None:
+        """None while a sensor is due, else the arrival of the latest fresh sample (-inf with
+        none). A sensor is due once all but a quarter of its interval (at most half a loop
+        period) has passed since its latest sample, fresh or not, and no longer once it has
+        been silent for two intervals: a dead sensor must not hold up every tick."""
+        last_s = -math.inf
+        with self._lock:
+            for a in self._sensors.values():
+                interval_s = a.interval_s()
+                if interval_s is not None:
+                    elapsed_s = now_s - a.latest_s
+                    if interval_s - min(0.25 * interval_s, 0.5 * period_s) <= elapsed_s <= 2.0 * interval_s:
+                        return None
+                if a.fresh and a.latest_s > last_s:
+                    last_s = a.latest_s
+        return last_s
+
+    def consume(self) -> None:
+        """The tick reads its mailboxes now: what has arrived is no longer fresh."""
+        with self._lock:
+            self.event.clear()
+            for a in self._sensors.values():
+                a.fresh = False
 
 
 class FixedRateLoop:
@@ -179,6 +252,7 @@ class FixedRateLoop:
             self._dividers.append(round(divider))
         self.clock = clock
         self.rate_hz = rate_hz
+        self.period_s = 1.0 / rate_hz
         self.tasks = list(tasks)
         self.stop_event = stop_event if stop_event is not None else threading.Event()
         self.fail_fast = fail_fast   # re-raise task exceptions (tests); onboard the supervisor decides
@@ -244,24 +318,32 @@ class FixedRateLoop:
         return stats
 
     def _wait(self, deadline_s: float) -> float:
-        """Sleep to the deadline, or start early on a sample within the window; the due time."""
+        """Sleep to the deadline, or start early on samples within the window; the due time."""
         clock, trigger = self.clock, self.trigger
         if trigger is None:
             clock.sleep_until(deadline_s)
             return deadline_s
         opens_s = deadline_s - self.trigger_window_s
         clock.sleep_until(opens_s)
-        # A sample that came before the window opened (during the last tick) is still fresh.
-        if clock.wait_event_until(trigger.event, deadline_s):
-            arrival_s = trigger.take()
-            if arrival_s is not None and clock.now_s() < deadline_s:
-                self.stats.triggered_ticks += 1
-                due_s = min(max(opens_s, min(arrival_s, clock.now_s())) + self.trigger_gather_s, deadline_s)
-                clock.sleep_until(due_s)  # the rest of the step's samples, into their mailboxes
-                trigger.take()            # (they need no tick of their own)
-                return due_s
-            return deadline_s
-        trigger.take()
+        # Re-armed before each look, so an arrival during the look wakes the next wait.
+        while clock.wait_event_until(trigger.event, deadline_s):
+            trigger.event.clear()
+            end_s = trigger.gather_end_s(opens_s, deadline_s, self.trigger_gather_s)
+            if end_s is None:
+                continue
+            # Gather: until every due sensor has delivered, or end_s.
+            due_s = trigger.complete(clock.now_s(), self.period_s)
+            while due_s is None and clock.wait_event_until(trigger.event, end_s):
+                trigger.event.clear()
+                due_s = trigger.complete(clock.now_s(), self.period_s)
+            due_s = end_s if due_s is None else min(max(opens_s, due_s), end_s)
+            clock.sleep_until(due_s)
+            if due_s >= deadline_s:
+                break  # no earlier than the grid: not a triggered tick
+            trigger.consume()
+            self.stats.triggered_ticks += 1
+            return due_s
+        trigger.consume()
         return deadline_s
 
 
