@@ -93,13 +93,18 @@ def input_state(t_state_s: float | None, t_s: float, pose, rate, bias, accel) ->
                     nu=body_velocity(psi_rad, x_dot, y_dot, psi_dot), accel_bias_ned=np.array([b_x, b_y, b_psi]))
 
 
+def is_float_vector(values) -> bool:
+    """A 1-d float64 array: its tolist() is already the floats a per-element float() would give."""
+    return isinstance(values, np.ndarray) and values.ndim == 1 and values.dtype == np.float64
+
+
 def input_variance(accel_std_ned):
     """(var_x, var_y, var_psi) of a 1-sigma input error, None for none (or all zero), False if
     it is not three finite numbers >= 0."""
     if accel_std_ned is None:
         return None
-    s = [float(v) for v in accel_std_ned]
-    if len(s) != 3 or not all(math.isfinite(v) and v >= 0.0 for v in s):
+    s = accel_std_ned.tolist() if is_float_vector(accel_std_ned) else [float(v) for v in accel_std_ned]
+    if len(s) != 3 or not (0.0 <= s[0] < math.inf and 0.0 <= s[1] < math.inf and 0.0 <= s[2] < math.inf):
         return False
     return None if s == [0.0, 0.0, 0.0] else (s[0] * s[0], s[1] * s[1], s[2] * s[2])
 

@@ -43,12 +43,14 @@ from autopilot.estimation.common import (
     checked_pose,
     input_state,
     input_variance,
+    is_float_vector,
 )
 from autopilot.estimation.decoupled import PerAxisFixes
 from autopilot.messages import NavState
 
 _X, _Y, _PSI = 0, 1, 2
 _AXES = (_X, _Y, _PSI)
+_INF = math.inf
 
 
 class DecoupledInputKalmanEstimator(PerAxisFixes):
@@ -118,8 +120,8 @@ class DecoupledInputKalmanEstimator(PerAxisFixes):
         """Commanded acceleration [a_x m/s^2, a_y m/s^2, a_psi rad/s^2] in the local frame, held
         until the next call, and optionally its 1-sigma error per axis; a non-finite value or a
         negative error is rejected and counted (see `InputKalmanEstimator.set_input`)."""
-        a_x, a_y, a_psi = (float(v) for v in accel_ned)
-        if not (math.isfinite(a_x) and math.isfinite(a_y) and math.isfinite(a_psi)):
+        a_x, a_y, a_psi = accel_ned.tolist() if is_float_vector(accel_ned) else (float(v) for v in accel_ned)
+        if not (-_INF < a_x < _INF and -_INF < a_y < _INF and -_INF < a_psi < _INF):  # (NaN fails)
             self.rejected_samples += 1
             return
         var = input_variance(accel_std_ned)

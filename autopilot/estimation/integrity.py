@@ -323,8 +323,10 @@ class CheckedEstimator:
         u, v, r = nav.nu.tolist()
         var = self.inner.pose_variances()
         s = self.settings
+        v_x, v_y, v_psi = var
         return (math.isfinite(x + y + psi) and math.hypot(u, v) <= s.max_speed_mps
-                and abs(r) <= s.max_yaw_rate_radps and all(0.0 <= w < math.inf for w in var))
+                and abs(r) <= s.max_yaw_rate_radps
+                and 0.0 <= v_x < math.inf and 0.0 <= v_y < math.inf and 0.0 <= v_psi < math.inf)
 
     def _note(self, event: EstimatorEvent | None) -> None:
         if event is not None:
