@@ -561,6 +561,10 @@ class SimulatorConfig:
     rate_hz: float = param(200.0, "Hz", "real-time plant loop rate", gt=0, le=1000)
     truth_rate_hz: float = param(50.0, "Hz", "rate of the ground-truth samples it publishes",
                                  gt=0, le=1000)
+    sensor_payload: str = param("binary", "", "how it sends its Zenoh sensor samples: the compact binary "
+                                "form (one struct.unpack on the daemon's receive thread) or JSON, as a "
+                                "custom bridge does; the daemon reads both (drivers/sensor_link.py)",
+                                choices=("binary", "json"))
     odometry_to: str = param("127.0.0.1:14560", "", "gnss.source = mavlink: where it sends its pose as "
                              "MAVLink ODOMETRY, as a motion-capture system would (HOST:PORT; the daemon "
                              "listens there with a udpin endpoint in mavlink.endpoints)")

@@ -386,15 +386,29 @@ def _get_solution(r: _BitReader) -> AhrsSolution:
 _TYPES = (RawCommand, EscStatus, NodeStatus, BatteryInfo, Fix2, MagneticFieldStrength2, AhrsSolution)
 
 
+def _raw_command_payload(cmd) -> bytes:
+    """RawCommand's 14-bit values, packed as _BitWriter.put packs each (low byte, then the top
+    six bits): one integer expression a value, for the command the loop sends every tick."""
+    if len(cmd) > MAX_CMD_LEN:
+        raise ValueError(f"RawCommand.cmd has {len(cmd)} values, at most {MAX_CMD_LEN}")
+    acc = 0
+    for i, c in enumerate(cmd):    # tail array optimisation: no length prefix
+        if type(c) is not int or not -8192 <= c <= 8191:
+            c = _int(f"cmd[{i}]", c, -8192, 8191)
+        acc = (((acc << 8) | (c & 0xFF)) << 6) | ((c >> 8) & 0x3F)
+    n = 14 * len(cmd)
+    pad = -n % 8
+    return (acc << pad).to_bytes((n + pad) // 8, "big")
+
+
 def _serialise(msg) -> tuple[str, bytes]:
+    if type(msg) is RawCommand:
+        return "RawCommand", _raw_command_payload(msg.cmd)
     w = _BitWriter()
     name = next((c.__name__ for c in _TYPES if isinstance(msg, c)), None)
-    if isinstance(msg, RawCommand):
-        if len(msg.cmd) > MAX_CMD_LEN:
-            raise ValueError(f"RawCommand.cmd has {len(msg.cmd)} values, at most {MAX_CMD_LEN}")
-        for i, c in enumerate(msg.cmd):    # tail array optimisation: no length prefix
-            w.put(_int(f"cmd[{i}]", c, -8192, 8191), 14)
-    elif isinstance(msg, EscStatus):
+    if isinstance(msg, RawCommand):        # a subclass
+        return name, _raw_command_payload(msg.cmd)
+    if isinstance(msg, EscStatus):
         w.put(_int("error_count", msg.error_count, 0, 2**32 - 1), 32)
         for field in ("voltage_v", "current_a", "temperature_k"):
             w.put(_f16_bits(field, getattr(msg, field)), 16)

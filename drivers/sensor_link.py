@@ -8,9 +8,20 @@ Key expressions, all under `vessel/<vessel_id>/`:
     sensors/yaw_rate   {"t_s": float, "r_radps": float}
     truth              {"t_s", "eta": [3], "nu": [3], "n_rps": [m]}      (simulator only)
     telemetry          {"t_s", "state", "eta", "eta_d", "n_cmd_rps", "faults"}   (daemon)
-Payloads are UTF-8 JSON objects; `t_s` is the sample time on CLOCK_MONOTONIC of the host (the
-sensor bridge runs on the vessel's computer, beside the daemon). NaN is a legal value meaning
-"no measurement" (JSON's NaN token). Anything that does not parse is counted and dropped.
+Payloads are UTF-8 JSON objects, or the same sample in a compact binary form (below); `t_s` is
+the sample time on CLOCK_MONOTONIC of the host (the sensor bridge runs on the vessel's computer,
+beside the daemon). NaN is a legal value meaning "no measurement" (JSON's NaN token). Anything
+that does not parse is counted and dropped.
+
+The binary form (what the simulator sends unless simulator.sensor_payload = "json"): little
+endian, byte 0 = 0xB5 (never the first byte of a JSON text), byte 1 = version 1, then float64s:
+    position   t_s, x_n_m, y_e_m, std_m (NaN: not reported), then int8 fix_type, int16 satellites
+               (-1: unknown)                                                        37 bytes
+    heading    t_s, psi_rad, std_rad (NaN: not reported)                            26 bytes
+    yaw_rate   t_s, r_radps                                                         18 bytes
+A JSON sample without the optional fields means the same as these defaults (std NaN, fix_type
+3 = 3D, satellites -1). One struct.unpack instead of a JSON parse and a check per field: the
+receive threads share the interpreter lock with the control loop.
 
 The subscriber drops a payload larger than link.max_payload_bytes before decoding it (a padded
 10 MB sample must not cost the loop its ticks); every decoded sample then passes the sensor
@@ -20,15 +31,17 @@ from __future__ import annotations
 
 import json
 import math
+import struct
 import threading
 from dataclasses import dataclass
 
-from autopilot.messages import HeadingSample, PositionFix
+from autopilot.messages import FIX_3D, HeadingSample, PositionFix
 from drivers.sensor_intake import OVERSIZE, SampleIntake
 
 SENSOR_TOPICS = {"position": ("x_n_m", "y_e_m"), "heading": ("psi_rad",), "yaw_rate": ("r_radps",)}
 # Optional fields: the sample's quality, as a bridge that knows it reports it (absent: unknown).
 OPTIONAL_QUALITY = {"position": {"std_m": float, "fix_type": int, "satellites": int}, "heading": {"std_rad": float}}
+_QUALITY_DEFAULTS = {"std_m": math.nan, "fix_type": FIX_3D, "satellites": -1, "std_rad": math.nan}
 
 
 @dataclass(frozen=True, slots=True)
@@ -55,11 +68,44 @@ def encode(fields: dict) -> bytes:
     return json.dumps(fields, separators=(",", ":")).encode()
 
 
+BINARY_MAGIC, BINARY_VERSION = 0xB5, 1
+BINARY_FORMATS = {"position": struct.Struct("<BBddddbh"), "heading": struct.Struct("<BBddd"),
+                  "yaw_rate": struct.Struct("<BBdd")}
+_FIX_TYPE_RANGE, _SATELLITES_RANGE = (-128, 127), (-(2**15), 2**15 - 1)
+
+
+def encode_binary(sensor: str, sample) -> bytes:
+    """A PositionFix, HeadingSample or YawRateSample in the binary form (module doc)."""
+    fmt = BINARY_FORMATS[sensor]
+    if sensor == "position":
+        return fmt.pack(BINARY_MAGIC, BINARY_VERSION, sample.t_s, sample.x_n_m, sample.y_e_m, sample.std_m,
+                        sample.fix_type, sample.satellites)
+    if sensor == "heading":
+        return fmt.pack(BINARY_MAGIC, BINARY_VERSION, sample.t_s, sample.psi_rad, sample.std_rad)
+    return fmt.pack(BINARY_MAGIC, BINARY_VERSION, sample.t_s, sample.r_radps)
+
+
+def _decode_binary(sensor: str, payload: bytes):
+    fmt = BINARY_FORMATS[sensor]
+    if len(payload) != fmt.size:
+        raise SampleError(f"{sensor}: binary sample of {len(payload)} bytes, expected {fmt.size}")
+    values = fmt.unpack(payload)
+    if values[1] != BINARY_VERSION:
+        raise SampleError(f"{sensor}: binary sample version {values[1]}, expected {BINARY_VERSION}")
+    if not math.isfinite(values[2]):
+        raise SampleError(f"{sensor}: t_s must be finite")
+    if sensor == "position":
+        return PositionFix(*values[2:])
+    return (HeadingSample if sensor == "heading" else YawRateSample)(*values[2:])
+
+
 def decode_sample(sensor: str, payload: bytes):
-    """Payload of sensors/<sensor> to its message; SampleError if it is not one.
+    """Payload of sensors/<sensor> (JSON or binary) to its message; SampleError if it is not one.
 
     Non-finite values pass through (they mean "no measurement"); wrong shapes do not.
     """
+    if payload[:1] == b"\xb5":
+        return _decode_binary(sensor, payload)
     try:
         obj = json.loads(payload)
     except (UnicodeDecodeError, json.JSONDecodeError) as exc:
@@ -139,6 +185,20 @@ class Publisher:
 
     def put(self, topic: str, fields: dict) -> None:
         self.publisher(topic).put(encode(fields))
+
+    def put_sample(self, sensor: str, sample, binary: bool = True) -> None:
+        """A sensor sample on sensors/<sensor>, binary or as JSON (its value fields only when
+        the quality fields hold their defaults, as a bridge that does not know them sends it)."""
+        if binary:
+            payload = encode_binary(sensor, sample)
+        else:
+            fields = {"t_s": sample.t_s, **{name: getattr(sample, name) for name in SENSOR_TOPICS[sensor]}}
+            for name in OPTIONAL_QUALITY.get(sensor, {}):
+                value = getattr(sample, name)
+                if not (value == _QUALITY_DEFAULTS[name] or value != value):  # (NaN: not reported)
+                    fields[name] = value
+            payload = encode(fields)
+        self.publisher(f"sensors/{sensor}").put(payload)
 
     def close(self) -> None:
         for publisher in self._publishers.values():

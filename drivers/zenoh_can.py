@@ -113,7 +113,10 @@ class ZenohBus(can.BusABC):
         self.sender_id = secrets.randbits(32) or 1
         self.dropped_frames = 0
         self.malformed_frames = 0
-        self._queue: queue.Queue[Message] = queue.Queue(int(rx_queue_size))
+        # SimpleQueue (C) rather than Queue (Python, a Condition per put and get): this runs
+        # for every frame on a Zenoh thread, under the interpreter lock the control loop needs.
+        self._queue: queue.SimpleQueue[Message] = queue.SimpleQueue()
+        self._rx_queue_size = int(rx_queue_size)
         self._lock = threading.Lock()
         self._closed = False
         self._can_protocol = CanProtocol.CAN_FD if _as_bool(fd) else CanProtocol.CAN_20
@@ -132,20 +135,15 @@ class ZenohBus(can.BusABC):
         super().__init__(channel=self.channel_name, can_filters=can_filters, **kwargs)
 
     def _enqueue(self, msg: Message) -> None:
-        try:
-            return self._queue.put_nowait(msg)
-        except queue.Full:
-            pass
-        with self._lock:  # full: drop the oldest frame to make room
-            try:
-                self._queue.get_nowait()
-                self.dropped_frames += 1
-            except queue.Empty:
-                pass
-            try:
-                self._queue.put_nowait(msg)
-            except queue.Full:
-                self.dropped_frames += 1
+        if 0 < self._rx_queue_size <= self._queue.qsize():  # (Queue: a size <= 0 is unbounded)
+            with self._lock:  # full: drop the oldest frame to make room
+                while self._queue.qsize() >= self._rx_queue_size:
+                    try:
+                        self._queue.get_nowait()
+                    except queue.Empty:
+                        break
+                    self.dropped_frames += 1
+        self._queue.put(msg)
 
     def _on_sample(self, sample: zenoh.Sample) -> None:
         # Runs on a zenoh thread: must never raise.
@@ -164,7 +162,7 @@ class ZenohBus(can.BusABC):
         if self._closed:
             raise CanOperationError("Cannot receive on a shut-down ZenohBus")
         try:
-            return self._queue.get(timeout=timeout), False
+            return self._queue.get(timeout=None if timeout is None else max(0.0, timeout)), False
         except queue.Empty:
             return None, False
 

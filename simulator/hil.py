@@ -19,7 +19,8 @@ from autopilot.mission.geo import LocalFrame
 from autopilot.runtime.clock import MonotonicClock
 from autopilot.runtime.loop import FixedRateLoop, Task, divisor_rate
 from drivers.can_bus import open_bus
-from drivers.sensor_link import Publisher
+from autopilot.messages import HeadingSample, PositionFix
+from drivers.sensor_link import Publisher, YawRateSample
 from drivers.zenoh_session import open_session
 from simulator.battery import Battery
 from simulator.can_sensors import open_can_sensor_nodes
@@ -45,6 +46,7 @@ class Simulator:
         self._battery_t_s: float | None = None
         self.session = open_session(listen=[cfg.link.sensor_endpoint])
         self.publisher = Publisher(self.session, cfg.link.vessel_id)
+        self._binary = cfg.simulator.sensor_payload == "binary"
         self.bus = open_bus(cfg.can, role="simulator")
         # Position (and heading) on the wire gnss.source names, through the daemon's own origin.
         frame = LocalFrame(cfg.mavlink.origin_lat_deg, cfg.mavlink.origin_lon_deg)
@@ -85,7 +87,7 @@ class Simulator:
             if can_sensors is not None and can_sensors.gnss:
                 self._send(can_sensors.fix_frames(fix.x_n_m, fix.y_e_m, *self._ned_velocity()))
             elif wire is None:
-                self.publisher.put("sensors/position", {"t_s": now_s, "x_n_m": fix.x_n_m, "y_e_m": fix.y_e_m})
+                self.publisher.put_sample("position", PositionFix(now_s, fix.x_n_m, fix.y_e_m), self._binary)
             else:
                 wire.fix(self.plant.t_s, fix.x_n_m, fix.y_e_m)
         if heading is not None:
@@ -94,8 +96,8 @@ class Simulator:
             elif wire is not None and wire.with_heading:
                 wire.heading(heading.psi_rad)
             else:
-                self.publisher.put("sensors/heading", {"t_s": now_s, "psi_rad": heading.psi_rad})
-            self.publisher.put("sensors/yaw_rate", {"t_s": now_s, "r_radps": self.plant.state[5]})
+                self.publisher.put_sample("heading", HeadingSample(now_s, heading.psi_rad), self._binary)
+            self.publisher.put_sample("yaw_rate", YawRateSample(now_s, float(self.plant.state[5])), self._binary)
 
     def _ned_velocity(self) -> tuple[float, float]:
         """The plant's true velocity over ground [north, east] (m/s), as a receiver reports it."""
