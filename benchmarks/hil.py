@@ -100,6 +100,10 @@ def run(ctx: Context) -> list[Figure]:
             how = f"`autopilot run` at {rate} Hz, {sched}, against `simulator run`, {seconds:g} s, circle; daemon report"
             figures += _figures(r, f"hil_{rate}hz" + ("_fifo" if fifo else ""), how, note)
             if fifo:
+                figures += [Figure(f"hil_{rate}hz_fifo_sensor_to_command_ms_p50", r.get("sensor_to_command_ms_p50"), "ms",
+                                   f"sensor-to-command latency, median, {rate} Hz run with the daemon under SCHED_FIFO"),
+                            Figure(f"hil_{rate}hz_fifo_sensor_to_command_ms_p99", r.get("sensor_to_command_ms_p99"), "ms",
+                                   "the same, 99th percentile (the simulator's own scheduling is still the default)")]
                 continue
             latency_note = "" if "sensor_to_command_ms_p99" in r else "this daemon does not report it"
             if rate == 100:
