@@ -79,8 +79,9 @@ class Simulator:
 
     # -- tasks -------------------------------------------------------------------------------
     def physics(self, now_s: float) -> None:
-        self.plant.command(self.escs.shaft_targets())
-        self.plant.step(self.dt_s)
+        # The samples of the state at the step's start first, then the integration to its end:
+        # a sample stamped now_s holds the state of now_s, and leaves without waiting for the
+        # step (the daemon's sensor-to-command latency counts from the stamp).
         fix, heading = self.sensors.sample(self.plant.t_s, self.plant.state[:3])
         wire, can_sensors = self.wire, self.can_sensors
         if fix is not None:
@@ -98,6 +99,8 @@ class Simulator:
             else:
                 self.publisher.put_sample("heading", HeadingSample(now_s, heading.psi_rad), self._binary)
             self.publisher.put_sample("yaw_rate", YawRateSample(now_s, float(self.plant.state[5])), self._binary)
+        self.plant.command(self.escs.shaft_targets())
+        self.plant.step(self.dt_s)
 
     def _ned_velocity(self) -> tuple[float, float]:
         """The plant's true velocity over ground [north, east] (m/s), as a receiver reports it."""
