@@ -1,12 +1,11 @@
-"""One full control tick of the daemon: `Daemon.control`, the body of its 100 Hz task, minus
-real I/O.
+"""One full control tick of the daemon: `Daemon.control`, the body of its 100 Hz task, on its
+in-process ports (testing/closed_loop_daemon.py, simulator/inprocess.py): no socket, no free port.
 
-A real `Daemon` is built (its Zenoh session listens on a free loopback port nobody talks to)
-with `can.interface = virtual` and a simulated clock. Each tick the in-process plant's sensor
-samples and fresh esc.Status are put into the daemon's mailboxes as its receive threads
-would, then `control(now)` is timed: read mailboxes, supervise (failsafe assessment), fuse the
-fresh samples, estimate, guide, control, allocate, encode esc.RawCommand and hand the frame to
-python-can's virtual bus. The plant follows the daemon's command, so the loop is closed.
+A real `Daemon` is built on a simulated clock with the in-process plant and the simulated ESCs on
+a python-can `virtual` bus. Each tick the world's part runs (the ESCs take the last command, the
+plant steps, the sensors go through the daemon's intake, esc.Status at 20 Hz), then
+`control(now)` is timed: read, supervise, estimate, command, guide, control, allocate, encode
+esc.RawCommand and hand it to the bus. The world's part is timed apart.
 
 Twice: back to back (as fast as the CPU allows, caches hot), and paced, one tick every loop
 period of real time with the process asleep in between, as the daemon runs. On this 2-core VM
@@ -41,15 +40,19 @@ def _pacer(period_s: float):
 
 
 def run(ctx: Context) -> list[Figure]:
-    durations_us, daemon = run_ticks(SECONDS[ctx.mode])
+    world_us: list[float] = []
+    durations_us, daemon = run_ticks(SECONDS[ctx.mode], world_us=world_us)
     assert daemon.state == "active", f"the daemon never became active (state {daemon.state})"
     n = len(durations_us)
-    how = (f"Daemon.control() with a virtual CAN bus: supervise, estimate, guide, control, encode and send "
-           f"esc.RawCommand; {n} closed-loop ticks at 100 Hz")
-    paced_us, _ = run_ticks(PACED_SECONDS[ctx.mode], on_tick=_pacer(0.01))
+    how = (f"Daemon.control() on its in-process ports (virtual CAN bus, simulated ESCs): read, supervise, "
+           f"estimate, command, guide, control, encode and send esc.RawCommand; {n} closed-loop ticks at 100 Hz")
+    paced_us, _ = run_ticks(PACED_SECONDS[ctx.mode], on_tick=_pacer(1.0 / daemon.cfg.loop.rate_hz))
     return [Figure("tick_us_median", median(durations_us), "us", f"median of {how}"),
             Figure("tick_us_p99", percentile(durations_us, 0.99), "us", "99th percentile of the same ticks"),
             Figure("tick_us_max", max(durations_us), "us", "largest of the same ticks (a preemption shows here)"),
+            Figure("tick_world_us_median", median(world_us), "us",
+                   "median of the in-process world's part of the same ticks: the ESCs take the command, "
+                   "the plant steps (RK4), the sensors go through the intake, esc.Status at 20 Hz"),
             Figure("tick_paced_us_median", median(paced_us), "us",
                    f"the same ticks paced at 100 Hz of real time, asleep between ({len(paced_us)} ticks): "
                    "the in-process reference for the HIL control task"),
