@@ -75,21 +75,28 @@ def test_a_sample_put_from_another_thread_wakes_the_real_time_loop_early():
     trigger = SampleTrigger()
     position = Mailbox(trigger.notify)
     clock = MonotonicClock()
-    starts = []
+    starts, put_at = [], []
+
+    def put_fix():
+        put_at.append(clock.now_s())
+        position.put("fix", put_at[0])
 
     def control(now_s):
         starts.append(now_s)
-        if len(starts) == 2:  # a receive thread puts a fix just after tick 1 started
-            threading.Thread(target=lambda: position.put("fix", clock.now_s())).start()
+        if len(starts) == 2:  # a receive thread puts a fix during tick 1 (joined: no race with the loop)
+            helper = threading.Thread(target=put_fix)
+            helper.start()
+            helper.join(10.0)
 
-    loop = FixedRateLoop(clock, 2.0, [Task("control", 2.0, 10.0, control)], trigger=trigger,
-                         trigger_window_s=0.5)
+    loop = FixedRateLoop(clock, 1.0, [Task("control", 1.0, 10.0, control)], trigger=trigger,
+                         trigger_window_s=1.0)
     t0 = clock.now_s()
     stats = loop.run(max_ticks=4)
-    # Tick 2 is due at t0 + 1.0 s; the fix came about 0.5 s before that and started it.
+    # The fix came within tick 2's window (it opens at tick 1's deadline): tick 2 started on it,
+    # after it and before its own deadline (t0 + 2 s) instead of at it; tick 3 is back on the grid.
     assert stats.triggered_ticks == 1 and stats.ticks == 4
-    assert starts[2] < t0 + 0.95
-    assert starts[3] >= t0 + 1.5  # and tick 3 is back on the grid
+    assert put_at[0] <= starts[2] < t0 + 2.0
+    assert starts[3] >= t0 + 3.0
 
 
 def _sensor_loop(arrivals, ticks, window_s=0.01, gather_s=0.001):
