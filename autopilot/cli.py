@@ -111,6 +111,37 @@ def _run_daemon(args) -> int:
     return run_service(args, lambda cfg: Daemon(cfg, guidance=args.guidance))
 
 
+def _run_router(args) -> int:
+    from autopilot.fleet.router import Router
+    from autopilot.runtime.process import run_service
+
+    return run_service(args, Router)
+
+
+def _fleet(args) -> int:
+    if args.action == "acl":
+        from autopilot.fleet.acl import acl_text
+
+        if not args.vessel:
+            print("error: fleet acl needs at least one --vessel ID", file=sys.stderr)
+            return 2
+        text = acl_text(args.vessel, args.shore_user)
+        if args.out:
+            Path(args.out).write_text(text)
+            print(f"access control for {', '.join(args.vessel)} and shore user {args.shore_user!r}: {args.out}")
+        else:
+            sys.stdout.write(text)
+        return 0
+    if args.action == "status":
+        from autopilot.offline.fleet_status import run_status
+
+        return run_status(load_config(args.config, overrides=args.overrides), once=args.once, period_s=args.period)
+    from autopilot.offline.fleet import run_fleet
+
+    return run_fleet(args.vessels, args.duration or 60.0, args.out or Path("out/fleet"), args.config, args.overrides,
+                     gcs_port=args.gcs_port)
+
+
 def _run_demo(args) -> int:
     from autopilot.offline.demo import run_demo
 
@@ -170,6 +201,33 @@ def _mission(args) -> int:
     return 0
 
 
+def _log(args) -> int:
+    from autopilot.offline import logtools
+
+    if args.log_command == "list":
+        from autopilot.flightlog.recorder import log_folder
+
+        print(logtools.list_logs(args.dir or log_folder(load_config(args.config, overrides=args.overrides))))
+        return 0
+    try:
+        log = logtools.load(args.file)
+    except logtools.CorruptLog as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 2
+    if args.log_command == "summary":
+        s = logtools.summary(log)
+        print(logtools.format_summary(s))
+        if args.json:
+            write_json(args.json, s)
+    elif args.log_command == "plot":
+        for path in logtools.plot(log, args.out):
+            print(f"plot: {path}")
+    else:
+        paths = logtools.export_csv(log, args.csv)
+        print(f"{len(paths)} CSV files in {args.csv}: {', '.join(p.name for p in paths)}")
+    return 0
+
+
 def _soak(args) -> int:
     from autopilot.offline.soak import run_soak
 
@@ -223,6 +281,30 @@ def build_parser() -> argparse.ArgumentParser:
     _add_config_arguments(run)
     run.set_defaults(handler=_run_daemon)
 
+    router = commands.add_parser("router", help="a Zenoh router for a fleet: vessels and a shore station are its "
+                                 "clients (listen endpoints, TLS, users and access control from [router])")
+    router.add_argument("--duration", type=float, help="stop after this many seconds (default: run until signalled)")
+    router.add_argument("--report", type=Path, help="write its clients and refusals as JSON here on exit")
+    router.add_argument("--log-level", default="INFO", choices=("DEBUG", "INFO", "WARNING", "ERROR"))
+    _add_config_arguments(router)
+    router.set_defaults(handler=_run_router)
+
+    fleet = commands.add_parser("fleet", help="several vessels over a router: run N (each a simulator and a daemon "
+                                "with its own mission), show the live ones (status), or write an access control file (acl)")
+    fleet.add_argument("action", nargs="?", choices=("run", "status", "acl"), default="run")
+    fleet.add_argument("--vessels", type=int, default=2, help="run: how many vessels (default 2)")
+    fleet.add_argument("--duration", type=float, help="run: seconds of missions (default 60)")
+    fleet.add_argument("--out", type=Path, help="run: where fleet.json and the figure go (default out/fleet); "
+                       "acl: the file to write (default: stdout)")
+    fleet.add_argument("--gcs-port", type=int, default=14550, help="run: every daemon also sends to "
+                       "udp 127.0.0.1:PORT, where a ground station sees the whole fleet (default 14550)")
+    fleet.add_argument("--vessel", action="append", default=[], metavar="ID", help="acl: a vessel id (repeatable)")
+    fleet.add_argument("--shore-user", default="shore", help="acl: the shore station's user name")
+    fleet.add_argument("--once", action="store_true", help="status: print once and exit")
+    fleet.add_argument("--period", type=float, default=1.0, help="status: seconds between refreshes")
+    _add_config_arguments(fleet)
+    fleet.set_defaults(handler=_fleet)
+
     demo = commands.add_parser("demo", help="hardware-in-the-loop on this machine: simulator and daemon as "
                                "separate processes run Experiment I's circle")
     demo.add_argument("--duration", type=float, default=120.0, help="seconds of circle (default 120)")
@@ -251,6 +333,24 @@ def build_parser() -> argparse.ArgumentParser:
         if name == "upload":
             sub.add_argument("--start", action="store_true", help="then arm and switch to AUTO")
         sub.set_defaults(handler=_mission)
+
+    flightlog = commands.add_parser("log", help="the flight logs (DataFlash .bin): list, summarise, plot, export")
+    log_commands = flightlog.add_subparsers(dest="log_command", required=True)
+    log_list = log_commands.add_parser("list", help="the logs in the state dir (storage.state_dir/logs)")
+    log_list.add_argument("--dir", type=Path, help="another folder of logs (e.g. downloaded ones)")
+    _add_config_arguments(log_list)
+    log_summary = log_commands.add_parser("summary", help="duration, modes, faults, errors, tracking error")
+    log_summary.add_argument("file", type=Path)
+    log_summary.add_argument("--json", type=Path, help="write the summary as JSON here too")
+    log_plot = log_commands.add_parser("plot", help="the demo's four panels from the log, and the innovations")
+    log_plot.add_argument("file", type=Path)
+    log_plot.add_argument("--out", type=Path, required=True, help="folder for tracking.png and innovations.png")
+    log_export = log_commands.add_parser("export", help="one CSV per record type")
+    log_export.add_argument("file", type=Path)
+    log_export.add_argument("--csv", type=Path, required=True, help="folder for the CSV files")
+    for sub in (log_list, log_summary, log_plot, log_export):
+        sub.set_defaults(handler=_log)
+
 
     soak = commands.add_parser("soak", help="the real daemon in-process for simulated days of missions, with "
                                "faults thrown at it; invariants checked every tick")

@@ -21,7 +21,7 @@ from autopilot.runtime.loop import FixedRateLoop, Task, divisor_rate
 from drivers.can_bus import open_bus
 from autopilot.messages import HeadingSample, PositionFix
 from drivers.sensor_link import Publisher, YawRateSample
-from drivers.zenoh_session import open_session
+from drivers.zenoh_session import link_session
 from simulator.battery import Battery
 from simulator.can_sensors import open_can_sensor_nodes
 from simulator.esc import EscBank
@@ -44,7 +44,7 @@ class Simulator:
         sc = cfg.simulator
         self.battery = Battery(sc.battery_capacity_ah, sc.battery_full_v, sc.battery_empty_v, sc.battery_resistance_ohm)
         self._battery_t_s: float | None = None
-        self.session = open_session(listen=[cfg.link.sensor_endpoint])
+        self.session = link_session(cfg.link, listen=[cfg.link.sensor_endpoint])
         self.publisher = Publisher(self.session, cfg.link.vessel_id)
         self._binary = cfg.simulator.sensor_payload == "binary"
         self.bus = open_bus(cfg.can, role="simulator")
