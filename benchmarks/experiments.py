@@ -115,7 +115,7 @@ def run(ctx: Context) -> list[Figure]:
                "m", "its steady mean position error (README: 0.075 m)",
                "" if RIVER_S[mode] is None else "not a full voyage in this mode"),
         Figure("circle_realtime_factor_robust", robust_circle.summary["realtime_factor"], "x",
-               f"the same circle with the robust controller (the daemon's default), one run"),
+               "the same circle with the robust controller (the daemon's default), one run"),
         Figure("river_wall_s_robust", robust_river.summary["wall_time_s"] * full_river_s / river_sim_s, "s",
                "the river voyage with the robust controller (the daemon's default; ideal plant, kalman_input)",
                river_note),

@@ -22,7 +22,6 @@ import json
 import secrets
 import subprocess
 import sys
-import threading
 import time
 
 import zenoh

@@ -71,7 +71,7 @@ def main(argv=None) -> int:
     sent, i = 0, 0
     start = time.monotonic()
     next_t = start
-    while (now := time.monotonic()) - start < seconds:
+    while time.monotonic() - start < seconds:
         for _ in range(per_batch):
             try:
                 socks[i % ports].sendto(pool[i], address)

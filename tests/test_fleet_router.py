@@ -8,7 +8,6 @@ import subprocess
 import types
 
 import pytest
-import zenoh
 
 from autopilot.fleet.acl import fleet_acl
 from autopilot.fleet.router import parse_denial, parse_identity
