@@ -23,7 +23,8 @@ log = logging.getLogger("simulator")
 class PtyWire:
     """A pseudo-terminal whose slave end is linked at `link_path`, where the daemon opens it as a
     serial port. Writes never block: with nobody reading, the terminal's buffer fills and what
-    does not fit is dropped and counted, as bytes on an unread serial line are lost."""
+    does not fit is dropped and counted, as bytes on an unread serial line are lost (whole frames:
+    see write)."""
 
     def __init__(self, link_path: str):
         self.master_fd, self._slave_fd = os.openpty()  # the slave stays open: no EIO while the reader is away
@@ -35,18 +36,36 @@ class PtyWire:
             self.link_path.unlink()
         self.link_path.symlink_to(self.slave_path)
         self.bytes_tx = self.bytes_dropped = 0
+        self._rest = b""  # the part of a frame the terminal had no room for
         log.info("sensors on pseudo-terminal %s (linked at %s)", self.slave_path, self.link_path)
 
     def describe(self) -> dict:
         return {"kind": "pty", "slave_path": self.slave_path, "link": str(self.link_path)}
 
     def write(self, data: bytes) -> None:
+        # Never cut a frame: a full terminal buffer takes part of one, and a reader arriving
+        # later would see it truncated (a bad checksum that is the bench's, not the wire's).
+        # The rest goes first on the next write; new frames are dropped whole meanwhile.
+        if self._rest:
+            self._rest = self._rest[self._send(self._rest):]
+            if self._rest:
+                self.bytes_dropped += len(data)
+                return
+        sent = self._send(data)
+        if 0 < sent < len(data):
+            self._rest = data[sent:]
+        elif sent == 0:
+            self.bytes_dropped += len(data)
+
+    def _send(self, data: bytes) -> int:
         try:
-            self.bytes_tx += os.write(self.master_fd, data)
+            sent = os.write(self.master_fd, data)
         except OSError as exc:
             if exc.errno not in (errno.EAGAIN, errno.EIO):
                 raise
-            self.bytes_dropped += len(data)
+            return 0
+        self.bytes_tx += sent
+        return sent
 
     def close(self) -> None:
         for fd in (self.master_fd, self._slave_fd):

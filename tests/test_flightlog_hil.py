@@ -58,6 +58,11 @@ def logged_vessel(tmp_path_factory):
     client = rig.client(0)
     try:
         client.arm_when_ready(START_TIMEOUT_S)
+        # The set must come after the arming's tick: a change before it is in the new file's
+        # header, not a PARM record of its own (the ack of the arm comes before its tick).
+        flag = mv.MAV_MODE_FLAG_SAFETY_ARMED
+        assert client.recv({"HEARTBEAT"}, 10.0, lambda m: bool(m.base_mode & flag)) is not None
+        wait_until(lambda: (folder / "00000001.BIN").exists(), what="log 1")
         client._send("param_set", param_id=b"PID_KD", param_value=1.5, param_type=mv.MAV_PARAM_TYPE_REAL32)
         assert client.recv({"PARAM_VALUE"}, 10.0, lambda m: m.param_id == "PID_KD") is not None
         wait_until(lambda: (folder / "00000001.BIN").exists() and (folder / "00000001.BIN").stat().st_size > 60_000,
