@@ -17,7 +17,7 @@ TIERS = ("hil", "scenario", "vm")
 
 def pytest_collection_modifyitems(items):
     for item in items:
-        if "vm" in item.path.parent.parts[-1:]:  # tests/vm/: run inside the VM by test_socketcan_vm
+        if item.path.parent.name == "vm":  # tests/vm/: run inside the VM by test_socketcan_vm
             item.add_marker(pytest.mark.vm)
         if not any(item.get_closest_marker(tier) for tier in TIERS):
             item.add_marker(pytest.mark.unit)

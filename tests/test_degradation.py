@@ -11,7 +11,7 @@ from autopilot.config import load_config
 from autopilot.controllers import make_controller
 from autopilot.offline.experiments.path_metrics import PathMetrics, PathProjector
 from autopilot.offline.experiments.scenarios import REPO_CONFIGS
-from autopilot.guidance.governor import GovernedGuidance, GovernorSettings, PathSpeedGovernor
+from autopilot.guidance.governor import GovernorSettings, PathSpeedGovernor
 from autopilot.guidance.legs import Arc
 from autopilot.messages import NavState, Reference
 
@@ -77,13 +77,17 @@ def test_back_calculation_tracks_the_bias_only_slowly_beyond_capacity_and_exactl
     assert after[-1][1] == pytest.approx((-0.001, 0.0, 0.0))
 
 
+def governed(guidance, g: PathSpeedGovernor, t_s: float):
+    """The reference on the governor's path time, as the navigator composes it for every mode."""
+    return g.scale(guidance.reference(g.path_time(t_s)), t_s)
+
+
 def test_governor_is_exact_while_never_beyond_capacity():
     g = PathSpeedGovernor()
     circle = Arc.circle(10.0, 0.2)
-    governed = GovernedGuidance(circle, g)
     for i in range(1000):
         t = i * 0.01
-        a, b = governed.reference(t), circle.reference(t)
+        a, b = governed(circle, g, t), circle.reference(t)
         assert a.eta_d.tolist() == b.eta_d.tolist() and a.eta_d_dot.tolist() == b.eta_d_dot.tolist()
         g.note_capacity(False, 0.01)
     assert g.lag_s == 0.0 and g.active_ticks == 0
@@ -92,23 +96,23 @@ def test_governor_is_exact_while_never_beyond_capacity():
 def test_governor_slows_to_a_stop_beyond_capacity_and_recovers():
     settings = GovernorSettings(slow_down_s=4.0, recover_s=20.0)
     g = PathSpeedGovernor(settings)
-    governed = GovernedGuidance(Arc.circle(10.0, 0.2), g)
+    circle = Arc.circle(10.0, 0.2)
     t, dt = 0.0, 0.05
     taus = []
     for _ in range(int(30 / dt)):  # 30 s beyond capacity
         taus.append(g.path_time(t))
-        governed.reference(t)
+        governed(circle, g, t)
         g.note_capacity(True, dt)
         t += dt
     assert g.speed_ratio == 0.0
     assert taus[-1] == pytest.approx(2.0, abs=0.06)  # the area under the 4 s ramp from 1 to 0
-    assert np.all(governed.reference(t).eta_d_dot == 0.0)  # stopped on the path, not off it
+    assert np.all(governed(circle, g, t).eta_d_dot == 0.0)  # stopped on the path, not off it
     for _ in range(int(25 / dt)):  # capacity back: 20 s to full speed
-        governed.reference(t)
+        governed(circle, g, t)
         g.note_capacity(False, dt)
         t += dt
     assert g.speed_ratio == 1.0
-    ref = governed.reference(t)
+    ref = governed(circle, g, t)
     assert math.hypot(*ref.eta_d_dot[:2]) == pytest.approx(0.2)
     assert math.hypot(ref.eta_d[0], ref.eta_d[1]) == pytest.approx(10.0)  # still on the circle
 

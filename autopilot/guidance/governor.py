@@ -83,26 +83,6 @@ class PathSpeedGovernor:
                          heading_free=ref.heading_free)
 
 
-class GovernedGuidance:
-    """Any time-parametrised guidance (reference(t), optionally observe(nav, t)) on the
-    governor's path time. The pipeline calls on_control(out, dt_s) after each control step."""
-
-    def __init__(self, guidance, governor: PathSpeedGovernor):
-        self.guidance = guidance
-        self.governor = governor
-        self._observe = getattr(guidance, "observe", None)
-
-    def observe(self, nav, t_s: float) -> None:
-        if self._observe is not None:
-            self._observe(nav, self.governor.path_time(t_s))
-
-    def reference(self, t_s: float) -> Reference:
-        return self.governor.scale(self.guidance.reference(self.governor.path_time(t_s)), t_s)
-
-    def on_control(self, out, dt_s: float) -> None:
-        self.governor.note_capacity(out.beyond_capacity, dt_s)
-
-
 def make_governor(cfg) -> PathSpeedGovernor | None:
     """The governor `cfg.governor` describes, or None when it is off."""
     g = cfg.governor
@@ -111,4 +91,4 @@ def make_governor(cfg) -> PathSpeedGovernor | None:
     return PathSpeedGovernor(GovernorSettings(g.slow_down_s, g.recover_s, g.min_speed_ratio))
 
 
-__all__ = ["GovernedGuidance", "GovernorSettings", "PathSpeedGovernor", "make_governor"]
+__all__ = ["GovernorSettings", "PathSpeedGovernor", "make_governor"]
