@@ -228,6 +228,21 @@ def _log(args) -> int:
     return 0
 
 
+def _replay(args) -> int:
+    from autopilot.offline import logtools
+    from autopilot.offline.replay import ReplayError, format_result, replay
+
+    try:
+        result = replay(args.file, args.config, args.overrides, args.plot)
+    except (logtools.CorruptLog, ReplayError, OSError) as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 2
+    print(format_result(result))
+    if args.json:
+        write_json(args.json, result)
+    return 0
+
+
 def _soak(args) -> int:
     from autopilot.offline.soak import run_soak
 
@@ -351,6 +366,16 @@ def build_parser() -> argparse.ArgumentParser:
     for sub in (log_list, log_summary, log_plot, log_export):
         sub.set_defaults(handler=_log)
 
+
+    replay = commands.add_parser("replay", help="run a flight log back through a fresh daemon and compare its "
+                                 "commands with the logged ones (--set: what a change would have commanded)")
+    replay.add_argument("file", type=Path, help="the log (.bin)")
+    replay.add_argument("--config", type=Path, help="replay with this vessel file instead of the log's configuration")
+    replay.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
+                        help="change one config key over the log's (repeatable), e.g. --set robust.k_v=0.5")
+    replay.add_argument("--json", type=Path, help="write the comparison here (max_command_diff_rps, ticks_compared)")
+    replay.add_argument("--plot", type=Path, metavar="DIR", help="write DIR/replay.png: both runs")
+    replay.set_defaults(handler=_replay)
 
     soak = commands.add_parser("soak", help="the real daemon in-process for simulated days of missions, with "
                                "faults thrown at it; invariants checked every tick")

@@ -54,6 +54,17 @@ def _param_value(cfg, p) -> float:
     return float(value)
 
 
+def cfg_chunks(text: str, size: int = 64) -> list[str]:
+    """Pieces of at most `size` UTF-8 bytes, never splitting a character."""
+    chunks, piece = [], ""
+    for ch in text:
+        if len((piece + ch).encode("utf-8")) > size:
+            chunks.append(piece)
+            piece = ""
+        piece += ch
+    return [*chunks, piece]
+
+
 class _Tap:
     """The daemon's event inbox, seen by the log on its way: STATUSTEXT and items reached."""
 
@@ -69,8 +80,12 @@ class _Tap:
 
 
 class FlightRecorder:
-    def __init__(self, cfg, clock, boot_t_s: float, say: Callable[[int, str], None] = lambda sev, text: None):
+    def __init__(self, cfg, clock, boot_t_s: float, say: Callable[[int, str], None] = lambda sev, text: None, *,
+                 mission: Callable[[], list] = list, frame=None, guidance: str = ""):
+        """mission: the mission in use now; frame: the local frame (its origin); guidance: the start
+        guidance. Each file starts with them, so a replay starts where the file does."""
         self.cfg, self.clock, self.boot_t_s, self._say = cfg, clock, boot_t_s, say
+        self._mission, self._frame, self._guidance = mission, frame, guidance
         self.when = cfg.log.when
         self.store = LogStore(log_folder(cfg))
         self.writer: LogWriter | None = None
@@ -96,6 +111,11 @@ class FlightRecorder:
         self._rejected_seen = 0
         self._esc_seen: list = []  # each ESC mailbox's put count last logged
         self._accepted_seen = {"position": 0, "heading": 0}
+        self._sample_seen = {"position": None, "heading": None}  # the last sample object logged
+        self._rejected_counts: dict = {}  # per sensor and reason, the counts last logged
+        self._battery_seen = None  # arrival time of the last BatteryInfo logged
+        self._can_errors_seen = 0
+        self._origin_seen = None
         if self.when == "always":
             self._open(clock.now_s())
 
@@ -133,10 +153,16 @@ class FlightRecorder:
     def _start_records(self, now_s: float) -> None:
         us = self._us(now_s)
         c = self.cfg
-        self.write_text(r.SRC, us, c.gnss.source, c.heading.source, c.controller.type, c.estimator.type)
+        self.write_text(r.SRC, us, c.gnss.source, c.heading.source, c.controller.type, c.estimator.type,
+                        self._guidance)
         for info in iter_params():
-            self.write_text(r.CFG, us, info.key, repr(get_value(c, info.key)))
+            self._cfg(us, info.key, get_value(c, info.key))
         self.params(now_s, c, everything=True)
+        items = list(self._mission())  # the stored mission in use, as ArduPilot writes CMD at a log's start
+        for item in items:
+            self._cmd(us, len(items), item)
+        self._origin_seen = None
+        self._note_origin(us)
 
     def close(self) -> None:
         """End the current file and the writer thread (at the daemon's stop)."""
@@ -227,8 +253,25 @@ class FlightRecorder:
         if kind == "NewMission":
             n = len(req.items)
             for item in req.items:
-                self.write(r.CMD, us, n, item.seq, item.command, item.param1, item.param2, item.param3, item.param4,
-                           item.x, item.y, item.z, item.frame)
+                self._cmd(us, n, item)
+        elif kind == "NewConfig":  # the value exactly (PARM's is a float32)
+            self._cfg(us, req.key, get_value(req.cfg, req.key))
+
+    def _cfg(self, us: int, key: str, value) -> None:
+        """CFG: the value's repr, exact; one longer than a record's text goes on in the next CFG
+        records of the same key (a reader joins them)."""
+        for chunk in cfg_chunks(repr(value)):
+            self.write_text(r.CFG, us, key, chunk)
+
+    def _cmd(self, us: int, n: int, item) -> None:
+        self.write(r.CMD, us, n, item.seq, item.command, item.param1, item.param2, item.param3, item.param4,
+                   item.x, item.y, item.z, item.frame)
+
+    def _note_origin(self, us: int) -> None:
+        frame = self._frame
+        if frame is not None and (frame.lat0_deg, frame.lon0_deg) != self._origin_seen:
+            self._origin_seen = (frame.lat0_deg, frame.lon0_deg)
+            self.write(r.ORGN, us, *self._origin_seen)
 
     # -- samples ------------------------------------------------------------------------------
     @_never_raises
@@ -242,6 +285,7 @@ class FlightRecorder:
         innovation = channel.innovation
         ix, iy = innovation if len(innovation) == 2 else (NAN, NAN)
         us = int((arrival_s - self.boot_t_s) * 1e6) if arrival_s == arrival_s else 0  # (NaN: not known)
+        self._sample_seen["position"] = fix
         self._batch.append((r.SPOS, (us, fix.t_s, arrival_s, fix.x_n_m, fix.y_e_m, fix.std_m, fix.fix_type,
                                      max(-128, min(127, fix.satellites)), used, ix, iy, channel.test_ratio)))
 
@@ -253,6 +297,7 @@ class FlightRecorder:
         used = accepted != self._accepted_seen["heading"]
         self._accepted_seen["heading"] = accepted
         us = int((arrival_s - self.boot_t_s) * 1e6) if arrival_s == arrival_s else 0
+        self._sample_seen["heading"] = sample
         self._batch.append((r.SHDG, (us, sample.t_s, arrival_s, sample.psi_rad, sample.std_rad, used,
                                      channel.innovation[0], channel.test_ratio)))
 
@@ -273,11 +318,14 @@ class FlightRecorder:
     # -- the tick -----------------------------------------------------------------------------
     @_never_raises
     def tick(self, now_s: float, late_s: float, started_s: float, state: str, armed: bool, mode, beyond: bool,
-             nav, ref, n_rps, controller, intake, esc_mailboxes, faults, gcs_heard_s=None, mode_log=None) -> None:
+             nav, ref, n_rps, controller, intake, escs, faults, gcs_heard_s=None, mode_log=None, *, samples=None,
+             battery=None, driver=None) -> None:
         """The control tick's records: what it believed, wanted and sent, and what came in.
-        Queued at once (one lock a tick). mode_log: the commander's arm, disarm and mode changes
-        ({"t_s", "mode", "armed", "why"}); the new ones become ARM and MODE records (and, with
-        log.when = armed, start and end files)."""
+        Queued at once (one lock a tick). escs: each ESC's (esc.Status, arrival) as the tick read
+        them; samples: the sensors' (sample, arrival) as it read them; battery: the monitor's
+        (BatteryInfo, arrival); driver: its failed sends. mode_log: the commander's arm, disarm and
+        mode changes ({"t_s", "mode", "armed", "why"}); the new ones become ARM and MODE records
+        (and, with log.when = armed, start and end files)."""
         if mode_log:
             self._mode_changes(mode_log)
         early, self._early = self._early, []
@@ -295,21 +343,30 @@ class FlightRecorder:
                 reason = fault["reason"]
                 add(r.FLT.pack_text(us, int(reason in FAILSAFE_REASONS), reason))
             self._faults_seen = len(faults)
+        if samples is not None:  # what the tick read but did not feed (a restart's samples, a fault's)
+            self._unfed(samples, add)
         total = intake.rejections_total
         if total != self._rejected_seen:
-            sensor, reason = intake.last_rejection
-            add(r.REJ.pack_text(us, sensor, reason, total - self._rejected_seen))
+            self._rejections(us, intake, add)
             self._rejected_seen = total
         seen = self._esc_seen
-        if len(seen) != len(esc_mailboxes):
-            seen[:] = [0] * len(esc_mailboxes)
-        for i, mailbox in enumerate(esc_mailboxes):
-            if mailbox.count != seen[i]:
-                seen[i] = mailbox.count
-                status, t_s = mailbox.get()
-                if status is not None:
-                    add((r.ESC, (round((t_s - self.boot_t_s) * 1e6), i, status.rpm, status.voltage_v,
-                                 status.current_a, status.temperature_k - 273.15, t_s)))
+        if len(seen) != len(escs):
+            seen[:] = [None] * len(escs)
+        for i, (status, t_s) in enumerate(escs):
+            if t_s != seen[i] and status is not None:
+                seen[i] = t_s
+                add((r.ESC, (round((t_s - self.boot_t_s) * 1e6), i, status.rpm, status.voltage_v,
+                             status.current_a, status.temperature_k - 273.15, t_s)))
+        if battery is not None and battery[1] != self._battery_seen and battery[0] is not None:
+            info, t_s = battery
+            self._battery_seen = t_s
+            add((r.BAT, (round((t_s - self.boot_t_s) * 1e6), info.voltage_v, info.current_a,
+                         info.temperature_k - 273.15, info.state_of_charge_pct, t_s)))
+        if driver is not None and driver.send_errors != self._can_errors_seen:
+            self._can_errors_seen = driver.send_errors
+            add(r.CANF.pack_text(us, now_s, driver.send_errors, driver.last_error))
+        if self._frame is not None and (self._frame.lat0_deg, self._frame.lon0_deg) != self._origin_seen:
+            self._note_origin(us)
         # (MessageType, values) pairs: the writer thread packs them, off this thread's time.
         if nav is not None:
             bias = nav.accel_bias_ned
@@ -331,6 +388,29 @@ class FlightRecorder:
         if self._closing:
             self._closing = self.active = False
             self.writer.close_file()
+
+    def _unfed(self, samples, add) -> None:
+        for sensor, kind in (("position", r.SPOS), ("heading", r.SHDG)):
+            sample, arrival_s = samples[sensor]
+            if sample is None or sample is self._sample_seen[sensor]:
+                continue
+            self._sample_seen[sensor] = sample
+            us = round((arrival_s - self.boot_t_s) * 1e6)
+            if kind is r.SPOS:
+                add((kind, (us, sample.t_s, arrival_s, sample.x_n_m, sample.y_e_m, sample.std_m,
+                             sample.fix_type, max(-128, min(127, sample.satellites)), 2, NAN, NAN, NAN)))
+            else:
+                add((kind, (us, sample.t_s, arrival_s, sample.psi_rad, sample.std_rad, 2, NAN, NAN)))
+
+    def _rejections(self, us: int, intake, add) -> None:
+        """REJ per sensor and reason refused since the last tick (rare: only then is this read)."""
+        for sensor, kinds in intake.rejected.items():
+            seen = self._rejected_counts.setdefault(sensor, {})
+            latest = intake.latest_rejection.get(sensor)
+            for reason, n in list(kinds.items()):
+                if n != seen.get(reason, 0):
+                    add(r.REJ.pack_text(us, sensor, reason, n - seen.get(reason, 0), int(reason == latest)))
+                    seen[reason] = n
 
     def _mode_changes(self, mode_log) -> None:
         last, new = self._mode_seen, []

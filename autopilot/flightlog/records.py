@@ -28,27 +28,39 @@ EST = message(41, "EST", f"{T},X:f:m,Y:f:m,Psi:f:r,U:f:n,V:f:n,R:f:E,BX:f:o,BY:f
               "(local frame; NaN: the estimator has none)")
 REF = message(42, "REF", f"{T},X:f:m,Y:f:m,Psi:f:r,VX:f:n,VY:f:n,VPsi:f:E",
               "the reference pose eta_d and its rate, each tick the mode has one")
-SPOS = message(45, "SPOS", f"{T},T:d:s,Arr:d:s,X:d:m,Y:d:m,Std:f:m,Fix:B,NSat:b,Used:B,IX:f:m,IY:f:m,TR:f",
-               "a position sample offered to the estimator: its stamp, arrival, value, quality, whether the "
-               "gate used it, its innovation and test ratio")
-SHDG = message(46, "SHDG", f"{T},T:d:s,Arr:d:s,Psi:d:r,Std:f:r,Used:B,IP:f:r,TR:f",
+SPOS = message(45, "SPOS", f"{T},T:d:s,Arr:d:s,X:d:m,Y:d:m,Std:d:m,Fix:B,NSat:b,Used:B,IX:f:m,IY:f:m,TR:f",
+               "a position sample the control task read: its stamp, arrival, value, quality, whether the "
+               "gate used it (Used 2: in the mailbox, not fed: a restart's sample or a tick that did not "
+               "estimate), its innovation and test ratio")
+SHDG = message(46, "SHDG", f"{T},T:d:s,Arr:d:s,Psi:d:r,Std:d:r,Used:B,IP:f:r,TR:f",
                "a heading sample offered to the estimator (as SPOS)")
-REJ = message(47, "REJ", f"{T},Sens:N,Why:N,N:I", "samples the front end refused before the estimator: the last "
-              "one's sensor and reason, and how many since the last REJ (at most one REJ a tick)")
+REJ = message(47, "REJ", f"{T},Sens:N,Why:N,N:I,Last:B", "samples the front end refused before the estimator: per "
+              "sensor and reason, how many since the last REJ, and whether that sensor's newest sample at the "
+              "tick was one of them (Last 1: the fault's name)")
 ESC = message(48, "ESC", f"{T},Instance:B:#,RPM:f:q,Volt:f:v,Curr:f:A,Temp:f:O,Arr:d:s",
               "an esc.Status believed, per ESC, with its arrival time")
 REQ = message(50, "REQ", f"{T},T:d:s,Kind:N,A:d,B:d,C:d,Text:Z",
               "a ground-station request as the control task applied it (Arm: A armed, B forced; SetMode: A mode; "
               "SetMissionCurrent: A seq; GuidedTarget: A, B, C = x, y, psi; ChangeSpeed: A m/s; ManualSticks: "
-              "A, B, C = surge, sway, yaw, Text its stamp; NewMission: A items, then CMD; NewConfig: Text key)")
+              "A, B, C = surge, sway, yaw, Text its stamp; NewMission: A items, then CMD; NewConfig: Text key, "
+              "then its new value as CFG)")
 CMD = message(51, "CMD", f"{T},CTot:H,CNum:H,CId:H,Prm1:f,Prm2:f,Prm3:f,Prm4:f,X:i,Y:i,Z:f,Frame:B",
-              "a mission item of a new mission (MAVLink fields; X, Y as sent: 1e-7 deg or 1e-4 m)")
+              "a mission item of a new mission, or of the stored one at the log's start (MAVLink fields; X, Y "
+              "as sent: 1e-7 deg or 1e-4 m)")
 DSF = message(52, "DSF", f"{T},Dp:I,Blk:H,Bytes:I,FMn:I,FMx:I,FAv:I",
               "the log's own health each second: records dropped so far, bytes written, the queue's free "
               "space (min, max, mean, bytes) since the last DSF")
-SRC = message(53, "SRC", f"{T},Pos:N,Hdg:N,Ctrl:N,Est:N", "where the samples come from and what runs on them")
+SRC = message(53, "SRC", f"{T},Pos:N,Hdg:N,Ctrl:N,Est:N,Gd:N", "where the samples come from and what runs on "
+              "them, and the guidance the daemon started with (autopilot run --guidance)")
+BAT = message(54, "BAT", f"{T},Volt:d:v,Curr:d:A,Temp:f:O,RemPct:B,Arr:d:s",
+              "a battery monitor's BatteryInfo the control task saw, with its arrival time")
+CANF = message(55, "CANF", f"{T},T:d:s,N:I,Err:Z", "the thrusters' CAN send failed in this tick: the failed sends "
+               "so far and the bus's error")
+ORGN = message(56, "ORGN", f"{T},Lat:d,Lng:d", "the local frame's origin (deg): at the log's start and when the "
+               "first fix moves it (gnss.origin = first_fix)")
 
-FIXED = (PARM, MSG, MODE, ARM, FLT, MISR, CFG, TICK, EST, REF, SPOS, SHDG, REJ, ESC, REQ, CMD, DSF, SRC)
+FIXED = (PARM, MSG, MODE, ARM, FLT, MISR, CFG, TICK, EST, REF, SPOS, SHDG, REJ, ESC, REQ, CMD, DSF, SRC, BAT, CANF,
+         ORGN)
 
 STATES = {"waiting": 0, "active": 1, "fault": 2}
 MODE_REASONS = {"unknown": 0, "ground station": 1, "autopilot.guidance": 2, "GCS failsafe": 3, "battery failsafe": 4}

@@ -45,6 +45,7 @@ class Log:
     path: Path
     tables: dict[str, Table]
     truncated_at: int | None = None  # offset of a last record cut short
+    sequence: list = field(default_factory=list)  # every record as (type name, values), in file order
 
     def get(self, name: str) -> Table:
         return self.tables.get(name) or Table(name, [], [])
@@ -62,10 +63,11 @@ def read_log(path) -> Log:
     units_of: dict[int, tuple[str, str]] = {}
     unit_names: dict[str, str] = {}
     mults: dict[str, float] = {}
+    sequence: list = []
     ofs, n = 0, len(data)
     while ofs < n:
         if n - ofs < 3:
-            return _log(path, tables, formats, units_of, unit_names, mults, ofs)
+            return _log(path, tables, formats, units_of, unit_names, mults, ofs, sequence)
         if data[ofs:ofs + 2] != HEAD:
             raise CorruptLog(path, ofs, f"no record header (0xA3 0x95) but {data[ofs:ofs + 2].hex()}")
         kind = data[ofs + 2]
@@ -74,7 +76,7 @@ def read_log(path) -> Log:
         name, s, columns = formats[kind]
         end = ofs + 3 + s.size
         if end > n:
-            return _log(path, tables, formats, units_of, unit_names, mults, ofs)
+            return _log(path, tables, formats, units_of, unit_names, mults, ofs, sequence)
         values = tuple(_text(v) for v in s.unpack_from(data, ofs + 3))
         if kind == FMT_TYPE:
             type_id, length, t_name, t_format, t_columns = values
@@ -92,21 +94,22 @@ def read_log(path) -> Log:
         elif name == "FMTU":
             units_of[values[1]] = (values[2], values[3])
         tables.setdefault(name, Table(name, columns, [])).rows.append(values)
+        sequence.append((name, values))
         ofs = end
-    return _log(path, tables, formats, units_of, unit_names, mults, None)
+    return _log(path, tables, formats, units_of, unit_names, mults, None, sequence)
 
 
 def _unit(unit: str, mult: float | None) -> str:
     return unit if not unit or mult in (None, 0.0, 1.0) else f"{mult:g} {unit}"
 
 
-def _log(path, tables, formats, units_of, unit_names, mults, truncated_at) -> Log:
+def _log(path, tables, formats, units_of, unit_names, mults, truncated_at, sequence) -> Log:
     for type_id, (name, _s, columns) in formats.items():
         if name in tables:
             ids, mult_ids = units_of.get(type_id, ("", ""))
             tables[name].units = [_unit(unit_names.get(ids[i], ""), mults.get(mult_ids[i:i + 1])) if i < len(ids)
                                   else "" for i in range(len(columns))]
-    return Log(path, tables, truncated_at)
+    return Log(path, tables, truncated_at, sequence)
 
 
 def load(path) -> Log:
@@ -188,14 +191,43 @@ def format_summary(s: dict) -> str:
 
 def _config(log: Log) -> dict:
     """The configuration the log starts with (CFG records: key, repr of the value)."""
+    return {key: literal_value(text) for key, text in cfg_values(log.get("CFG").rows)}
+
+
+def literal_value(text: str):
+    """A CFG value back from its repr: Python literals, and inf and nan as repr writes floats
+    (ast.literal_eval refuses those names); any other text stays text."""
     import ast
 
-    out = {}
-    for row in log.get("CFG").rows:
-        try:
-            out[row[1]] = ast.literal_eval(row[2])
-        except (ValueError, SyntaxError):
-            out[row[1]] = row[2]
+    def value(node):
+        if isinstance(node, ast.Constant):
+            return node.value
+        if isinstance(node, ast.Name) and node.id in ("inf", "nan"):
+            return float(node.id)
+        if isinstance(node, ast.UnaryOp) and isinstance(node.op, (ast.USub, ast.UAdd)):
+            operand = value(node.operand)
+            return -operand if isinstance(node.op, ast.USub) else +operand
+        if isinstance(node, (ast.Tuple, ast.List)):
+            items = [value(e) for e in node.elts]
+            return tuple(items) if isinstance(node, ast.Tuple) else items
+        if isinstance(node, ast.Dict):
+            return {value(k): value(x) for k, x in zip(node.keys, node.values)}
+        raise ValueError(type(node).__name__)
+
+    try:
+        return value(ast.parse(text, mode="eval").body)
+    except (SyntaxError, ValueError, TypeError):
+        return text
+
+
+def cfg_values(rows) -> list[tuple[str, str]]:
+    """(key, repr) from CFG rows (TimeUS, Key, Value), a long value's records of one key joined."""
+    out: list[tuple[str, str]] = []
+    for _us, key, text in rows:
+        if out and out[-1][0] == key:
+            out[-1] = (key, out[-1][1] + text)
+        else:
+            out.append((key, text))
     return out
 
 

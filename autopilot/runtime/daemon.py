@@ -132,7 +132,9 @@ class Daemon:
         self._zero = np.zeros(len(cfg.thrusters.names))
         self.snapshots: Mailbox = Mailbox()
         self.requests, self.events = v.Inbox(), v.Inbox()
-        self.flightlog = FlightRecorder(cfg, self.clock, self.boot_t_s, say=self._say)  # docs/logging.md
+        self.flightlog = FlightRecorder(cfg, self.clock, self.boot_t_s, say=self._say,  # docs/logging.md
+                                        mission=lambda: self.navigator.mission, frame=self.frame,
+                                        guidance=self.guidance_name)
         self.events = self.flightlog.tap(self.events)  # STATUSTEXTs and items reached go into the log too
         if mission_problem:
             self._say(4, mission_problem)
@@ -176,7 +178,9 @@ class Daemon:
             self.ports.read(now_s)
         self._note_can(now_s)
         samples = {name: self.mailboxes[name].get() for name in SENSORS}
-        health = assess(now_s, samples, self.driver.status_times(), sensor_timeout_s=self.sensor_timeout_s,
+        escs = [m.get() for m in self.driver.esc_status]  # read once a tick: what the log says it saw
+        battery = self.driver.battery.get()
+        health = assess(now_s, samples, [t for _, t in escs], sensor_timeout_s=self.sensor_timeout_s,
                         esc_timeout_s=self.cfg.esc.status_timeout_s, thruster_names=self.cfg.thrusters.names,
                         rejections=self.intake.latest_rejection)
         nav = estimate = None
@@ -204,10 +208,11 @@ class Daemon:
         if c.start_mode is not None:
             c.auto_start(now_s, live, f"autopilot.guidance = {self.guidance_name}")
             self._enter_modes(now_s, nav)
+        heard_s = None if self.ground is None else self.ground.gcs_last_heard_s
         if self.ground is not None:
-            c.check_gcs(now_s, self.ground.gcs_last_heard_s, live)
+            c.check_gcs(now_s, heard_s, live)
             self._enter_modes(now_s, nav)
-        self._check_battery(now_s, nav, live)
+        self._check_battery(now_s, nav, live, escs, battery)
         controlling = c.armed and self._last["ref"] is not None and c.mode != Mode.MANUAL
         action = c.action(now_s, estimate is not None, estimate is not None and estimate.ok, controlling)
         # update: the mode's output (or the failsafe's reference) -> shaft speeds
@@ -233,8 +238,8 @@ class Daemon:
         self._publish_events()
         self.flightlog.tick(now_s, now_s - getattr(self.loop, "due_s", now_s), started_s, c.state, c.armed, c.mode,
                             beyond_capacity, nav, self._last["ref"] if nav is not None else None, self._last["n_rps"],
-                            self.pipeline and self.pipeline.controller, self.intake, self.driver.esc_status, c.faults,
-                            self.ground and self.ground.gcs_last_heard_s, c.mode_log)
+                            self.pipeline and self.pipeline.controller, self.intake, escs, c.faults, heard_s, c.mode_log,
+                            samples=samples, battery=battery, driver=self.driver)
 
     def _check_estimate(self, now_s: float):
         """The estimator's glitch and reset events as STATUSTEXT, and its health now."""
@@ -408,10 +413,9 @@ class Daemon:
                 used.update(part.params_in_use())
         return used
 
-    def _check_battery(self, now_s: float, nav, live: VehicleHealth) -> None:
+    def _check_battery(self, now_s: float, nav, live: VehicleHealth, escs, battery) -> None:
         """The battery from this tick's ESC status (or monitor), and its failsafe (autopilot/battery.py)."""
-        self._battery = battery_reading([m.get() for m in self.driver.esc_status], self.driver.battery.get(), now_s,
-                                        self.cfg.esc.status_timeout_s)
+        self._battery = battery_reading(escs, battery, now_s, self.cfg.esc.status_timeout_s)
         voltage_v = math.nan if self._battery is None else self._battery.voltage_v
         if self.commander.check_battery(now_s, voltage_v, live):
             self._health = replace(self._health, battery_ok=False)
