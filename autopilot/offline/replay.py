@@ -303,7 +303,7 @@ def run_replay(run: LoggedRun, cfg) -> Replayed:
     try:
         _origin(daemon, run.origin)
         bus = daemon.driver.bus
-        per_arming = cfg.log.when == "armed" or _starts_armed(run)
+        per_arming = run.cfg_values.get("log.when") == "armed"  # the file starts at an arming
         n = len(cfg.thrusters.names)
         n_cols = [run.thr_columns.index(f"N{i}") for i in range(1, n + 1)]
         for k, inputs in enumerate(run.ticks):
@@ -359,10 +359,6 @@ def _already_offered(daemon, sensor: str, sample) -> bool:
     """A sample logged as read but not fed, then again when fed: offered once."""
     latest, _ = daemon.mailboxes[sensor].get()
     return latest is not None and latest.t_s == sample.t_s
-
-
-def _starts_armed(run: LoggedRun) -> bool:
-    return bool(run.ticks[0].arm) and run.ticks[0].arm[0]["ArmState"] == 1
 
 
 def _start_as_logged(daemon, inputs: TickInputs) -> None:
