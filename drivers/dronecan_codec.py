@@ -401,9 +401,50 @@ def _raw_command_payload(cmd) -> bytes:
     return (acc << pad).to_bytes((n + pad) // 8, "big")
 
 
+_ESC_STATUS_HEAD = struct.Struct("<Ieee")  # error_count, voltage, current, temperature: byte-aligned
+
+
+def _esc_status_payload(msg) -> bytes:
+    """esc.Status as _BitWriter packs it, in two expressions: the fields up to the temperature are
+    byte-aligned little-endian; rpm (its low byte, next byte, top 2 bits), the power rating and
+    the index follow in one 30-bit group. The ESCs send it at 20 Hz each."""
+    error_count = _int("error_count", msg.error_count, 0, 2**32 - 1)
+    for field in ("voltage_v", "current_a", "temperature_k"):
+        _f16_bits(field, getattr(msg, field))  # the range checks and errors of the general path
+    rpm = _int("rpm", msg.rpm, -(2**17), 2**17 - 1)
+    tail = ((rpm & 0xFF) << 22 | ((rpm >> 8) & 0xFF) << 14 | ((rpm >> 16) & 0x3) << 12
+            | _int("power_rating_pct", msg.power_rating_pct, 0, 127) << 5 | _int("esc_index", msg.esc_index, 0, 31))
+    return (_ESC_STATUS_HEAD.pack(error_count, msg.voltage_v, msg.current_a, msg.temperature_k)
+            + (tail << 2).to_bytes(4, "big"))
+
+
+def _esc_status_from(payload: bytes) -> "EscStatus":
+    """The inverse of _esc_status_payload (the payload's length is checked before)."""
+    error_count, voltage_v, current_a, temperature_k = _ESC_STATUS_HEAD.unpack_from(payload)
+    tail = int.from_bytes(payload[10:14], "big") >> 2
+    rpm = (tail >> 22) & 0xFF | ((tail >> 14) & 0xFF) << 8 | ((tail >> 12) & 0x3) << 16
+    if rpm >= 1 << 17:
+        rpm -= 1 << 18
+    return EscStatus(error_count, voltage_v, current_a, temperature_k, rpm, (tail >> 5) & 0x7F, tail & 0x1F)
+
+
+def _raw_command_from(payload: bytes) -> "RawCommand":
+    """RawCommand's 14-bit values from one integer: each is its low byte then its top six bits."""
+    n = len(payload) * 8 // 14
+    acc = int.from_bytes(payload, "big") >> (len(payload) * 8 - 14 * n)
+    cmd = []
+    for shift in range(14 * (n - 1), -1, -14):
+        group = acc >> shift
+        c = (group >> 6) & 0xFF | (group & 0x3F) << 8
+        cmd.append(c - 0x4000 if c & 0x2000 else c)
+    return RawCommand(tuple(cmd))
+
+
 def _serialise(msg) -> tuple[str, bytes]:
     if type(msg) is RawCommand:
         return "RawCommand", _raw_command_payload(msg.cmd)
+    if type(msg) is EscStatus:
+        return "EscStatus", _esc_status_payload(msg)
     w = _BitWriter()
     name = next((c.__name__ for c in _TYPES if isinstance(msg, c)), None)
     if isinstance(msg, RawCommand):        # a subclass
@@ -467,6 +508,10 @@ def _payload_ok(name: str, n: int) -> bool:
 
 def _deserialise(name: str, payload: bytes):
     """The message; _Truncated if the payload does not hold exactly its fields (padding aside)."""
+    if name == "RawCommand":
+        return _raw_command_from(payload)
+    if name == "EscStatus":
+        return _esc_status_from(payload)
     r = _BitReader(payload)
     if name in _MIN_PAYLOAD:
         if name == "Fix2":
@@ -479,10 +524,6 @@ def _deserialise(name: str, payload: bytes):
         if r.left >= 8:
             raise _Truncated(f"{r.left // 8} bytes beyond the fields")
         return message
-    if name == "RawCommand":
-        return RawCommand(tuple(r.get(14, signed=True) for _ in range(len(payload) * 8 // 14)))
-    if name == "EscStatus":
-        return EscStatus(r.get(32), r.f16(), r.f16(), r.f16(), r.get(18, signed=True), r.get(7), r.get(5))
     if name == "BatteryInfo":
         floats = [r.f16() for _ in _BATTERY_FLOATS]
         return BatteryInfo(*floats, r.get(11), r.get(7), r.get(7), r.get(7), r.get(8), r.get(32), r.rest())

@@ -33,7 +33,7 @@ from dataclasses import replace
 
 import can
 import numpy as np
-from can.interfaces.virtual import VirtualBus
+from can.interfaces.virtual import VirtualBus, channels_lock
 
 from autopilot.config import with_values
 from autopilot.mavlink.params import ParamServer
@@ -53,18 +53,37 @@ ESC_STATUS_RATE_HZ = 20.0
 _channels = itertools.count()
 
 
+class _FrameQueue(deque):
+    """A bus's receive queue without queue.Queue's lock and condition (a frame costs two
+    deque operations): in-process there is no receive thread to wake. Peers on the channel
+    that are plain VirtualBus instances put into it as into their own queue."""
+
+    def put_nowait(self, msg: can.Message) -> None:
+        self.append(msg)
+
+    def get(self, block: bool = True, timeout: float | None = None) -> can.Message:
+        try:
+            return self.popleft()
+        except IndexError:
+            raise queue.Empty from None
+
+
 class InProcessBus(VirtualBus):
-    """python-can's `virtual` bus, with two differences for a long in-process run:
+    """python-can's `virtual` bus, with three differences for a long in-process run:
 
     - a sent Message is handed to the other buses on the channel as it is: `VirtualBus.send`
       deep-copies it for each (20 us a frame, half the cost of the CAN path here), and nobody
       on an in-process bus changes a Message after sending it;
+    - its receive queue is a plain deque (_FrameQueue) and `recv` never blocks: nothing runs
+      beside the loop to deliver a frame while it would wait (and no filters are applied);
     - `off`: every send fails with CanOperationError and delivers nothing, as SocketCAN's do while
       the interface is down or the controller is bus-off.
     """
 
     def __init__(self, channel: str):
         super().__init__(channel=channel, receive_own_messages=False)
+        with channels_lock:
+            self.channel[self.channel.index(self.queue)] = self.queue = _FrameQueue()
         self.off = False
 
     def send(self, msg: can.Message, timeout: float | None = None) -> None:
@@ -75,12 +94,12 @@ class InProcessBus(VirtualBus):
             if bus_queue is not self.queue:
                 bus_queue.put_nowait(msg)
 
-    def recv_nowait(self):
-        """The next frame waiting, or None (the queue's own get_nowait, without BusABC's filters)."""
-        try:
-            return self.queue.get_nowait()
-        except queue.Empty:
-            return None
+    def recv(self, timeout: float | None = None) -> can.Message | None:
+        """The next frame waiting, or None at once."""
+        self._check_if_open()
+        return self.queue.popleft() if self.queue else None
+
+    recv_nowait = recv
 
 
 class InProcessGround:

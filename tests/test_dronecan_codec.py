@@ -15,6 +15,7 @@ from pathlib import Path
 import pytest
 from hypothesis import given, settings, strategies as st
 
+from drivers import dronecan_codec as codec
 from drivers.dronecan_codec import (
     DATA_TYPE_IDS, DATA_TYPE_SIGNATURES, AhrsSolution, BatteryInfo, Decoded, EcefPositionVelocity, EscStatus, Fix2,
     MagneticFieldStrength2, NodeStatus, RawCommand, TransferReassembler, crc16_ccitt, encode_frames, raw_to_rps,
@@ -663,3 +664,34 @@ def test_any_payload_with_a_good_crc_decodes_or_is_bad_length_never_raises(name,
         assert type(out.message).__name__ == name
         again = feed_all(TransferReassembler(), encode_frames(out.message, 40, 0)).message
         assert same(again, out.message)
+
+
+# The two messages of every tick have a packing of their own (_esc_status_payload, _raw_command_from
+# and _esc_status_from); the general bit writer and reader are what dronecan is checked against.
+def _general_esc_status(msg):
+    w = codec._BitWriter()
+    w.put(msg.error_count, 32)
+    for field in ("voltage_v", "current_a", "temperature_k"):
+        w.put(codec._f16_bits(field, getattr(msg, field)), 16)
+    w.put(msg.rpm, 18), w.put(msg.power_rating_pct, 7), w.put(msg.esc_index, 5)
+    return w.to_bytes()
+
+
+@settings(max_examples=300)
+@given(st.builds(EscStatus, st.integers(0, 2**32 - 1), st.floats(-65504, 65504), st.floats(allow_nan=True, width=16),
+                 st.floats(0, 1000), st.integers(-(2**17), 2**17 - 1), st.integers(0, 127), st.integers(0, 31)),
+       st.binary(min_size=14, max_size=14))
+def test_esc_status_packing_is_the_general_bit_packing(msg, junk):
+    payload = codec._esc_status_payload(msg)
+    assert payload == _general_esc_status(msg)
+    for data in (payload, junk):
+        r = codec._BitReader(data)
+        general = EscStatus(r.get(32), r.f16(), r.f16(), r.f16(), r.get(18, signed=True), r.get(7), r.get(5))
+        assert repr(codec._esc_status_from(data)) == repr(general)  # repr: NaN == NaN
+
+
+@settings(max_examples=300)
+@given(st.binary(max_size=35))
+def test_raw_command_unpacking_is_the_general_bit_reader(data):
+    r = codec._BitReader(data)
+    assert codec._raw_command_from(data).cmd == tuple(r.get(14, signed=True) for _ in range(len(data) * 8 // 14))
