@@ -29,7 +29,6 @@ import itertools
 import math
 import queue
 from collections import deque
-from dataclasses import replace
 
 import can
 import numpy as np
@@ -248,14 +247,13 @@ class InProcessVessel:
         intake = self.daemon.intake
         # The plant's time on the loop's grid (k / rate): its own sum of steps drifts by ~1e-10 s
         # over hours, enough to make a sensor's schedule fire twice.
-        fix, heading = self.sensors.sample(self._k / self.cfg.loop.rate_hz, self.plant.state[:3])
+        # Stamped on arrival (now_s), as a receive thread would.
+        fix, heading = self.sensors.sample(self._k / self.cfg.loop.rate_hz, self.plant.state[:3], now_s)
         if fix is not None:
-            fix = replace(fix, t_s=now_s)  # stamped on arrival, as a receive thread would
             fix = self.position(now_s, fix) if self.position else fix
             if fix is not None:
                 intake.offer("position", fix)
         if heading is not None:
-            heading = replace(heading, t_s=now_s)
             heading = self.heading(now_s, heading) if self.heading else heading
             if heading is not None:
                 intake.offer("heading", heading)

@@ -31,13 +31,15 @@ class SensorSuite:
         self._position = _Schedule(sensors.position_rate_hz)
         self._heading = _Schedule(sensors.heading_rate_hz)
 
-    def sample(self, t_s: float, eta) -> tuple[PositionFix | None, HeadingSample | None]:
-        """The samples due at t_s given the true pose eta = [x, y, psi]."""
+    def sample(self, t_s: float, eta, stamp_s: float | None = None) -> tuple[PositionFix | None, HeadingSample | None]:
+        """The samples due at t_s given the true pose eta = [x, y, psi], stamped stamp_s (t_s if
+        None: a caller whose clock is not the schedule's stamps them on its own)."""
         fix = heading = None
+        stamp_s = t_s if stamp_s is None else stamp_s
         if self._position.due(t_s):
             dx, dy = self.rng.normal(0.0, self.position_noise_m, 2) if self.position_noise_m else (0.0, 0.0)
-            fix = PositionFix(t_s, float(eta[0]) + dx, float(eta[1]) + dy)
+            fix = PositionFix(stamp_s, float(eta[0]) + dx, float(eta[1]) + dy)
         if self._heading.due(t_s):
             noise = self.rng.normal(0.0, self.heading_noise_rad) if self.heading_noise_rad else 0.0
-            heading = HeadingSample(t_s, wrap_angle(float(eta[2]) + noise))
+            heading = HeadingSample(stamp_s, wrap_angle(float(eta[2]) + noise))
         return fix, heading
