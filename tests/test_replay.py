@@ -213,3 +213,11 @@ def test_a_per_arming_log_says_it_is_not_complete_and_still_compares(tmp_path):
     assert result["bit_exact_expected"] is False and "not in the log" in result["why"]
     assert result["ticks_compared"] > 250 and math.isfinite(result["max_command_diff_rps"])
     assert "bit for bit expected: no" in format_result(result)
+
+
+def test_a_vessel_file_instead_of_the_logs_configuration(flown):
+    # The vessel file has the defaults: no battery failsafe at 10.5 V, so the replay stays in its
+    # mode where the logged run held, and it says it was not the log's configuration.
+    result = replay(flown, config_path=Path(__file__).parents[1] / "configs" / "cybership2.toml")
+    assert result["bit_exact_expected"] is False and result["config"].endswith("cybership2.toml")
+    assert result["mode_ticks_disagreeing"] > 0 and result["max_command_diff_rps"] > 0.0
