@@ -32,10 +32,11 @@ def waypoint(seq: int, x_m: float, y_m: float) -> mi.MissionItem:
 
 
 class Monitor:
-    """A battery monitor on the in-process bus: a real BatteryInfo transfer every second."""
+    """A battery monitor on the in-process bus (a real BatteryInfo transfer every second) and a
+    ground station heard every tick."""
 
-    def __init__(self, vessel: InProcessVessel):
-        self.vessel, self.volts, self.k, self.tid = vessel, 11.8, 0, 0
+    def __init__(self):
+        self.volts, self.k, self.tid = 11.8, 0, 0
 
     def __call__(self, vs: InProcessVessel) -> None:
         vs.ground.heartbeat(vs.clock.now_s())  # a ground station heard every tick
@@ -57,7 +58,7 @@ def flown(tmp_path_factory) -> Path:
                                  f"esc.battery_node_id={MONITOR}", "failsafe.batt_voltage_v=10.5",
                                  "failsafe.batt_timer_s=1.0", "failsafe.batt_action=hold"])
     vs = InProcessVessel(cfg, guidance="hold")
-    each = Monitor(vs)
+    each = Monitor()
     try:
         vs.run(1.0, each)
         vs.ground.send(v.Arm(True))
