@@ -456,10 +456,13 @@ def replay(path, config_path=None, overrides=(), plot_dir=None) -> dict:
     result = {"file": str(path), "truncated_at": run.truncated_at, "config": str(config_path) if config_path else
               "the log's CFG records", "set": list(overrides), **compare(out)}
     when = run.cfg_values.get("log.when")
-    exact = when == "always" and not overrides and config_path is None
-    result["bit_exact_expected"] = exact
+    dsf = log.get("DSF")
+    dropped = int(dsf.rows[-1][dsf.columns.index("Dp")]) if dsf.rows else 0
+    exact = when == "always" and not overrides and config_path is None and not dropped
+    result["bit_exact_expected"], result["log_dropped"] = exact, dropped
     result["why"] = ("the same code and the log's configuration, a log.when = always file: every input is in it"
                      if exact else NOT_COMPLETE_NOTE if when != "always"
+                     else f"the log dropped {dropped} records (its queue was full): inputs are missing" if dropped
                      else "the configuration was changed (--config/--set)")
     result["note"] = OPEN_LOOP_NOTE
     if plot_dir is not None:
