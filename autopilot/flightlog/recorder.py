@@ -109,11 +109,11 @@ class FlightRecorder:
         self._armed_seen = False
         self._faults_seen = 0
         self._rejected_seen = 0
-        self._esc_seen: list = []  # each ESC mailbox's put count last logged
+        self._esc_seen: list = []  # each ESC's esc.Status last logged (the object: each decode is new)
         self._accepted_seen = {"position": 0, "heading": 0}
         self._sample_seen = {"position": None, "heading": None}  # the last sample object logged
         self._rejected_counts: dict = {}  # per sensor and reason, the counts last logged
-        self._battery_seen = None  # arrival time of the last BatteryInfo logged
+        self._battery_seen = None  # the BatteryInfo last logged
         self._can_errors_seen = 0
         self._origin_seen = None
         if self.when == "always":
@@ -353,13 +353,13 @@ class FlightRecorder:
         if len(seen) != len(escs):
             seen[:] = [None] * len(escs)
         for i, (status, t_s) in enumerate(escs):
-            if t_s != seen[i] and status is not None:
-                seen[i] = t_s
+            if status is not seen[i]:
+                seen[i] = status
                 add((r.ESC, (round((t_s - self.boot_t_s) * 1e6), i, status.rpm, status.voltage_v,
                              status.current_a, status.temperature_k - 273.15, t_s)))
-        if battery is not None and battery[1] != self._battery_seen and battery[0] is not None:
+        if battery is not None and battery[0] is not self._battery_seen:
             info, t_s = battery
-            self._battery_seen = t_s
+            self._battery_seen = info
             add((r.BAT, (round((t_s - self.boot_t_s) * 1e6), info.voltage_v, info.current_a,
                          info.temperature_k - 273.15, info.state_of_charge_pct, t_s)))
         if driver is not None and driver.send_errors != self._can_errors_seen:
