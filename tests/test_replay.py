@@ -67,7 +67,7 @@ def flown(tmp_path_factory) -> Path:
         vs.run(4.0, each)
         assert vs.ground.set_param("RBST_KV", 0.8)
         vs.run(2.0, each)
-        assert vs.ground.upload([waypoint(0, 0, 0), waypoint(1, 1.5, 0.5), waypoint(2, 2.0, -1.0)]) is None
+        assert vs.ground.upload([waypoint(0, 10.0, 0.0), waypoint(1, 10.5, 0.5), waypoint(2, 11.0, -0.5)]) is None
         vs.ground.send(v.SetMode(Mode.AUTO))
         vs.run(6.0, each)
         vs.position = lambda t_s, fix: replace(fix, x_n_m=fix.x_n_m + 4.0)  # a glitch: the gate refuses it
