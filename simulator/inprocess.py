@@ -57,6 +57,10 @@ class _FrameQueue(deque):
     deque operations): in-process there is no receive thread to wake. Peers on the channel
     that are plain VirtualBus instances put into it as into their own queue."""
 
+    # One bus's queue, not its contents: VirtualBus finds its own in the channel's list with ==
+    # (shutdown's remove), and two empty deques are equal.
+    __eq__, __ne__, __hash__ = object.__eq__, object.__ne__, object.__hash__
+
     def put_nowait(self, msg: can.Message) -> None:
         self.append(msg)
 
