@@ -229,14 +229,29 @@ def _log(args) -> int:
 
 
 def _soak(args) -> int:
-    from autopilot.offline.soak import run_soak
+    from autopilot.offline.soak import run_soak, run_split
 
     if not (args.days > 0 and math.isfinite(args.days)) or not args.mean_gap_s > 0:
         print("error: --days and --mean-gap-s must be positive", file=sys.stderr)
         return 2
-    result = run_soak(load_config(args.config, overrides=args.overrides), args.days, args.seed, args.mean_gap_s)
+    if args.parts < 1 or args.jobs < 1:
+        print("error: --parts and --jobs must be at least 1", file=sys.stderr)
+        return 2
+    if args.parts == 1:
+        result = run_soak(load_config(args.config, overrides=args.overrides), args.days, args.seed, args.mean_gap_s)
+    else:
+        load_config(args.config, overrides=args.overrides)  # a bad config fails here, not in every worker
+
+        def part(r):
+            print(f"soak: seed {r['seed']}: {r['simulated_days']:g} days, "
+                  f"{sum(r['invariant_violation_counts'].values())} violations, {r['tick_us']:.0f} us a tick",
+                  flush=True)
+
+        result = run_split(args.config, args.overrides, args.days, args.seed, args.parts, args.jobs,
+                           args.mean_gap_s, on_part=part)
     counts = result["invariant_violation_counts"]
-    print(f"soak: {result['simulated_days']:g} simulated days (seed {args.seed}) in {result['wall_s']:.0f} s "
+    seeds = f"seed {args.seed}" if args.parts == 1 else f"seeds {args.seed}-{args.seed + args.parts - 1}"
+    print(f"soak: {result['simulated_days']:g} simulated days ({seeds}) in {result['wall_s']:.0f} s "
           f"({result['tick_us']:.0f} us a tick, {result['wall_s_per_simulated_day'] / 60:.1f} min a day); "
           f"faults {result['faults_injected']}; violations {sum(counts.values())} {counts}")
     if args.json:
@@ -357,6 +372,9 @@ def build_parser() -> argparse.ArgumentParser:
     soak.add_argument("--days", type=float, default=1.0, help="simulated days (default 1)")
     soak.add_argument("--seed", type=int, default=0, help="the fault schedule's seed (a violation names it)")
     soak.add_argument("--mean-gap-s", type=float, default=90.0, help="mean time between faults (default 90 s)")
+    soak.add_argument("--parts", type=int, default=1,
+                      help="split the days into this many runs, seeds SEED, SEED+1, ... (default 1)")
+    soak.add_argument("--jobs", type=int, default=1, help="runs at a time, each a process of its own (default 1)")
     soak.add_argument("--json", type=Path, help="write the result here")
     _add_config_arguments(soak)
     soak.set_defaults(handler=_soak)

@@ -57,6 +57,10 @@ class _FrameQueue(deque):
     deque operations): in-process there is no receive thread to wake. Peers on the channel
     that are plain VirtualBus instances put into it as into their own queue."""
 
+    # Compared by identity, as queue.Queue is: the channel's list finds (and removes) a bus's own
+    # queue, not another that is equal because it is empty too.
+    __eq__, __hash__ = object.__eq__, object.__hash__
+
     def put_nowait(self, msg: can.Message) -> None:
         self.append(msg)
 

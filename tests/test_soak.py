@@ -14,13 +14,13 @@ from autopilot.runtime.daemon import Daemon
 
 
 @pytest.mark.scenario
-def test_a_simulated_quarter_hour_of_dense_faults_breaks_no_invariant(tmp_path):
-    # A fault every 15 s on average: every kind comes up in 15 simulated minutes (seed 3).
-    result = soak.Soak(load_config(), seed=3, mean_gap_s=15.0, state_dir=tmp_path).run(900.0)
+def test_a_simulated_hour_of_dense_faults_breaks_no_invariant(tmp_path):
+    # A fault every 20 s on average: every kind comes up many times in the hour (seed 3).
+    result = soak.Soak(load_config(), seed=3, mean_gap_s=20.0, state_dir=tmp_path).run(3600.0)
     assert result["invariant_violation_counts"] == dict.fromkeys(soak.INVARIANTS, 0), result["invariant_violations"]
     assert set(result["faults_injected"]) >= set(soak.FAULTS), result["faults_injected"]
     restarts = result["faults_injected"]["restart"]
-    assert abs(result["ticks"] - (90000 - 2 * 100 * restarts)) <= restarts + 1  # 2 s down at each restart
+    assert abs(result["ticks"] - (360000 - 2 * 100 * restarts)) <= restarts + 1  # 2 s down at each restart
     assert result["mission_items_reached"] > 0 and result["armed_fraction"] > 0.3
 
 
@@ -53,3 +53,25 @@ def test_the_command_line_writes_the_result_and_exits_non_zero_only_on_a_violati
     bad = subprocess.run([sys.executable, "-m", "autopilot.cli", "soak", "--days", "-1"], capture_output=True,
                          text=True, timeout=60)
     assert bad.returncode == 2 and "--days" in bad.stderr
+
+
+@pytest.mark.scenario
+def test_days_split_over_seeds_run_as_processes_and_merge(tmp_path):
+    out = tmp_path / "split.json"
+    done = subprocess.run([sys.executable, "-m", "autopilot.cli", "soak", "--days", "0.0036", "--parts", "3", "--jobs",
+                           "2", "--seed", "20", "--mean-gap-s", "10", "--json", str(out)],
+                          capture_output=True, text=True, timeout=600)
+    assert done.returncode == 0, done.stderr
+    result = json.loads(out.read_text())
+    parts = result["parts"]
+    assert [p["seed"] for p in parts] == result["seeds"] == [20, 21, 22]
+    # 104 s each: a minute to settle, then a fault every 10 s on average
+    assert result["simulated_days"] == pytest.approx(0.0036) and all(p["simulated_days"] == pytest.approx(0.0012)
+                                                                     for p in parts)
+    assert result["ticks"] == sum(p["ticks"] for p in parts)
+    faults = {}
+    for p in parts:
+        for kind, n in p["faults_injected"].items():
+            faults[kind] = faults.get(kind, 0) + n
+    assert result["faults_injected"] == faults and sum(faults.values()) > 0
+    assert done.stdout.count("soak: seed ") == 3

@@ -40,6 +40,7 @@ import threading
 import time
 from collections import Counter
 from pathlib import Path
+from typing import Callable
 
 import numpy as np
 
@@ -290,7 +291,8 @@ class Soak:
         vessel.ground = vessel.daemon.ground
         vessel.bus.off = "bus_off" in self.active  # the new daemon's end of the bus is as bad as the old
         self._errors_seen = 0
-        self._clear_since_s = vessel.clock.now_s()  # it must come back like after any fault
+        # It must come back as after any fault: timed from now, or from when the faults still on clear.
+        self._clear_since_s = None if self.active else vessel.clock.now_s()
         self._next_ground_s = vessel.clock.now_s()
 
     # -- the run -----------------------------------------------------------------------------
@@ -339,3 +341,55 @@ def run_soak(cfg, days: float, seed: int, mean_gap_s: float = 90.0) -> dict:
     logging.getLogger("autopilot").setLevel(logging.CRITICAL)  # faults are the point: the log would be all of them
     logging.getLogger("can").setLevel(logging.ERROR)
     return Soak(cfg, seed, mean_gap_s).run(days * DAY_S)
+
+
+def _run_part(config_path, overrides, days: float, seed: int, mean_gap_s: float) -> dict:
+    from autopilot.config import load_config
+
+    return run_soak(load_config(config_path, overrides=overrides), days, seed, mean_gap_s)
+
+
+def run_split(config_path, overrides, days: float, seed: int, parts: int, jobs: int, mean_gap_s: float = 90.0,
+              on_part: Callable[[dict], None] | None = None) -> dict:
+    """`days` split into `parts` runs of days / parts each, seeds seed, seed + 1, ..., `jobs` of
+    them at a time in processes of their own (one a core: the daemon is one thread's work);
+    merged as one result, with each part's own in `parts`. on_part(result) as each ends."""
+    from concurrent.futures import ProcessPoolExecutor, as_completed
+    from multiprocessing import get_context
+
+    wall0 = time.perf_counter()
+    results = []
+    # spawn: a fresh interpreter per worker, nothing inherited from the caller's threads
+    with ProcessPoolExecutor(max_workers=jobs, mp_context=get_context("spawn")) as pool:
+        futures = [pool.submit(_run_part, config_path, list(overrides), days / parts, seed + i, mean_gap_s)
+                   for i in range(parts)]
+        for future in as_completed(futures):
+            results.append(future.result())
+            if on_part is not None:
+                on_part(results[-1])
+    return merge(sorted(results, key=lambda r: r["seed"]), time.perf_counter() - wall0)
+
+
+def merge(results: list[dict], wall_s: float) -> dict:
+    """Several runs' results as one: counts summed, violations kept with their seeds."""
+    ticks = sum(r["ticks"] for r in results)
+    simulated_s = sum(r["simulated_s"] for r in results)
+    cpu_s = sum(r["cpu_s"] for r in results)
+    faults, counts = Counter(), Counter()
+    violations: dict[str, list] = {name: [] for name in INVARIANTS}
+    for r in results:
+        faults.update(r["faults_injected"])
+        counts.update(r["invariant_violation_counts"])
+        for name in INVARIANTS:
+            violations[name] += r["invariant_violations"][name][:MAX_RECORDED - len(violations[name])]
+    return {
+        "simulated_days": simulated_s / DAY_S, "simulated_s": simulated_s, "seeds": [r["seed"] for r in results],
+        "ticks": ticks, "faults_injected": dict(sorted(faults.items())),
+        "invariant_violations": violations,
+        "invariant_violation_counts": {name: counts[name] for name in INVARIANTS},
+        "armed_fraction": sum(r["armed_fraction"] * r["ticks"] for r in results) / max(1, ticks),
+        "mission_items_reached": sum(r["mission_items_reached"] for r in results),
+        "wall_s": wall_s, "cpu_s": cpu_s, "tick_us": cpu_s / max(1, ticks) * 1e6,
+        "wall_s_per_simulated_day": wall_s / simulated_s * DAY_S if simulated_s else math.nan,
+        "parts": results,
+    }
