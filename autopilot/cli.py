@@ -243,6 +243,8 @@ def _soak(args) -> int:
         load_config(args.config, overrides=args.overrides)  # a bad config fails here, not in every worker
 
         def part(r):
+            if args.json:  # each part as it ends: a long run that is stopped keeps what it did
+                write_json(args.json.with_name(f"{args.json.stem}.seed{r['seed']}.json"), r)
             print(f"soak: seed {r['seed']}: {r['simulated_days']:g} days, "
                   f"{sum(r['invariant_violation_counts'].values())} violations, {r['tick_us']:.0f} us a tick",
                   flush=True)

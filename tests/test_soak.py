@@ -75,3 +75,4 @@ def test_days_split_over_seeds_run_as_processes_and_merge(tmp_path):
             faults[kind] = faults.get(kind, 0) + n
     assert result["faults_injected"] == faults and sum(faults.values()) > 0
     assert done.stdout.count("soak: seed ") == 3
+    assert [json.loads((tmp_path / f"split.seed{seed}.json").read_text()) for seed in (20, 21, 22)] == parts
