@@ -307,7 +307,7 @@ class InProcessVessel:
     @property
     def n_cmd_rps(self) -> np.ndarray:
         """What the daemon commanded last."""
-        return self.daemon._last["n_rps"]
+        return self.daemon.last_n_rps
 
     @property
     def true_xy(self) -> tuple[float, float]:

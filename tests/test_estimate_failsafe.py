@@ -49,11 +49,11 @@ def test_a_glitch_moves_the_vessel_less_than_half_a_metre(offset_m, duration_s, 
 
         def watch(vs):
             worst["m"] = max(worst["m"], vs.distance_from(start_xy))
-            nav = d._last["nav"]
+            nav = d.last_nav
             assert nav is not None and np.all(np.isfinite(nav.eta)) and np.all(np.isfinite(nav.nu))
             worst["nav_m"] = max(worst["nav_m"], math.hypot(nav.eta[0] - vs.true_xy[0], nav.eta[1] - vs.true_xy[1]))
             if not armed and t0 + 0.1 < vs.clock.now_s() < t0 + duration_s:
-                assert not any(d._last["n_rps"])  # disarmed: nothing ever turns
+                assert not any(d.last_n_rps)  # disarmed: nothing ever turns
                 if not arm_refused:  # an arm while the fixes are being rejected is refused
                     d.requests.put(v.Arm(True))
                     arm_refused.append(True)
@@ -86,7 +86,7 @@ def test_a_permanent_20_m_jump_ends_in_a_reset_and_is_then_believed():
         assert len(resets) == 1 and resets[0]["channel"] == "position", list(d.estimator_events)
         assert abs(resets[0]["t_s"] - (t0 + d.cfg.estimator.glitch_reset_s)) < 0.05
         vessel.run(1.0)
-        nav = d._last["nav"]
+        nav = d.last_nav
         x, y = vessel.true_xy
         assert math.hypot(nav.eta[0] - (x + 14.142), nav.eta[1] - (y + 14.142)) < 0.05
         assert d.state == "active" and any(f["reason"].startswith("estimate") for f in d.faults)
@@ -103,7 +103,7 @@ def _unhealthy_run(action: str):
     vessel.position = _glitch(100.0, t0, t0 + 10.0, beside=False)
     samples = []
     vessel.run(12.0, each=lambda vs: samples.append((vs.clock.now_s() - t0, vs.daemon.state,
-                                                     any(vs.daemon._last["n_rps"]))))
+                                                     any(vs.daemon.last_n_rps))))
     return vessel, t0, samples
 
 
@@ -163,10 +163,10 @@ def test_a_non_finite_demand_is_a_fault_with_zero_thrust_not_an_exception():
         controller = d.pipeline.controller
         controller.tau_filtered = np.array([math.nan, 0.0, 0.0])  # what a broken learned state would give
         vessel.tick()
-        assert not any(d._last["n_rps"]) and d.commander.control_fault
+        assert not any(d.last_n_rps) and d.commander.control_fault
         assert [f["reason"] for f in d.faults] == ["control: non-finite demand"]
         assert controller.tau_filtered is None or np.all(np.isfinite(controller.tau_filtered))
         vessel.run(1.0)
-        assert not d.commander.control_fault and any(d._last["n_rps"]) and d.state == "active"
+        assert not d.commander.control_fault and any(d.last_n_rps) and d.state == "active"
     finally:
         vessel.close()

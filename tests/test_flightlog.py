@@ -210,7 +210,7 @@ def test_the_daemons_log_holds_the_commands_it_sent_bit_for_bit_and_what_it_saw(
                 counts[i] = mailbox.count
                 status, t_s = mailbox.get()
                 statuses.append((i, status.voltage_v, t_s))
-        sent.append(daemon._last["n_rps"].tolist() if daemon.state == "active" else None)
+        sent.append(daemon.last_n_rps.tolist() if daemon.state == "active" else None)
         fix = daemon.mailboxes["position"].get()[0]
         if fix is not None and (not fed or fed[-1] != fix.t_s):
             fed.append(fix.t_s)

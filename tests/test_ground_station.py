@@ -11,6 +11,7 @@ import time
 from pathlib import Path
 
 import pytest
+from pymavlink import DFReader
 
 from autopilot.offline.gcs_client import ClientError
 from autopilot.mavlink.link import mavlink as mv
@@ -215,6 +216,12 @@ def test_the_demo_sails_its_mission_over_mavlink(tmp_path):
     # The daemon's flight log of the run (one per arming), whole: `autopilot log plot` reads it.
     assert report["log_dropped"] == 0 and report["log_records"] > 1000
     assert Path(report["log_file"]).stat().st_size > 0 and Path(report["log_file"]).parent == out / "state" / "logs"
+    # It ends with the disarm's tick, as the vessel did (pymavlink's reader, the reference).
+    reader = DFReader.DFReader_binary(report["log_file"])
+    ticks = []
+    while (msg := reader.recv_match(type="TICK")) is not None:
+        ticks.append(msg.Armed)
+    assert ticks[-1] == 0 and 1 in ticks
 
 
 @pytest.mark.parametrize("settings, message", [

@@ -159,6 +159,7 @@ def run_demo(duration_s: float, out_dir: Path, config: Path | None, overrides: l
             client.recv({"MISSION_ITEM_REACHED"}, 1.0)
         print(f"mission complete: items reached {client.reached}")
         client.arm(False)
+        client.wait_armed(False)  # the disarm's tick has run: its log ends disarmed, as the vessel did
     except ClientError as exc:
         print(f"error: {exc}; see {out_dir}/*.log", file=sys.stderr)
         return 1

@@ -179,6 +179,13 @@ class GroundClient:
     def arm(self, armed: bool = True) -> None:
         self._require("arm" if armed else "disarm", self.command(mv.MAV_CMD_COMPONENT_ARM_DISARM, 1.0 if armed else 0.0))
 
+    def wait_armed(self, armed: bool, timeout_s: float = 5.0) -> None:
+        """Until a heartbeat shows the vehicle armed (or disarmed): the COMMAND_ACK comes before
+        the tick that does it."""
+        if self.recv({"HEARTBEAT"}, timeout_s, lambda m: m.type != mv.MAV_TYPE_GCS and bool(
+                m.base_mode & mv.MAV_MODE_FLAG_SAFETY_ARMED) == armed) is None:
+            raise ClientError(f"no {'armed' if armed else 'disarmed'} heartbeat within {timeout_s:g} s")
+
     def arm_when_ready(self, timeout_s: float = 30.0) -> None:
         """Arm as soon as the pre-arm checks pass (a vessel just started needs a moment for its
         ESCs to report); ClientError if they still fail after timeout_s."""

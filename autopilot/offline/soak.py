@@ -223,7 +223,7 @@ class Soak:
     def _check(self, now_s: float) -> None:
         d = self.vessel.daemon
         c = d.commander
-        thrust = any(d._last["n_rps"])
+        thrust = any(d.last_n_rps)
         if thrust:
             if c.state != "active":
                 dr = c.dead_reckon_since_s

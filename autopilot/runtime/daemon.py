@@ -153,6 +153,11 @@ class Daemon:
     faults = property(lambda self: self.commander.faults)
     warnings = property(lambda self: self.commander.warnings)
     mode_log = property(lambda self: self.commander.mode_log)
+    # What the last tick did: the shaft speeds written (zeros when it stopped the thrusters), the
+    # reference it steered to (None: none) and its estimate (None while it had none).
+    last_n_rps = property(lambda self: self._last["n_rps"])
+    last_reference = property(lambda self: self._last["ref"])
+    last_nav = property(lambda self: self._last["nav"])
 
     def limits(self) -> Limits:
         mc = self.cfg.mission

@@ -101,9 +101,9 @@ def _run(vessel, guidance, duration_s, dt_s, record_period_s, progress, start_re
         daemon.control(t_s)
         if i == 0 and not (daemon.armed and daemon.navigator.mode.name == "GUIDED"):
             raise RuntimeError(f"the daemon did not start the experiment: {vessel.ground.texts()}")
-        ref = daemon._last["ref"]
+        ref = daemon.last_reference
         true_eta = plant.state[:3]
-        n_cmd = daemon._last["n_rps"].tolist()
+        n_cmd = daemon.last_n_rps.tolist()
         x_d, y_d, _ = ref.eta_d.tolist() if ref is not None else (math.nan, math.nan, math.nan)
         error_m = math.hypot(true_eta[0] - x_d, true_eta[1] - y_d)
         if not (error_m < DIVERGED_ERROR_M and all(abs(n) < DIVERGED_SHAFT_SPEED_RPS for n in n_cmd)):
