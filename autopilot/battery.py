@@ -1,8 +1,9 @@
 """The battery, as the daemon knows it, and the low-voltage failsafe. Pure: readings and times in.
 
 The ESCs share one battery, and each esc.Status carries its bus voltage and its own current: the
-battery's voltage is their mean, its current their sum. A battery monitor's BatteryInfo, when one
-is configured (`esc.battery_node_id`) and fresh, measures the battery itself and wins: its
+battery's voltage is the mean of those known, its current their sum (unknown, NaN, if any ESC's
+is: DroneCAN's NaN means unknown). A battery monitor's BatteryInfo, when one is configured
+(`esc.battery_node_id`), fresh and knows the voltage, measures the battery itself and wins: its
 voltage, current (the whole draw, electronics too), state of charge and temperature.
 
 The failsafe (FS_BATT_VOLTAGE, FS_BATT_TIMER, FS_BATT_ACTION) triggers once the voltage has stayed
@@ -34,13 +35,14 @@ def battery_reading(esc_statuses, battery_info, now_s: float, esc_timeout_s: flo
     """esc_statuses: per thruster (esc.Status or None, receive time or None); battery_info: the
     monitor's (BatteryInfo or None, receive time or None). None when nothing fresh says anything."""
     info, info_t_s = battery_info
-    if info is not None and now_s - info_t_s <= BATTERY_INFO_TIMEOUT_S:
+    if info is not None and now_s - info_t_s <= BATTERY_INFO_TIMEOUT_S and info.voltage_v == info.voltage_v:
         return BatteryReading(info.voltage_v, info.current_a, info.state_of_charge_pct, info.temperature_k,
                               "battery_info")
     fresh = [status for status, t_s in esc_statuses if status is not None and now_s - t_s <= esc_timeout_s]
     if not fresh:
         return None
-    return BatteryReading(sum(s.voltage_v for s in fresh) / len(fresh), sum(s.current_a for s in fresh))
+    known_v = [s.voltage_v for s in fresh if s.voltage_v == s.voltage_v]
+    return BatteryReading(sum(known_v) / len(known_v) if known_v else math.nan, sum(s.current_a for s in fresh))
 
 
 @dataclass

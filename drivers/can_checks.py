@@ -7,7 +7,11 @@ dropped whole, never stored, so a mailbox only ever holds readings that passed.
 
 The bounds are plausibility limits, not operating limits: far beyond any Cybership-sized vessel's
 ESCs and batteries, so a value outside them is a broken or hostile frame, not a reading to act on.
-The DSDL allows NaN for "unknown" fields; this bus believes only complete readings.
+
+NaN is "unknown" in esc.Status's and BatteryInfo's float fields, as their DSDL says ("Unknown
+fields should be set to NAN"): an ESC with no temperature sensor still reports its speed and is
+alive, as PX4 and ArduPilot take it. The reading keeps the NaN (battery.py, telemetry and the log
+treat it as unknown); an infinity is still a bad frame.
 """
 from __future__ import annotations
 
@@ -135,6 +139,8 @@ def bad_field(message) -> str | None:
     for name, (low, high) in ranges.items():
         value = getattr(message, name)
         if isinstance(value, float) and not math.isfinite(value):
+            if value != value:  # NaN: unknown (the DSDL's), not wrong
+                continue
             return f"{prefix}_{name}_not_finite"
         if not low <= value <= high:
             return f"{prefix}_{name}_out_of_range"

@@ -40,6 +40,18 @@ def test_battery_reading_is_the_escs_mean_voltage_and_summed_current_or_the_moni
     assert battery_reading(escs, info, NOW, esc_timeout_s=0.5) == expected
 
 
+def test_an_unknown_nan_reading_is_left_out_of_the_mean_and_makes_the_total_current_unknown():
+    nan = math.nan
+    reading = battery_reading([(esc(12.0, 1.0), NOW), (esc(nan, 2.0), NOW), (esc(11.0, nan), NOW)], (None, None), NOW,
+                              esc_timeout_s=0.5)
+    assert reading.voltage_v == 11.5 and math.isnan(reading.current_a)
+    nothing_known = battery_reading([(esc(nan, nan), NOW)], (None, None), NOW, esc_timeout_s=0.5)
+    assert math.isnan(nothing_known.voltage_v) and not BatteryFailsafe(11.0, 0.0).check(NOW, nothing_known.voltage_v)
+    # A monitor that does not know the voltage does not win over ESCs that do.
+    blind = BatteryInfo(301.15, nan, 6.5, 76.0, 20.0, 50.0, 0.0, 1, 127, 40, 3)
+    assert battery_reading([(esc(12.0, 1.0), NOW)], (blind, NOW), NOW, esc_timeout_s=0.5) == BatteryReading(12.0, 1.0)
+
+
 # (t_s, voltage) per step -> whether check() fires at that step; threshold 11 V, timer 2 s.
 FAILSAFE_CASES = {
     "off at 0 V threshold": (0.0, [(0, 5.0), (10, 5.0), (20, 5.0)], [False, False, False]),

@@ -1,5 +1,6 @@
 """drivers/can_checks.py over everything the wire can carry: a message is believed exactly when
-every field is finite and within its plausibility bounds, and the kind names the first bad field."""
+every field is within its plausibility bounds (esc.Status's and BatteryInfo's floats may also be NaN,
+the DSDL's "unknown"; never infinite), and the kind names the first bad field."""
 from __future__ import annotations
 
 import math
@@ -20,6 +21,8 @@ battery_infos = st.builds(BatteryInfo, *[f16] * 7, st.integers(0, 2**11 - 1), *[
 def _plausible(message, ranges) -> bool:
     for name, (low, high) in ranges.items():
         value = getattr(message, name)
+        if isinstance(value, float) and math.isnan(value):
+            continue  # unknown
         if (isinstance(value, float) and not math.isfinite(value)) or not low <= value <= high:
             return False
     return True

@@ -9,6 +9,7 @@ import can
 import pytest
 
 from autopilot.mavlink.link import mavlink as mv
+from autopilot.mavlink.telemetry import SENSOR_BITS
 from drivers.dronecan_codec import BatteryInfo, EscStatus, encode_frames
 from drivers.zenoh_session import open_session, wait_for_subscribers
 from drivers.sensor_link import key
@@ -94,12 +95,17 @@ def test_esc_status_from_a_node_not_configured_for_the_thruster_does_not_let_the
     assert "node 99 claims ESC index 0" in (rig.tmp_path / "autopilot1.log").read_text()
 
 
-@pytest.mark.parametrize("field", ["voltage_v", "current_a", "temperature_k"])
-def test_a_nan_in_esc_status_is_counted_and_telemetry_goes_on(vessel_without_escs, field):
-    """Seen before the fix: round(NaN) raised in the MAVLink thread once a second and took
-    MISSION_CURRENT and ESC_TELEMETRY_1_TO_4 with it, while HEARTBEAT went on."""
+@pytest.mark.parametrize("field, telemetry, unknown", [("voltage_v", "voltage", 65535),
+                                                      ("current_a", "current", 65535),
+                                                      ("temperature_k", "temperature", 255)])
+def test_a_nan_in_esc_status_is_unknown_the_escs_are_alive_and_telemetry_goes_on(vessel_without_escs, field,
+                                                                                telemetry, unknown):
+    """NaN is the DSDL's "unknown" (an ESC without that sensor): the status is believed, the field
+    shown unknown. Seen before an earlier fix: round(NaN) raised in the MAVLink thread once a second
+    and took MISSION_CURRENT and ESC_TELEMETRY_1_TO_4 with it, while HEARTBEAT went on."""
     rig = vessel_without_escs
-    impostor = EscImpostor(value(rig.overrides, "can.zenoh_endpoint"), nodes=(20, 21, 22, 23), **{field: math.nan})
+    impostor = EscImpostor(value(rig.overrides, "can.zenoh_endpoint"), nodes=(20, 21, 22, 23), rpm=1234,
+                           **{field: math.nan})
     try:
         wait_heard(rig)
         with rig.client() as gcs:
@@ -108,11 +114,13 @@ def test_a_nan_in_esc_status_is_counted_and_telemetry_goes_on(vessel_without_esc
                 for _ in range(3):
                     assert gcs.recv({name}, TIMEOUT_S) is not None, (name, rig.logs())
             esc = gcs.last["ESC_TELEMETRY_1_TO_4"]
-            assert list(esc.rpm) == [65535] * 4  # unknown (UINT16_MAX): no esc.Status was believed
+            assert list(esc.rpm) == [1234] * 4 and list(getattr(esc, telemetry)) == [unknown] * 4
+            escs_bit = SENSOR_BITS["escs"]  # alive: SYS_STATUS says the ESCs are healthy
+            assert gcs.recv({"SYS_STATUS"}, TIMEOUT_S, lambda m: m.onboard_control_sensors_health & escs_bit), rig.logs()
     finally:
         impostor.close()
     report = rig.stop_daemon()
-    assert report["can_bad_frame_kinds"][f"esc_status_{field}_not_finite"] > 0
+    assert not any(kind.startswith("esc_status") for kind in report["can_bad_frame_kinds"]), report["can_bad_frame_kinds"]
     assert report["mavlink"]["mavlink_stream_errors"] == {}
     assert all("esc" not in f.get("reason", "") for f in report["faults"])
 

@@ -110,9 +110,18 @@ def test_an_esc_index_that_is_not_ours_is_ignored_without_a_warning(rig, caplog)
 FLOAT_FIELDS = ("voltage_v", "current_a", "temperature_k")
 
 
-@pytest.mark.parametrize("value", [math.nan, math.inf, -math.inf], ids=["nan", "inf", "-inf"])
 @pytest.mark.parametrize("field", FLOAT_FIELDS)
-def test_a_non_finite_esc_status_field_is_counted_and_never_stored(rig, field, value):
+def test_a_nan_esc_status_field_is_unknown_and_the_esc_is_alive(rig, field):
+    """The DSDL: "Unknown fields should be set to NAN" (an ESC without a temperature sensor)."""
+    rig.deliver(status(0, rpm=321, **{field: math.nan}), 20)
+    got = stored(rig)[0]
+    assert got is not None and got.rpm == 321 and math.isnan(getattr(got, field))
+    assert not rig.driver.bad_values and rig.driver.bad_frames == 0
+
+
+@pytest.mark.parametrize("value", [math.inf, -math.inf], ids=["inf", "-inf"])
+@pytest.mark.parametrize("field", FLOAT_FIELDS)
+def test_an_infinite_esc_status_field_is_counted_and_never_stored(rig, field, value):
     rig.deliver(status(0, **{field: value}), 20)
     assert stored(rig)[0] is None
     kind = f"esc_status_{field}_not_finite"
@@ -144,7 +153,7 @@ def test_battery_info_counts_only_from_the_battery_monitor_and_only_when_plausib
     assert rig.driver.battery.get()[0] is None and dict(rig.driver.foreign_battery_info) == {31: 1}
     rig.deliver(battery(), BATTERY_NODE)
     assert rig.driver.battery.get()[0] == battery()
-    for field, value, problem in [("voltage_v", math.nan, "not_finite"), ("current_a", math.inf, "not_finite"),
+    for field, value, problem in [("voltage_v", math.inf, "not_finite"), ("current_a", -math.inf, "not_finite"),
                                   ("hours_to_full_charge_h", -1.0, "out_of_range"),
                                   ("state_of_charge_pct", 101, "out_of_range"),
                                   ("state_of_health_pct", 120, "out_of_range"),
