@@ -203,7 +203,9 @@ class Daemon:
                                      position_ok=estimate is not None and not estimate.position_glitch,
                                      heading_ok=estimate is not None and not estimate.heading_glitch,
                                      estimate_ok=estimate is not None and estimate.ok,
-                                     battery_ok=not c.battery_failsafe.triggered)
+                                     battery_ok=not c.battery_failsafe.triggered,
+                                     mission_items=len(self.navigator.mission),
+                                     home_set=self.navigator.home_xy is not None)
         self._apply_requests(now_s, nav)
         live = self._live_health()  # after the requests: a mission or home may just have changed
         if c.start_mode is not None:
@@ -381,8 +383,11 @@ class Daemon:
     def _live_health(self) -> VehicleHealth:
         """This tick's sensor and ESC health with the mission and home as they are now (a request
         earlier in the same tick may just have changed them)."""
-        return replace(self._health, mission_items=len(self.navigator.mission),
-                       home_set=self.navigator.home_xy is not None)
+        h, items, home_set = self._health, len(self.navigator.mission), self.navigator.home_xy is not None
+        if h.mission_items == items and h.home_set == home_set:
+            return h  # (dataclasses.replace costs 5 us, and this runs every tick)
+        self._health = h = replace(h, mission_items=items, home_set=home_set)
+        return h
 
     def _set_timeouts(self, cfg) -> None:
         """Per sensor, how old is stale (and too old to fuse); and how long without an accepted
