@@ -57,9 +57,9 @@ class _FrameQueue(deque):
     deque operations): in-process there is no receive thread to wake. Peers on the channel
     that are plain VirtualBus instances put into it as into their own queue."""
 
-    # One bus's queue, not its contents: VirtualBus finds its own in the channel's list with ==
-    # (shutdown's remove), and two empty deques are equal.
-    __eq__, __ne__, __hash__ = object.__eq__, object.__ne__, object.__hash__
+    # Compared by identity, as queue.Queue is: the channel's list finds (and removes) a bus's own
+    # queue, not another that is equal because it is empty too.
+    __eq__, __hash__ = object.__eq__, object.__hash__
 
     def put_nowait(self, msg: can.Message) -> None:
         self.append(msg)
@@ -307,7 +307,7 @@ class InProcessVessel:
     @property
     def n_cmd_rps(self) -> np.ndarray:
         """What the daemon commanded last."""
-        return self.daemon._last["n_rps"]
+        return self.daemon.last_n_rps
 
     @property
     def true_xy(self) -> tuple[float, float]:
