@@ -5,15 +5,14 @@ from __future__ import annotations
 
 import json
 import math
-import subprocess
-import sys
-from dataclasses import replace
+from dataclasses import dataclass, replace
 from pathlib import Path
 
 import can
 import pytest
 
 from autopilot import vehicle as v
+from autopilot.cli import main
 from autopilot.config import load_config
 from autopilot.messages import PositionFix
 from autopilot.mission import items as mi
@@ -117,11 +116,9 @@ def test_a_logged_run_replays_bit_for_bit(flown, tmp_path):
     assert result["logged"]["command_rms_rps"] == result["replayed"]["command_rms_rps"]
 
 
-def test_a_changed_gain_changes_the_commands_and_writes_the_table_and_the_figure(flown, tmp_path):
+def test_a_changed_gain_changes_the_commands_and_writes_the_table_and_the_figure(flown, tmp_path, capsys):
     out = tmp_path / "replay.json"
-    run = subprocess.run([sys.executable, "-m", "autopilot.cli", "replay", str(flown), "--set", "robust.lookahead_s=1.0",
-                          "--json", str(out), "--plot", str(tmp_path / "plots")],
-                         capture_output=True, text=True, timeout=300)
+    run = cli(capsys, flown, "--set", "robust.lookahead_s=1.0", "--json", out, "--plot", tmp_path / "plots")
     assert run.returncode == 0, run.stderr
     result = json.loads(out.read_text())
     assert result["max_command_diff_rps"] > 0.0 and result["first_tick_differing"] is not None
@@ -132,29 +129,39 @@ def test_a_changed_gain_changes_the_commands_and_writes_the_table_and_the_figure
     assert figure.stat().st_size > 10_000 and figure.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
 
 
-def cli(*args) -> subprocess.CompletedProcess:
-    return subprocess.run([sys.executable, "-m", "autopilot.cli", "replay", *map(str, args)], capture_output=True,
-                          text=True, timeout=300)
+@dataclass
+class Run:
+    returncode: int
+    stdout: str
+    stderr: str
 
 
-def test_a_corrupt_log_is_a_clear_error_naming_the_offset(flown, tmp_path):
+def cli(capsys, *args) -> Run:
+    """`autopilot replay ARGS` through the CLI's own main, as the shell runs it."""
+    capsys.readouterr()
+    code = main(["replay", *map(str, args)])
+    out = capsys.readouterr()
+    return Run(code, out.out, out.err)
+
+
+def test_a_corrupt_log_is_a_clear_error_naming_the_offset(flown, tmp_path, capsys):
     data = bytearray(flown.read_bytes())
     offset = len(data) // 2
     start = data.index(b"\xa3\x95", offset)
     data[start:start + 2] = b"\x00\x00"
     bad = tmp_path / "corrupt.bin"
     bad.write_bytes(bytes(data))
-    run = cli(bad)
+    run = cli(capsys, bad)
     assert run.returncode == 2 and "Traceback" not in run.stderr
     assert f"corrupt log at offset {start}" in run.stderr
 
 
-def test_a_log_cut_short_replays_what_precedes_the_cut(flown, tmp_path):
+def test_a_log_cut_short_replays_what_precedes_the_cut(flown, tmp_path, capsys):
     data = flown.read_bytes()
     cut = tmp_path / "cut.bin"
     cut.write_bytes(data[:len(data) // 3 + 5])
     out = tmp_path / "cut.json"
-    run = cli(cut, "--json", out)
+    run = cli(capsys, cut, "--json", out)
     assert run.returncode == 0, run.stderr
     assert "the log ends in a record cut short at offset" in run.stderr
     result = json.loads(out.read_text())
@@ -162,7 +169,7 @@ def test_a_log_cut_short_replays_what_precedes_the_cut(flown, tmp_path):
     assert result["max_command_diff_rps"] == 0.0
 
 
-def test_a_log_without_ticks_or_with_a_foreign_config_is_a_clear_error(flown, tmp_path):
+def test_a_log_without_ticks_or_with_a_foreign_config_is_a_clear_error(flown, tmp_path, capsys):
     log = logtools.read_log(flown)
     first_tick = next(i for i, (name, _) in enumerate(log.sequence) if name == "TICK")
     # The header and the configuration only: nothing ran.
@@ -170,7 +177,7 @@ def test_a_log_without_ticks_or_with_a_foreign_config_is_a_clear_error(flown, tm
     header_only = tmp_path / "header.bin"
     offset = _offset_of_record(data, first_tick - 40)
     header_only.write_bytes(data[:offset])
-    run = cli(header_only)
+    run = cli(capsys, header_only)
     assert run.returncode == 2 and "no TICK and THR records" in run.stderr and "Traceback" not in run.stderr
     # A key this code does not know (a log from another version).
     with pytest.raises(ReplayError, match="cannot be loaded by this code"):
@@ -179,7 +186,7 @@ def test_a_log_without_ticks_or_with_a_foreign_config_is_a_clear_error(flown, tm
         run_ = parse(log)
         run_.cfg_values["controller.no_such_key"] = 1.0
         replay_config(run_, state_dir=str(tmp_path))
-    run = cli(flown, "--set", "controller.type=nonsense")
+    run = cli(capsys, flown, "--set", "controller.type=nonsense")
     assert run.returncode == 2 and "controller.type" in run.stderr and "Traceback" not in run.stderr
 
 

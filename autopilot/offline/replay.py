@@ -305,6 +305,9 @@ def run_replay(run: LoggedRun, cfg) -> Replayed:
         bus = daemon.driver.bus
         per_arming = run.cfg_values.get("log.when") == "armed"  # the file starts at an arming
         n = len(cfg.thrusters.names)
+        logged_n = sum(1 for c in run.thr_columns if c.startswith("N"))
+        if logged_n != n:
+            raise ReplayError(f"the log commanded {logged_n} thrusters, the configuration has {n}")
         n_cols = [run.thr_columns.index(f"N{i}") for i in range(1, n + 1)]
         for k, inputs in enumerate(run.ticks):
             t_s = inputs.tick[1]
