@@ -48,7 +48,10 @@ class ThrusterDriver:
         self.frames_rx = 0
         self.send_errors = 0
         self.recv_errors = 0
-        self.last_error = ""
+        # Kept apart: the receive thread's error (ENETDOWN on a read) must not become the text of
+        # the send fault the daemon reports.
+        self.last_send_error = ""
+        self.last_recv_error = ""
         self.reassembler = TransferReassembler()
         # Per thruster: the latest esc.Status, stamped with its receive time on our clock.
         self.esc_status = [Mailbox() for _ in self.esc_indices]
@@ -75,7 +78,7 @@ class ThrusterDriver:
                 self.frames_tx += 1
         except (can.CanError, OSError) as exc:  # e.g. ENETDOWN: the interface is down
             self.send_errors += 1
-            self.last_error = str(exc)
+            self.last_send_error = str(exc)
             self.state = FAULTED
             return False
         self.state = ACTIVE
@@ -99,7 +102,7 @@ class ThrusterDriver:
                 # SocketCAN reports an interface going down (ENETDOWN) once on each socket; the
                 # socket stays bound and receives again once it is up: keep polling.
                 self.recv_errors += 1
-                self.last_error = str(exc)
+                self.last_recv_error = str(exc)
                 self._stop.wait(0.05)  # no busy loop should an error repeat
                 continue
             if msg is not None:

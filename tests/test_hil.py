@@ -2,6 +2,7 @@
 loopback, over Zenoh sensors and the Zenoh CAN transport, with DroneCAN frames on the wire."""
 from __future__ import annotations
 
+import json
 import math
 import signal
 import time
@@ -33,7 +34,9 @@ class Bench:
         self.can_ep = value(self.overrides, "can.zenoh_endpoint")
         self.simulator = None
         if with_simulator:
-            self.simulator = spawn("simulator.cli", ["run"], self.overrides, tmp_path / "simulator.log")
+            self.simulator_report = tmp_path / "simulator.json"
+            self.simulator = spawn("simulator.cli", ["run", "--report", str(self.simulator_report)], self.overrides,
+                                   tmp_path / "simulator.log")
             self.session = session_for(sensor_ep, telemetry_ep)
         else:  # the test itself is the sensor source
             from drivers.zenoh_session import open_session
@@ -55,6 +58,11 @@ class Bench:
         sample = self.telemetry.wait_for(lambda s: s["state"] == "active" and s["armed"] >= armed, START_TIMEOUT_S)
         assert sample is not None, self.logs()
         return sample
+
+    def stop_simulator(self) -> dict:
+        """SIGINT to the simulator; its report (loop statistics: how late its ticks started)."""
+        assert stop(self.simulator, signal.SIGINT) == 0, self.logs()
+        return json.loads(self.simulator_report.read_text())
 
     def logs(self) -> str:
         return "\n".join(f"--- {p.name}\n{p.read_text()[-3000:]}" for p in sorted(self.log_dir.glob("*.log")))

@@ -10,7 +10,9 @@ import signal
 
 import pytest
 
+from autopilot.config import load_config
 from autopilot.guidance.legs import Arc
+from drivers.sensor_sources import sensor_timeouts_s
 from testing.hil_support import free_udp_port, stop
 from tests.test_hil import Bench
 
@@ -73,7 +75,15 @@ def test_the_circle_over_a_sensor_wire(tmp_path, case):
         assert stop(bench.daemon, signal.SIGINT) == 0
         summary = json.loads(report.read_text())
         assert summary["sensor_source"] == source and summary["heading_source"] == heading_source
-        assert not summary["faults"], summary["faults"]
+        if summary["faults"]:
+            # Only a stalled process may explain one: on a starved machine a simulator (or daemon)
+            # that did not run for longer than a sensor's timeout leaves it stale, and the daemon
+            # is right to stop. Anything else, or a stale sensor without such a stall, is a defect.
+            simulator = bench.stop_simulator()
+            stalled_s = max(simulator["lateness_ms_max"], summary["tick_lateness_max_ms"]) / 1e3
+            timeout_s = min(sensor_timeouts_s(load_config(None, overrides=bench.overrides)).values())
+            assert all(f["reason"].endswith((": stale", ": no data")) for f in summary["faults"]), summary["faults"]
+            assert stalled_s >= timeout_s, (summary["faults"], stalled_s, timeout_s)
         if "dronecan" in case:  # nothing counted and ignored: every Fix2 and compass reading was good
             kinds = set(summary["can_sensors"]) - {"source", "connected"}
             assert kinds == ({"fixes", "positions"} if source == "dronecan" else set()) | (

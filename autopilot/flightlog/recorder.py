@@ -364,7 +364,7 @@ class FlightRecorder:
                          info.temperature_k - 273.15, info.state_of_charge_pct, t_s)))
         if driver is not None and driver.send_errors != self._can_errors_seen:
             self._can_errors_seen = driver.send_errors
-            add(r.CANF.pack_text(us, now_s, driver.send_errors, driver.last_error))
+            add(r.CANF.pack_text(us, now_s, driver.send_errors, driver.last_send_error))
         if self._frame is not None and (self._frame.lat0_deg, self._frame.lon0_deg) != self._origin_seen:
             self._note_origin(us)
         # (MessageType, values) pairs: the writer thread packs them, off this thread's time.

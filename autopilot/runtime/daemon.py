@@ -476,7 +476,7 @@ class Daemon:
 
     def _note_can(self, now_s: float) -> None:
         d = self.driver
-        self.commander.note_can(now_s, d.state == DRIVER_FAULTED, d.send_errors, d.last_error)
+        self.commander.note_can(now_s, d.state == DRIVER_FAULTED, d.send_errors, d.last_send_error)
 
     # -- slower tasks ------------------------------------------------------------------------
     def publish_telemetry(self, now_s: float) -> None:

@@ -60,7 +60,7 @@ def test_send_failures_fault_the_driver_until_the_bus_takes_a_frame_again():
     assert driver.send([1.0] * 4) and driver.state == ACTIVE
     bus.down = True
     assert not driver.send([1.0] * 4) and not driver.send([1.0] * 4)
-    assert driver.state == FAULTED and driver.send_errors == 2 and "Network is down" in driver.last_error
+    assert driver.state == FAULTED and driver.send_errors == 2 and "Network is down" in driver.last_send_error
     bus.down = False
     assert driver.send([0.0] * 4) and driver.state == ACTIVE
     assert driver.frames_tx == len(bus.sent) == 2
@@ -84,5 +84,26 @@ def test_the_receive_thread_survives_errors_from_a_downed_interface():
         status, _ = driver.esc_status[2].get()
         assert status is not None and status.esc_index == 2 and status.rpm == 600
         assert driver.recv_errors == 3 and driver.frames_rx == 3 and driver._rx_thread.is_alive()
+    finally:
+        driver.close()
+
+
+def test_a_receive_error_after_a_failed_send_does_not_become_the_send_faults_text():
+    """Seen in the VM: the interface went down, a send failed, then the receive thread's read got
+    its ENETDOWN; the daemon's fault read one shared last_error and said "send failed: Error
+    receiving"."""
+    bus = FlakyBus()
+    driver = ThrusterDriver(bus, 10, (0, 1, 2, 3), 100.0, MonotonicClock(), esc_node_ids=(20, 21, 22, 23))
+    bus.down = True
+    assert not driver.send([1.0] * 4)
+    bus.recv_errors.put(can.CanOperationError("Error receiving: Network is down", errno.ENETDOWN))
+    driver.start()
+    try:
+        assert bus.errors_raised.wait(TIMEOUT_S)
+        deadline, idle = time.monotonic() + TIMEOUT_S, threading.Event()
+        while driver.recv_errors == 0 and time.monotonic() < deadline:
+            idle.wait(0.01)  # until the receive thread has counted it
+        assert driver.recv_errors == 1 and driver.last_recv_error.startswith("Error receiving")
+        assert driver.last_send_error.startswith("Failed to transmit: Network is down")
     finally:
         driver.close()

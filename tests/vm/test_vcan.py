@@ -185,7 +185,7 @@ def test_the_driver_sends_dronecan_rawcommand_through_socketcan(monitor):
         commands = [(12.5, -30.0, 55.0, -99.0), (0.0, 0.0, 0.0, 0.0), (100.0, -100.0, 0.5, -0.5),
                     (250.0, -1e9, 0.01, 7.0)]
         for n in commands:
-            assert driver.send(n), driver.last_error
+            assert driver.send(n), driver.last_send_error
         assert driver.state == ACTIVE and driver.send_errors == 0 and driver.frames_tx == len(commands)
         frames = monitor.wait_for(lambda f: len(f) >= len(commands), TIMEOUT_S)
         assert frames is not None, f"nothing on {CHANNEL}: the driver did not use SocketCAN"
