@@ -66,9 +66,15 @@ def test_users_and_access_control_at_a_real_router(tmp_path):
         for i in range(FLOOD):
             v1.put("vessel/v2/sensors/position", b"spoof")  # v1 floods v2's keys: each sample decided, counted
             theirs.put(b"spoof")  # a declared publisher: decided once, then dropped silently
-        own.put(b"v1 own")
-        v2_own.put(b"v2 own")
-        seen.wait(lambda s: {p for _, p in s} >= {b"v1 own", b"v2 own"}, TIMEOUT_S, "each vessel's own sample")
+        def both_own_seen():
+            # Put again until the shore has both: v2's publisher already matches its own session's
+            # subscriber (at_v2), which says nothing of the shore's interest having reached the
+            # router, and a put before it has is routed nowhere (seen once in a full suite).
+            own.put(b"v1 own")
+            v2_own.put(b"v2 own")
+            return {p for _, p in seen.samples} >= {b"v1 own", b"v2 own"}
+
+        wait_for(both_own_seen, TIMEOUT_S, "each vessel's own sample")
         stats.wait(lambda s: (stats.latest_json() or {}).get("denied_total", 0) >= FLOOD, TIMEOUT_S, "the refusals counted")
         assert b"spoof" not in {p for _, p in seen.samples}
         assert {p for _, p in at_v2.samples} <= {b"v2 own"}  # v2 heard itself only: no spoof of either kind

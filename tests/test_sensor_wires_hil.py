@@ -46,7 +46,11 @@ def _cases(tmp_path):
                                   "nmea_serial+dronecan_mag"])
 def test_the_circle_over_a_sensor_wire(tmp_path, case):
     source, heading_source, settings = _cases(tmp_path)[case]
-    extra = [f"gnss.source={source}", f"heading.source={heading_source}", *settings]
+    # What is tested is each wire's parsing and the tracking through it; staleness has tests of its
+    # own (tests/test_integrity*.py). A longer sensor timeout than the default 0.5 s keeps a bench
+    # hiccup out of it: in a full suite on two busy cores a pseudo-terminal once delivered nothing
+    # for 0.5 s while both loops ran on time (its next read held a burst of superseded frames).
+    extra = [f"gnss.source={source}", f"heading.source={heading_source}", "failsafe.sensor_timeout_s=1.5", *settings]
     report = tmp_path / "report.json"
     bench = Bench(tmp_path, guidance="circle", extra=extra, daemon_args=["--report", str(report)])
     try:
