@@ -2,6 +2,7 @@
 from __future__ import annotations
 
 import argparse
+import json
 import math
 import sys
 from pathlib import Path
@@ -256,6 +257,21 @@ def _soak(args) -> int:
         result = run_soak(load_config(args.config, overrides=args.overrides), args.days, args.seed, args.mean_gap_s)
     else:
         load_config(args.config, overrides=args.overrides)  # a bad config fails here, not in every worker
+        done = {}
+        if args.resume:
+            if not args.json:
+                print("error: --resume needs --json (the parts are read back from beside it)", file=sys.stderr)
+                return 2
+            for i in range(args.parts):
+                path = args.json.with_name(f"{args.json.stem}.seed{args.seed + i}.json")
+                if path.exists():
+                    r = json.loads(path.read_text())
+                    if abs(r["simulated_days"] - args.days / args.parts) > 1e-9 or r["seed"] != args.seed + i:
+                        print(f"error: {path} is a part of another run ({r['simulated_days']:g} days, seed "
+                              f"{r['seed']})", file=sys.stderr)
+                        return 2
+                    done[args.seed + i] = r
+            print(f"soak: resuming: {len(done)} of {args.parts} parts done", flush=True)
 
         def part(r):
             if args.json:  # each part as it ends: a long run that is stopped keeps what it did
@@ -265,7 +281,7 @@ def _soak(args) -> int:
                   flush=True)
 
         result = run_split(args.config, args.overrides, args.days, args.seed, args.parts, args.jobs,
-                           args.mean_gap_s, on_part=part)
+                           args.mean_gap_s, on_part=part, done=done)
     counts = result["invariant_violation_counts"]
     seeds = f"seed {args.seed}" if args.parts == 1 else f"seeds {args.seed}-{args.seed + args.parts - 1}"
     print(f"soak: {result['simulated_days']:g} simulated days ({seeds}) in {result['wall_s']:.0f} s "
@@ -402,6 +418,8 @@ def build_parser() -> argparse.ArgumentParser:
     soak.add_argument("--parts", type=int, default=1,
                       help="split the days into this many runs, seeds SEED, SEED+1, ... (default 1)")
     soak.add_argument("--jobs", type=int, default=1, help="runs at a time, each a process of its own (default 1)")
+    soak.add_argument("--resume", action="store_true",
+                      help="with --parts: take the parts already written beside --json instead of running them")
     soak.add_argument("--json", type=Path, help="write the result here")
     _add_config_arguments(soak)
     soak.set_defaults(handler=_soak)

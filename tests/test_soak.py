@@ -76,3 +76,14 @@ def test_days_split_over_seeds_run_as_processes_and_merge(tmp_path):
     assert result["faults_injected"] == faults and sum(faults.values()) > 0
     assert done.stdout.count("soak: seed ") == 3
     assert [json.loads((tmp_path / f"split.seed{seed}.json").read_text()) for seed in (20, 21, 22)] == parts
+
+    # Stopped with a part missing, resumed: only that part runs again, and (seeded) the same way.
+    (tmp_path / "split.seed21.json").unlink()
+    again = subprocess.run([sys.executable, "-m", "autopilot.cli", "soak", "--days", "0.0036", "--parts", "3", "--jobs",
+                            "2", "--seed", "20", "--mean-gap-s", "10", "--json", str(out), "--resume"],
+                           capture_output=True, text=True, timeout=600)
+    assert again.returncode == 0, again.stderr
+    assert "resuming: 2 of 3 parts done" in again.stdout and again.stdout.count("soak: seed ") == 1
+    resumed = json.loads(out.read_text())
+    assert resumed["parts_resumed"] == [20, 22] and resumed["seeds"] == [20, 21, 22]
+    assert resumed["faults_injected"] == result["faults_injected"] and resumed["ticks"] == result["ticks"]

@@ -350,24 +350,28 @@ def _run_part(config_path, overrides, days: float, seed: int, mean_gap_s: float)
 
 
 def run_split(config_path, overrides, days: float, seed: int, parts: int, jobs: int, mean_gap_s: float = 90.0,
-              on_part: Callable[[dict], None] | None = None) -> dict:
+              on_part: Callable[[dict], None] | None = None, done: dict[int, dict] | None = None) -> dict:
     """`days` split into `parts` runs of days / parts each, seeds seed, seed + 1, ..., `jobs` of
     them at a time in processes of their own (one a core: the daemon is one thread's work);
-    merged as one result, with each part's own in `parts`. on_part(result) as each ends."""
+    merged as one result, with each part's own in `parts`. on_part(result) as each ends. done:
+    results already had, by seed (a run resumed): those parts are not run again."""
     from concurrent.futures import ProcessPoolExecutor, as_completed
     from multiprocessing import get_context
 
     wall0 = time.perf_counter()
-    results = []
+    done = dict(done or {})
+    results = [done[seed + i] for i in range(parts) if seed + i in done]
+    todo = [seed + i for i in range(parts) if seed + i not in done]
     # spawn: a fresh interpreter per worker, nothing inherited from the caller's threads
     with ProcessPoolExecutor(max_workers=jobs, mp_context=get_context("spawn")) as pool:
-        futures = [pool.submit(_run_part, config_path, list(overrides), days / parts, seed + i, mean_gap_s)
-                   for i in range(parts)]
+        futures = [pool.submit(_run_part, config_path, list(overrides), days / parts, s, mean_gap_s) for s in todo]
         for future in as_completed(futures):
             results.append(future.result())
             if on_part is not None:
                 on_part(results[-1])
-    return merge(sorted(results, key=lambda r: r["seed"]), time.perf_counter() - wall0)
+    merged = merge(sorted(results, key=lambda r: r["seed"]), time.perf_counter() - wall0)
+    merged["parts_resumed"] = sorted(s for s in done if seed <= s < seed + parts)
+    return merged
 
 
 def merge(results: list[dict], wall_s: float) -> dict:
