@@ -2,7 +2,6 @@
 from __future__ import annotations
 
 import argparse
-import json
 import math
 import sys
 from pathlib import Path
@@ -245,7 +244,7 @@ def _replay(args) -> int:
 
 
 def _soak(args) -> int:
-    from autopilot.offline.soak import run_soak, run_split
+    from autopilot.offline.soak import part_path, parts_done, run_soak, run_split
 
     if not (args.days > 0 and math.isfinite(args.days)) or not args.mean_gap_s > 0:
         print("error: --days and --mean-gap-s must be positive", file=sys.stderr)
@@ -262,20 +261,16 @@ def _soak(args) -> int:
             if not args.json:
                 print("error: --resume needs --json (the parts are read back from beside it)", file=sys.stderr)
                 return 2
-            for i in range(args.parts):
-                path = args.json.with_name(f"{args.json.stem}.seed{args.seed + i}.json")
-                if path.exists():
-                    r = json.loads(path.read_text())
-                    if abs(r["simulated_days"] - args.days / args.parts) > 1e-9 or r["seed"] != args.seed + i:
-                        print(f"error: {path} is a part of another run ({r['simulated_days']:g} days, seed "
-                              f"{r['seed']})", file=sys.stderr)
-                        return 2
-                    done[args.seed + i] = r
+            try:
+                done = parts_done(args.json, args.days, args.seed, args.parts)
+            except (ValueError, OSError) as exc:
+                print(f"error: {exc}", file=sys.stderr)
+                return 2
             print(f"soak: resuming: {len(done)} of {args.parts} parts done", flush=True)
 
         def part(r):
             if args.json:  # each part as it ends: a long run that is stopped keeps what it did
-                write_json(args.json.with_name(f"{args.json.stem}.seed{r['seed']}.json"), r)
+                write_json(part_path(args.json, r["seed"]), r)
             print(f"soak: seed {r['seed']}: {r['simulated_days']:g} days, "
                   f"{sum(r['invariant_violation_counts'].values())} violations, {r['tick_us']:.0f} us a tick",
                   flush=True)

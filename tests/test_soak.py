@@ -87,3 +87,7 @@ def test_days_split_over_seeds_run_as_processes_and_merge(tmp_path):
     resumed = json.loads(out.read_text())
     assert resumed["parts_resumed"] == [20, 22] and resumed["seeds"] == [20, 21, 22]
     assert resumed["faults_injected"] == result["faults_injected"] and resumed["ticks"] == result["ticks"]
+    # A part of another run (other days per part) beside OUT is a clear error, not merged.
+    other = subprocess.run([sys.executable, "-m", "autopilot.cli", "soak", "--days", "0.0072", "--parts", "3",
+                            "--seed", "20", "--json", str(out), "--resume"], capture_output=True, text=True, timeout=120)
+    assert other.returncode == 2 and "split.seed20.json is a part of another run" in other.stderr, other.stderr

@@ -374,6 +374,25 @@ def run_split(config_path, overrides, days: float, seed: int, parts: int, jobs: 
     return merged
 
 
+def part_path(out: Path, seed: int) -> Path:
+    """Where a split run keeps one part's result: beside OUT, named by its seed."""
+    return out.with_name(f"{out.stem}.seed{seed}.json")
+
+
+def parts_done(out: Path, days: float, seed: int, parts: int) -> dict[int, dict]:
+    """The parts of this split run already written beside OUT, by seed; ValueError for a file
+    that belongs to another run (other days per part or another seed)."""
+    done = {}
+    for s in range(seed, seed + parts):
+        path = part_path(out, s)
+        if path.exists():
+            r = json.loads(path.read_text())
+            if abs(r["simulated_days"] - days / parts) > 1e-9 or r["seed"] != s:
+                raise ValueError(f"{path} is a part of another run ({r['simulated_days']:g} days, seed {r['seed']})")
+            done[s] = r
+    return done
+
+
 def merge(results: list[dict], wall_s: float) -> dict:
     """Several runs' results as one: counts summed, violations kept with their seeds."""
     ticks = sum(r["ticks"] for r in results)
