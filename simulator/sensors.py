@@ -32,8 +32,8 @@ class SensorSuite:
         self._heading = _Schedule(sensors.heading_rate_hz)
 
     def sample(self, t_s: float, eta, stamp_s: float | None = None) -> tuple[PositionFix | None, HeadingSample | None]:
-        """The samples due at t_s given the true pose eta = [x, y, psi], stamped stamp_s (t_s if
-        None: a caller whose clock is not the schedule's stamps them on its own)."""
+        """The samples due at t_s given the true pose eta = [x, y, psi], stamped stamp_s, or t_s
+        when None (the in-process vessel stamps them with their arrival on its own clock)."""
         fix = heading = None
         stamp_s = t_s if stamp_s is None else stamp_s
         if self._position.due(t_s):
