@@ -441,22 +441,13 @@ def _raw_command_from(payload: bytes) -> "RawCommand":
 
 
 def _serialise(msg) -> tuple[str, bytes]:
-    if type(msg) is RawCommand:
+    if isinstance(msg, RawCommand):        # the two messages of every tick first, each in one expression
         return "RawCommand", _raw_command_payload(msg.cmd)
-    if type(msg) is EscStatus:
+    if isinstance(msg, EscStatus):
         return "EscStatus", _esc_status_payload(msg)
     w = _BitWriter()
     name = next((c.__name__ for c in _TYPES if isinstance(msg, c)), None)
-    if isinstance(msg, RawCommand):        # a subclass
-        return name, _raw_command_payload(msg.cmd)
-    if isinstance(msg, EscStatus):
-        w.put(_int("error_count", msg.error_count, 0, 2**32 - 1), 32)
-        for field in ("voltage_v", "current_a", "temperature_k"):
-            w.put(_f16_bits(field, getattr(msg, field)), 16)
-        w.put(_int("rpm", msg.rpm, -(2**17), 2**17 - 1), 18)
-        w.put(_int("power_rating_pct", msg.power_rating_pct, 0, 127), 7)
-        w.put(_int("esc_index", msg.esc_index, 0, 31), 5)
-    elif isinstance(msg, NodeStatus):
+    if isinstance(msg, NodeStatus):
         w.put(_int("uptime_s", msg.uptime_s, 0, 2**32 - 1), 32)
         w.put(_int("health", msg.health, 0, 3), 2)
         w.put(_int("mode", msg.mode, 0, 7), 3)

@@ -102,8 +102,6 @@ class InProcessBus(VirtualBus):
         self._check_if_open()
         return self.queue.popleft() if self.queue else None
 
-    recv_nowait = recv
-
 
 class InProcessGround:
     """A ground station in the same process: it puts requests straight into the daemon's queue
@@ -270,7 +268,7 @@ class InProcessVessel:
     def deliver(self) -> int:
         """The ESCs take every frame the daemon sent since the last call; how many there were."""
         n = 0
-        while (msg := self.esc_bus.recv_nowait()) is not None:
+        while (msg := self.esc_bus.recv()) is not None:
             self.escs.on_frame(msg.arbitration_id, bytes(msg.data), msg.is_extended_id)
             n += 1
         return n
