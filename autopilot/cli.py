@@ -298,6 +298,15 @@ def _import_track(argv: list[str]) -> int:
     return ais_import.main(argv)
 
 
+def _add_service_arguments(parser, report_help: str) -> None:
+    """What a long-running process (process.run_service) takes: how long, its report, its log
+    level, and the configuration."""
+    parser.add_argument("--duration", type=float, help="stop after this many seconds (default: run until signalled)")
+    parser.add_argument("--report", type=Path, help=report_help)
+    parser.add_argument("--log-level", default="INFO", choices=("DEBUG", "INFO", "WARNING", "ERROR"))
+    _add_config_arguments(parser)
+
+
 def build_parser() -> argparse.ArgumentParser:
     from autopilot.offline.experiments.scenarios import EXPERIMENTS
 
@@ -318,18 +327,12 @@ def build_parser() -> argparse.ArgumentParser:
     run = commands.add_parser("run", help="the onboard daemon: fixed-rate control loop, CAN thrusters, Zenoh sensors")
     run.add_argument("--guidance", choices=("hold", "station_keeping", "circle"),
                      help="overrides autopilot.guidance")
-    run.add_argument("--duration", type=float, help="stop after this many seconds (default: run until signalled)")
-    run.add_argument("--report", type=Path, help="write loop, bus and fault statistics as JSON here on exit")
-    run.add_argument("--log-level", default="INFO", choices=("DEBUG", "INFO", "WARNING", "ERROR"))
-    _add_config_arguments(run)
+    _add_service_arguments(run, "write loop, bus and fault statistics as JSON here on exit")
     run.set_defaults(handler=_run_daemon)
 
     router = commands.add_parser("router", help="a Zenoh router for a fleet: vessels and a shore station are its "
                                  "clients (listen endpoints, TLS, users and access control from [router])")
-    router.add_argument("--duration", type=float, help="stop after this many seconds (default: run until signalled)")
-    router.add_argument("--report", type=Path, help="write its clients and refusals as JSON here on exit")
-    router.add_argument("--log-level", default="INFO", choices=("DEBUG", "INFO", "WARNING", "ERROR"))
-    _add_config_arguments(router)
+    _add_service_arguments(router, "write its clients and refusals as JSON here on exit")
     router.set_defaults(handler=_run_router)
 
     fleet = commands.add_parser("fleet", help="several vessels over a router: run N (each a simulator and a daemon "
