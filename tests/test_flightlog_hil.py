@@ -42,6 +42,19 @@ def records(path: Path) -> dict[str, list]:
     return out
 
 
+def tick_count(path: Path) -> int:
+    """The TICK records written so far; the writer flushes about once a second, so the file's
+    size says little about its ticks."""
+    try:
+        reader = DFReader.DFReader_binary(str(path))
+        count = 0
+        while (m := reader.recv_msg()) is not None:
+            count += m.get_type() == "TICK"
+        return count
+    except (OSError, ValueError, IndexError, KeyError):  # not yet written, or cut mid-record
+        return 0
+
+
 def set_armed(client, armed: bool) -> None:
     """Arm or disarm, and wait until the heartbeat says so (the log protocol reads that state)."""
     client.arm(armed)
@@ -65,8 +78,7 @@ def logged_vessel(tmp_path_factory):
         wait_until(lambda: (folder / "00000001.BIN").exists(), what="log 1")
         client._send("param_set", param_id=b"PID_KD", param_value=1.5, param_type=mv.MAV_PARAM_TYPE_REAL32)
         assert client.recv({"PARAM_VALUE"}, 10.0, lambda m: m.param_id == "PID_KD") is not None
-        wait_until(lambda: (folder / "00000001.BIN").exists() and (folder / "00000001.BIN").stat().st_size > 60_000,
-                   what="log 1 to grow")
+        wait_until(lambda: tick_count(folder / "00000001.BIN") > 150, what="log 1 to hold 150 ticks")
         client.arm(False)
         client.arm(True)
         wait_until(lambda: (folder / "00000002.BIN").exists(), what="log 2")
