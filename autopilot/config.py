@@ -267,6 +267,9 @@ class LoopConfig:
     sample_gather_s: float = param(0.001, "s", "a triggered tick waits at most this long after the first "
                                    "sample for the other sensors due by their own interval (within the window); "
                                    "it starts as soon as they are in", ge=0, le=0.01)
+    sample_phase_lock: bool = param(True, "", "when the samples keep arriving near the edge of the "
+                                    "trigger window (waiting for it to open, or just after a deadline), "
+                                    "shift the loop's grid once to put them mid-window")
 
 
 @dataclass(frozen=True)

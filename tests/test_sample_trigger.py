@@ -7,7 +7,7 @@ import threading
 import pytest
 
 from autopilot.runtime.clock import MonotonicClock, SimulatedClock
-from autopilot.runtime.loop import FixedRateLoop, SampleTrigger, Task
+from autopilot.runtime.loop import FixedRateLoop, PhaseLock, SampleTrigger, Task
 from autopilot.common.mailbox import Mailbox
 
 
@@ -99,13 +99,16 @@ def test_a_sample_put_from_another_thread_wakes_the_real_time_loop_early():
     assert starts[3] >= t0 + 3.0
 
 
-def _sensor_loop(arrivals, ticks, window_s=0.01, gather_s=0.001):
+def _sensor_loop(arrivals, ticks, window_s=0.01, gather_s=0.001, phase_lock=False, slow=None):
     trigger = SampleTrigger()
     notifiers = {name: trigger.notifier(name) for name in ("position", "heading")}
     clock = ArrivalsClock([(t, notifiers[name]) for name, times in arrivals.items() for t in times])
     starts = []
-    loop = FixedRateLoop(clock, 100.0, [Task("control", 100.0, 1.0, lambda now: starts.append(round(now, 6)))],
-                         trigger=trigger, trigger_window_s=window_s, trigger_gather_s=gather_s)
+    tasks = [Task("control", 100.0, 1.0, lambda now: starts.append(round(now, 6)))]
+    if slow is not None:
+        tasks.append(Task("slow", 50.0, 1.0, lambda now: slow.append(round(now, 6))))
+    loop = FixedRateLoop(clock, 100.0, tasks, trigger=trigger, trigger_window_s=window_s,
+                         trigger_gather_s=gather_s, phase_lock=phase_lock)
     return loop.run(max_ticks=ticks), starts
 
 
@@ -159,3 +162,47 @@ def test_the_gather_time_is_bounded_by_the_window():
     with pytest.raises(ValueError):
         FixedRateLoop(SimulatedClock(), 100.0, [], trigger=SampleTrigger(), trigger_window_s=0.004,
                       trigger_gather_s=0.005)
+
+
+def test_the_phase_lock_moves_the_grid_only_for_steady_arrivals_at_a_window_edge():
+    lock = PhaseLock(0.01)
+    # Left over from just before each window opened (the lead is beyond the window): after
+    # STEADY of them the deadlines come half a window earlier, at most.
+    assert [lock.observe(0.0103) for _ in range(PhaseLock.STEADY)] == [0.0] * 7 + [-0.005]
+    # Just before each deadline: later deadlines, to half a window after the arrivals.
+    assert [lock.observe(0.0005) for _ in range(PhaseLock.STEADY)][-1] == pytest.approx(0.0045)
+    # Mid-window, or two sensors of different phases: the grid stays.
+    assert not any(lock.observe(0.004 + 0.0001 * (j % 3)) for j in range(40))
+    assert not any(lock.observe(0.001 if j % 2 else 0.009) for j in range(40))
+
+
+def test_a_tick_locked_a_step_behind_by_arrivals_just_before_its_window_moves_its_grid_to_them():
+    # Fixes 9.7 ms into each step. A heading at 30.5 ms starts tick 4 before step 3's fix
+    # (39.7 ms) arrives, 0.3 ms before tick 5's window opens: within the gather time, it starts
+    # tick 5 as that opens, and so every later tick, each on a fix 0.3 ms old (the HIL daemon's
+    # median wait was 0.75 ms this way). The phase lock sees eight ticks in a row read samples
+    # 9.5-10.3 ms before their deadlines (the heading's, then these), and moves the grid half a
+    # window earlier after tick 11: from then on each tick starts at its fix's arrival.
+    fixes = [round(0.0097 + 0.01 * j, 9) for j in range(20)]
+    stats, starts = _sensor_loop({"position": fixes, "heading": [0.0305]}, ticks=20)
+    assert starts[5:] == [round(0.01 * k, 6) for k in range(4, 19)]  # without the lock
+    slow = []
+    stats, starts = _sensor_loop({"position": fixes, "heading": [0.0305]}, ticks=20, phase_lock=True,
+                                 slow=slow)
+    assert starts[5:12] == [round(0.01 * k, 6) for k in range(4, 11)]
+    assert starts[12:] == fixes[10:18]  # the next fix starts its tick: none is skipped
+    assert stats.phase_shifts == 1 and stats.phase_shift_total_s == pytest.approx(-0.005)
+    assert stats.ticks == 20 and stats.overruns == 0 and stats.skipped_ticks == 0
+    assert slow == starts[::2]  # the schedule table is the grid's: every other tick
+    assert stats.lateness_max_s == pytest.approx(0.0, abs=1e-12)
+
+
+def test_arrivals_just_before_their_deadlines_move_the_grid_later():
+    # Fixes 0.2 ms before each deadline start their ticks at arrival, but one a little late
+    # would miss its slot and answer a tick late. After the shift the deadlines lie 5 ms after
+    # the fixes, and the fix of step 14, 1 ms late, still starts its own tick.
+    fixes = [round(0.0098 + 0.01 * j, 9) for j in range(20)]
+    fixes[14] += 0.001
+    stats, starts = _sensor_loop({"position": fixes}, ticks=20, phase_lock=True)
+    assert stats.phase_shifts == 1 and stats.phase_shift_total_s == pytest.approx(0.0048)
+    assert starts[-6:] == [round(f, 6) for f in fixes[13:19]]

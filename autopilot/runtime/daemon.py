@@ -519,7 +519,8 @@ class Daemon:
                                   trigger=self.sample_trigger,
                                   trigger_window_s=self.cfg.loop.sample_trigger_window / self.cfg.loop.rate_hz,
                                   trigger_gather_s=min(self.cfg.loop.sample_gather_s,
-                                                       self.cfg.loop.sample_trigger_window / self.cfg.loop.rate_hz))
+                                                       self.cfg.loop.sample_trigger_window / self.cfg.loop.rate_hz),
+                                  phase_lock=self.cfg.loop.sample_phase_lock)
         log.info("autopilot running at %g Hz (%s controller, %s estimator, %s); CAN %s/%s; sensors from %s",
                  self.cfg.loop.rate_hz, self.cfg.controller.type, estimator_for(self.cfg), self.guidance_name,
                  self.cfg.can.interface, self.cfg.can.channel, self.cfg.link.sensor_endpoint)
@@ -547,6 +548,7 @@ class Daemon:
             "overrun_fraction": stats["overrun_fraction"], "skipped_ticks": stats["skipped_ticks"],
             "tick_lateness_p50_ms": stats["lateness_ms_p50"], "tick_lateness_p99_ms": stats["lateness_ms_p99"],
             "tick_lateness_max_ms": stats["lateness_ms_max"], "triggered_ticks": stats["triggered_ticks"],
+            "phase_shifts": stats["phase_shifts"], "phase_shift_ms_total": stats["phase_shift_ms_total"],
             "tasks": stats.get("tasks", {}), "cpu_fraction_of_one_core": getattr(self, "cpu_fraction", None),
             "sensor_source": self.cfg.gnss.source, "heading_source": self.cfg.heading.source,
             "estimator_events": list(self.estimator_events), "faults": self.faults,

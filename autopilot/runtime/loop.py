@@ -16,6 +16,13 @@ of a millisecond apart), waiting at most a gather time G for one that does not c
 each tick starts moves: one tick per grid slot, the same tick indices, the same schedule table,
 the same overrun rule. Lateness is measured from the tick's due time: for a triggered tick the
 arrival of the last sample it waited for (or the end of the gather).
+
+Phase lock (ArduPilot's loop is paced by its IMU): a sample can start only the tick whose window
+it falls in, so samples that keep arriving just before a window opens wait for it, and samples
+that keep arriving just after a deadline answer a tick late. When the samples' arrivals sit
+steadily near a window's edge, the grid is shifted once, by less than a window, to put them in
+its middle (`PhaseLock`). Tick indices, the schedule table and the overrun rule are unchanged;
+the shift is counted.
 """
 from __future__ import annotations
 
@@ -59,6 +66,8 @@ class LoopStats:
     tasks: list[Task]
     ticks: int = 0
     triggered_ticks: int = 0     # ticks started early by a sample (SampleTrigger)
+    phase_shifts: int = 0        # grid shifts by the PhaseLock
+    phase_shift_total_s: float = 0.0
     overruns: int = 0            # ticks whose work ended after the next deadline
     skipped_ticks: int = 0       # deadlines skipped to realign after overruns
     work_max_s: float = 0.0
@@ -84,6 +93,8 @@ class LoopStats:
         return {
             "ticks": self.ticks,
             "triggered_ticks": self.triggered_ticks,
+            "phase_shifts": self.phase_shifts,
+            "phase_shift_ms_total": self.phase_shift_total_s * 1e3,
             "overruns": self.overruns,
             "overrun_fraction": self.overruns / self.ticks if self.ticks else 0.0,
             "skipped_ticks": self.skipped_ticks,
@@ -200,6 +211,12 @@ class SampleTrigger:
                     last_s = a.latest_s
         return last_s
 
+    def earliest_fresh_s(self) -> float | None:
+        """The arrival of the oldest sample the tick is about to read, None with none."""
+        with self._lock:
+            fresh = [a.latest_s for a in self._sensors.values() if a.fresh]
+        return min(fresh) if fresh else None
+
     def consume(self) -> None:
         """The tick reads its mailboxes now: what has arrived is no longer fresh."""
         with self._lock:
@@ -208,13 +225,44 @@ class SampleTrigger:
                 a.fresh = False
 
 
+class PhaseLock:
+    """Where the samples arrive in the trigger window, and when to move the grid to them.
+
+    Each tick that reads a fresh sample gives its lead: its deadline minus that sample's arrival
+    (W for an arrival as the window of width W opens, 0 at the deadline, above W for one left
+    over from before the window). Once `STEADY` leads in a row lie within `W / 4` of each other
+    and all outside the middle half of the window, the grid moves by their median minus W / 2,
+    so that later arrivals land mid-window. Arrivals from sensors of different phases spread
+    wider than that and never move it. Pure: the loop applies the shift to its grid."""
+
+    STEADY = 8
+
+    def __init__(self, window_s: float) -> None:
+        self.window_s = window_s
+        self._leads_s: deque[float] = deque(maxlen=self.STEADY)
+
+    def observe(self, lead_s: float) -> float:
+        """Record one tick's lead; the shift to add to the grid's deadlines (0.0: none)."""
+        leads, w = self._leads_s, self.window_s
+        leads.append(lead_s)
+        if len(leads) < self.STEADY or max(leads) - min(leads) > 0.25 * w:
+            return 0.0
+        if all(0.25 * w <= x <= 0.75 * w for x in leads):
+            leads.clear()  # in the middle: look again afresh
+            return 0.0
+        median_s = sorted(leads)[self.STEADY // 2]
+        leads.clear()
+        # Positive lead beyond the middle: the deadlines come too late after the arrivals.
+        return -min(median_s - 0.5 * w, 0.5 * w) if median_s > 0.5 * w else 0.5 * w - median_s
+
+
 class FixedRateLoop:
     """Runs `tasks` at rates dividing `rate_hz` against absolute deadlines on `clock`."""
 
     def __init__(self, clock: Clock, rate_hz: float, tasks: list[Task],
                  stop_event: threading.Event | None = None, fail_fast: bool = False,
                  trigger: SampleTrigger | None = None, trigger_window_s: float = 0.0,
-                 trigger_gather_s: float = 0.0):
+                 trigger_gather_s: float = 0.0, phase_lock: bool = False):
         if not rate_hz > 0:
             raise ValueError(f"loop rate must be > 0 Hz, got {rate_hz}")
         if not 0.0 <= trigger_window_s <= 1.0 / rate_hz:
@@ -226,6 +274,7 @@ class FixedRateLoop:
         self.trigger = trigger if trigger_window_s > 0.0 else None
         self.trigger_window_s = trigger_window_s
         self.trigger_gather_s = trigger_gather_s
+        self.phase_lock = PhaseLock(trigger_window_s) if phase_lock and self.trigger is not None else None
         self._dividers = []      # task runs every `divider` ticks
         names = set()
         for t in tasks:
@@ -269,9 +318,13 @@ class FixedRateLoop:
             if (until_s is not None and deadline_s >= until_s) or \
                (max_ticks is not None and ticks >= max_ticks):
                 break
-            due_s = self._wait(deadline_s)
+            due_s, shift_s = self._wait(deadline_s)
             if stop.is_set():                    # set while we slept: stop within one period
                 break
+            if shift_s:                          # from the next deadline on, as if t0 had been there
+                t0_s += shift_s
+                stats.phase_shifts += 1
+                stats.phase_shift_total_s += shift_s
             self.due_s = due_s                   # this tick's due time, for the flight log's lateness
             wake_s = t_s = clock.now_s()
             for i, task in enumerate(self.tasks):
@@ -309,12 +362,13 @@ class FixedRateLoop:
                 k = k_next
         return stats
 
-    def _wait(self, deadline_s: float) -> float:
-        """Sleep to the deadline, or start early on samples within the window; the due time."""
+    def _wait(self, deadline_s: float) -> tuple[float, float]:
+        """Sleep to the deadline, or start early on samples within the window; the due time,
+        and the shift the phase lock asks of the grid."""
         clock, trigger = self.clock, self.trigger
         if trigger is None:
             clock.sleep_until(deadline_s)
-            return deadline_s
+            return deadline_s, 0.0
         opens_s = deadline_s - self.trigger_window_s
         clock.sleep_until(opens_s)
         # Re-armed before each look, so an arrival during the look wakes the next wait.
@@ -332,11 +386,17 @@ class FixedRateLoop:
             clock.sleep_until(due_s)
             if due_s >= deadline_s:
                 break  # no earlier than the grid: not a triggered tick
-            trigger.consume()
+            shift_s = self._read(deadline_s)
             self.stats.triggered_ticks += 1
-            return due_s
+            return due_s, shift_s
+        return deadline_s, self._read(deadline_s)
+
+    def _read(self, deadline_s: float) -> float:
+        """The tick reads its samples: the phase lock sees their lead; its shift of the grid."""
+        trigger, lock = self.trigger, self.phase_lock
+        arrival_s = trigger.earliest_fresh_s() if lock is not None else None
         trigger.consume()
-        return deadline_s
+        return 0.0 if arrival_s is None else lock.observe(deadline_s - arrival_s)
 
 
 def divisor_rate(rate_hz: float, loop_hz: float) -> float:
