@@ -16,7 +16,9 @@ import time
 import uuid
 from pathlib import Path
 
-from drivers.sensor_link import encode, sensor_key
+import can
+
+from drivers.sensor_link import encode, key, sensor_key
 from drivers.zenoh_session import open_session
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -162,3 +164,58 @@ class SensorSource:
             x = math.nan if self.nan.is_set() else 10.0
             self.position.put(encode({"t_s": now, "x_n_m": x, "y_e_m": 0.0}))
             self.heading.put(encode({"t_s": now, "psi_rad": 1.57}))
+
+
+class Bench:
+    """One simulator, one daemon, and the tools a bench engineer would attach."""
+
+    def __init__(self, tmp_path, guidance="circle", with_simulator=True, extra=(), daemon_env=None, daemon_args=()):
+        self.overrides = bench_overrides(extra, state_dir=tmp_path / "state")
+        self.guidance, self.with_simulator = guidance, with_simulator
+        self.vessel = value(self.overrides, "link.vessel_id")
+        sensor_ep = value(self.overrides, "link.sensor_endpoint")
+        telemetry_ep = value(self.overrides, "link.telemetry_endpoint")
+        self.can_ep = value(self.overrides, "can.zenoh_endpoint")
+        self.simulator = None
+        if with_simulator:
+            self.simulator_report = tmp_path / "simulator.json"
+            self.simulator = spawn("simulator.cli", ["run", "--report", str(self.simulator_report)], self.overrides,
+                                   tmp_path / "simulator.log")
+            self.session = session_for(sensor_ep, telemetry_ep)
+        else:  # the test itself is the sensor source
+            from drivers.zenoh_session import open_session
+
+            self.session = open_session(listen=[sensor_ep], connect=[telemetry_ep])
+        self.daemon = spawn("autopilot.cli", ["run", "--guidance", guidance, *daemon_args], self.overrides,
+                            tmp_path / "autopilot.log",
+                            env_extra=daemon_env)
+        self.truth = Watch(self.session, key(self.vessel, "truth"))
+        self.telemetry = Watch(self.session, key(self.vessel, "telemetry"))
+        bus = can.Bus(interface="zenoh", channel="hil0", connect=[self.can_ep])
+        assert bus.wait_for_peers(START_TIMEOUT_S), "no CAN peer: the daemon did not start"
+        self.monitor = FrameCollector(bus)
+        self.log_dir = tmp_path
+
+    def wait_active(self) -> dict:
+        """Controlling: with ESCs to answer (the simulator's), a start mode arms once its checks pass."""
+        armed = self.guidance != "hold" and self.with_simulator
+        sample = self.telemetry.wait_for(lambda s: s["state"] == "active" and s["armed"] >= armed, START_TIMEOUT_S)
+        assert sample is not None, self.logs()
+        return sample
+
+    def stop_simulator(self) -> dict:
+        """SIGINT to the simulator; its report (loop statistics: how late its ticks started)."""
+        assert stop(self.simulator, signal.SIGINT) == 0, self.logs()
+        return json.loads(self.simulator_report.read_text())
+
+    def logs(self) -> str:
+        return "\n".join(f"--- {p.name}\n{p.read_text()[-3000:]}" for p in sorted(self.log_dir.glob("*.log")))
+
+    def close(self) -> None:
+        for process in (self.daemon, self.simulator):
+            if process is not None:
+                stop(process)
+        self.monitor.close()
+        self.truth.close()
+        self.telemetry.close()
+        self.session.close()

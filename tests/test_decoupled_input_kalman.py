@@ -16,7 +16,7 @@ import pytest
 from autopilot.estimation.decoupled_input import DecoupledInputKalmanEstimator
 from autopilot.estimation.filterpy_reference import InputKalmanEstimator
 from autopilot.model import wrap_angle
-from tests.test_decoupled_kalman import reported_std
+from testing.sensor_support import reported_std
 
 # (position_std_m, heading_std_rad, accel_std_mps2, yaw_accel_std_radps2, velocity_meas_std_mps,
 #  bias_std_mps2_per_sqrt_s, yaw_bias_std)

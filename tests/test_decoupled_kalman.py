@@ -15,23 +15,13 @@ import pytest
 from autopilot.estimation.decoupled import DecoupledKalmanEstimator
 from autopilot.estimation.filterpy_reference import KalmanEstimator
 from autopilot.model import wrap_angle
+from testing.sensor_support import reported_std
 
 # (position_std_m, heading_std_rad, accel_std_mps2, yaw_accel_std_radps2, velocity_meas_std_mps)
 SETTINGS = [(0.01, 0.005, 0.2, 0.2, 0.05),          # the defaults (configs/cybership2.toml)
             (0.02, math.radians(0.5), 0.01, 0.005, 0.05)]
 RTOL = 1e-12
 STEPS = 10000
-
-
-def reported_std(rng, typical: float) -> float:
-    """A sample's reported accuracy as receivers give it: mostly none (NaN: the configured
-    noise), often a value, now and then one that means nothing (0, inf, negative)."""
-    roll = rng.random()
-    if roll < 0.6:
-        return math.nan
-    if roll < 0.95:
-        return float(typical * rng.uniform(0.3, 5.0))
-    return float(rng.choice([0.0, math.inf, -1.0]))
 
 
 def _assert_close(fast, ref, what: str, step: int) -> None:

@@ -8,14 +8,12 @@ import threading
 import time
 
 import pytest
-
 import zenoh
 from pymavlink import mavutil
 
 from drivers.sensor_link import encode, sensor_key
 from drivers.zenoh_session import wait_for_subscribers
-from testing.hil_support import START_TIMEOUT_S, stop, value
-from tests.test_hil import Bench
+from testing.hil_support import START_TIMEOUT_S, Bench, stop, value
 
 pytestmark = pytest.mark.hil
 

@@ -14,10 +14,10 @@ import pytest
 from autopilot.messages import FIX_3D, FIX_RTK_FIXED
 from autopilot.mission.geo import LocalFrame
 from autopilot.runtime.clock import MonotonicClock
-from autopilot.common.mailbox import Mailbox
 from drivers.byte_sources import SerialSource, UdpSource
 from drivers.nmea import NmeaDecoder, checksum_ok, encode_gga, encode_hdt, encode_ths
-from drivers.sensor_intake import DISCONNECTED, SampleIntake
+from drivers.sensor_intake import DISCONNECTED
+from testing.sensor_support import sample_intake, wait_until
 
 FRAME = LocalFrame(63.4389, 10.399)
 LAT, LON = FRAME.to_global(12.0, -3.0)
@@ -146,22 +146,8 @@ def test_a_flood_costs_one_parse_per_kind_per_read():
 
 
 # -- the wires ----------------------------------------------------------------------------------
-def _intake():
-    mailboxes = {"position": Mailbox(), "heading": Mailbox()}
-    return mailboxes, SampleIntake(mailboxes, MonotonicClock(), max_age_s=0.5)
-
-
-def _wait(predicate, timeout_s=10.0) -> bool:
-    deadline = time.monotonic() + timeout_s
-    while time.monotonic() < deadline:
-        if predicate():
-            return True
-        time.sleep(0.01)  # polling a counter another thread moves
-    return False
-
-
 def test_a_receiver_on_a_pseudo_terminal_unplugged_and_plugged_back():
-    mailboxes, intake = _intake()
+    mailboxes, intake = sample_intake()
     master, slave = os.openpty()
     link = f"/tmp/nmea-test-{os.getpid()}-{threading.get_ident()}"
     os.symlink(os.ttyname(slave), link)  # a stable name, as udev gives a receiver
@@ -169,23 +155,23 @@ def test_a_receiver_on_a_pseudo_terminal_unplugged_and_plugged_back():
                           reopen_s=0.1)
     try:
         source.start()
-        assert _wait(lambda: source.connected)
+        assert wait_until(lambda: source.connected)
         os.write(master, _gga() + encode_hdt(0.5))
-        assert _wait(lambda: intake.received["position"] == 1 and intake.received["heading"] == 1)
+        assert wait_until(lambda: intake.received["position"] == 1 and intake.received["heading"] == 1)
         fix, _ = mailboxes["position"].get()
         assert math.hypot(fix.x_n_m - 12.0, fix.y_e_m + 3.0) < 1e-3
         # Unplugged: the terminal's other end goes away (EOF on the next read).
         os.close(master)
         os.close(slave)
         os.unlink(link)
-        assert _wait(lambda: source.disconnects == 1 and not source.connected)
+        assert wait_until(lambda: source.disconnects == 1 and not source.connected)
         assert intake.latest_rejection["position"] == DISCONNECTED
         # Plugged back in under the same name: the source reopens it and goes on.
         master, slave = os.openpty()
         os.symlink(os.ttyname(slave), link)
-        assert _wait(lambda: source.connected)
+        assert wait_until(lambda: source.connected)
         os.write(master, _gga(lat=LAT + 1e-5))
-        assert _wait(lambda: intake.received["position"] == 2)
+        assert wait_until(lambda: intake.received["position"] == 2)
         assert intake.latest_rejection["position"] is None
     finally:
         source.close()
@@ -199,7 +185,7 @@ def test_a_receiver_on_a_pseudo_terminal_unplugged_and_plugged_back():
 
 
 def test_nmea_over_udp_on_loopback():
-    mailboxes, intake = _intake()
+    mailboxes, intake = sample_intake()
     with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as probe:
         probe.bind(("127.0.0.1", 0))
         port = probe.getsockname()[1]
@@ -207,10 +193,10 @@ def test_nmea_over_udp_on_loopback():
     sender = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
     try:
         source.start()
-        assert _wait(lambda: source.connected)
+        assert wait_until(lambda: source.connected)
         sender.sendto(_gga() + encode_hdt(-2.0), ("127.0.0.1", port))
         sender.sendto(b"$GNGGA,garbage*00\r\n", ("127.0.0.1", port))
-        assert _wait(lambda: intake.received["position"] == 1 and intake.received["heading"] == 1
+        assert wait_until(lambda: intake.received["position"] == 1 and intake.received["heading"] == 1
                      and source.decoder.counters["bad_checksum"] == 1)
         heading, _ = mailboxes["heading"].get()
         assert heading.psi_rad == pytest.approx(-2.0, abs=1e-4)
@@ -220,13 +206,13 @@ def test_nmea_over_udp_on_loopback():
 
 
 def test_a_flood_of_10000_sentences_a_second_on_a_pseudo_terminal_is_counted_and_survived():
-    mailboxes, intake = _intake()
+    mailboxes, intake = sample_intake()
     master, slave = os.openpty()
     source = SerialSource(os.ttyname(slave), 115200, NmeaDecoder(FRAME), intake, MonotonicClock(),
                           ("position", "heading"), reopen_s=0.1)
     try:
         source.start()
-        assert _wait(lambda: source.connected)
+        assert wait_until(lambda: source.connected)
         garbage = b"$GNGGA,nonsense*00\r\n\xff\xfe\r\n"
         batch = b"".join((_gga() if k % 10 else garbage) for k in range(100))  # 100 sentences, 10 of them bad
         deadline = time.monotonic() + 1.0
@@ -238,10 +224,10 @@ def test_a_flood_of_10000_sentences_a_second_on_a_pseudo_terminal_is_counted_and
             else:
                 time.sleep(0.01)  # the rest of the second: the flood's rate, not a wait for the reader
         counters = source.decoder.counters
-        assert _wait(lambda: counters["sentences"] + counters["superseded"] >= 1 and counters["bad_checksum"] >= 1)
+        assert wait_until(lambda: counters["sentences"] + counters["superseded"] >= 1 and counters["bad_checksum"] >= 1)
         assert source.connected and source.disconnects == 0
         os.write(master, encode_gga(*FRAME.to_global(1.0, 1.0), utc_s=9.0) + encode_hdt(0.25))
-        assert _wait(lambda: mailboxes["heading"].get()[0] is not None
+        assert wait_until(lambda: mailboxes["heading"].get()[0] is not None
                      and abs(mailboxes["heading"].get()[0].psi_rad - 0.25) < 1e-3)  # still reading, the newest
         fix, _ = mailboxes["position"].get()
         assert math.hypot(fix.x_n_m - 1.0, fix.y_e_m - 1.0) < 1e-3

@@ -13,8 +13,7 @@ import pytest
 from autopilot.config import load_config
 from autopilot.guidance.legs import Arc
 from drivers.sensor_sources import sensor_timeouts_s
-from testing.hil_support import free_udp_port, stop
-from tests.test_hil import Bench
+from testing.hil_support import Bench, free_udp_port, stop
 
 pytestmark = pytest.mark.hil
 

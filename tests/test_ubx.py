@@ -13,7 +13,7 @@ from autopilot.mission.geo import LocalFrame
 from autopilot.runtime.clock import MonotonicClock
 from drivers.byte_sources import SerialSource
 from drivers.ubx import UbxDecoder, encode_nav_pvt, encode_nav_relposned
-from tests.test_nmea import _intake, _wait
+from testing.sensor_support import sample_intake, wait_until
 
 FRAME = LocalFrame(63.4389, 10.399)
 LAT, LON = FRAME.to_global(12.0, -3.0)
@@ -78,15 +78,15 @@ def test_a_flood_costs_one_decode_per_kind_per_read():
 
 
 def test_a_ubx_receiver_on_a_pseudo_terminal():
-    mailboxes, intake = _intake()
+    mailboxes, intake = sample_intake()
     master, slave = os.openpty()
     source = SerialSource(os.ttyname(slave), 460800, UbxDecoder(FRAME), intake, MonotonicClock(),
                           ("position", "heading"), reopen_s=0.1)
     try:
         source.start()
-        assert _wait(lambda: source.connected)
+        assert wait_until(lambda: source.connected)
         os.write(master, encode_nav_pvt(LAT, LON) + encode_nav_relposned(1.0))
-        assert _wait(lambda: intake.received["position"] == 1 and intake.received["heading"] == 1)
+        assert wait_until(lambda: intake.received["position"] == 1 and intake.received["heading"] == 1)
         heading, _ = mailboxes["heading"].get()
         assert heading.psi_rad == pytest.approx(1.0, abs=1e-6)
     finally:
