@@ -379,14 +379,14 @@ def _record(out: Replayed, daemon, inputs: TickInputs, n_cols) -> None:
     out.t_s.append(t[1])
     thr = inputs.thr
     out.n_logged.append([thr[i] for i in n_cols] if thr is not None else [math.nan] * len(n_cols))
-    out.n_replayed.append([float(x) for x in daemon._last["n_rps"]])
+    out.n_replayed.append([float(x) for x in daemon.last_n_rps])
     c = daemon.commander
     out.armed.append((bool(t[5]), bool(c.armed)))
     out.mode.append((int(t[6]), int(c.mode)))
     count = daemon.commander.beyond_capacity_ticks
     out.beyond.append((bool(t[7]), count != out.beyond_seen))
     out.beyond_seen = count
-    nav, ref = daemon._last["nav"], daemon._last["ref"]
+    nav, ref = daemon.last_nav, daemon.last_reference
     out.eta_logged.append(None if inputs.est is None else (inputs.est[1], inputs.est[2]))
     out.ref_logged.append(None if inputs.ref is None else (inputs.ref[1], inputs.ref[2]))
     out.eta_replayed.append(None if nav is None or daemon.state != "active" else (float(nav.eta[0]), float(nav.eta[1])))
