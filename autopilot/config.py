@@ -269,7 +269,7 @@ class LoopConfig:
                                    "it starts as soon as they are in", ge=0, le=0.01)
     sample_phase_lock: bool = param(True, "", "when the samples keep arriving near the edge of the "
                                     "trigger window (waiting for it to open, or just after a deadline), "
-                                    "shift the loop's grid once to put them mid-window")
+                                    "move the loop's grid (at most half a window) to put them mid-window")
 
 
 @dataclass(frozen=True)

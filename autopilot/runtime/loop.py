@@ -20,8 +20,8 @@ arrival of the last sample it waited for (or the end of the gather).
 Phase lock (ArduPilot's loop is paced by its IMU): a sample can start only the tick whose window
 it falls in, so samples that keep arriving just before a window opens wait for it, and samples
 that keep arriving just after a deadline answer a tick late. When the samples' arrivals sit
-steadily near a window's edge, the grid is shifted once, by less than a window, to put them in
-its middle (`PhaseLock`). Tick indices, the schedule table and the overrun rule are unchanged;
+steadily near a window's edge, the grid moves, by at most half a window, to put them in its
+middle (`PhaseLock`). Tick indices, the schedule table and the overrun rule are unchanged;
 the shift is counted.
 """
 from __future__ import annotations
