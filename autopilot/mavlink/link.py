@@ -138,7 +138,7 @@ class Endpoint:
 
 class MavlinkLink:
     def __init__(self, endpoints: list[str], system_id: int, component_id: int, signing_key: bytes | None = None,
-                 signing_streams: Streams | None = None, rx_budget: RxBudget = RxBudget(), gcs_system_id: int = 0,
+                 signing_streams: Streams | None = None, rx_budget: RxBudget | None = RxBudget(), gcs_system_id: int = 0,
                  clock=time.monotonic, admit_unverified: bool = False):
         self.system_id, self.component_id = system_id, component_id
         self.admit_unverified = admit_unverified  # a ground station's side: answer whoever it connected to
@@ -151,7 +151,11 @@ class MavlinkLink:
         self.set_rx_budget(rx_budget)
         self.endpoints = [self._open(text) for text in endpoints]
 
-    def set_rx_budget(self, budget: RxBudget) -> None:
+    def set_rx_budget(self, budget: RxBudget | None) -> None:
+        """None: no budget (a ground station's side: the vehicle it talks to is no flood)."""
+        if budget is None:
+            self._rx_per_source = self._rx_total = None
+            return
         # A burst of two seconds' worth: an upload from a ground station not yet trusted fits.
         self._rx_per_source = KeyedBuckets(budget.peer_per_s, 2.0 * budget.peer_per_s, max_keys=1024)
         self._rx_total = TokenBucket(budget.total_per_s, budget.total_per_s, self.clock())
@@ -232,6 +236,8 @@ class MavlinkLink:
             yield Received(msg, endpoint, address)
 
     def _within_budget(self, endpoint: Endpoint, address: tuple, now_s: float) -> bool:
+        if self._rx_per_source is None:
+            return True
         peer = endpoint.peers.get(address)
         if address == endpoint.default_peer or (peer is not None and (peer.signed or peer.protected)):
             return True  # the configured or a verified ground station: no flood's budget applies

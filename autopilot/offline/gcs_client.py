@@ -29,8 +29,11 @@ def endpoint_from_url(url: str) -> str:
 class GroundClient:
     def __init__(self, url: str = "udpin:127.0.0.1:14550", system_id: int = 255, component_id: int = 190,
                  signing_key: bytes | None = None, target_system: int | None = None):
+        # No receive budget: the vehicle's budget guards it against floods, but a ground station
+        # that budgeted its vehicle dropped replies behind a backlog of telemetry it had not read
+        # (LOG_DATA lost in the flight-log HIL test under load).
         self.link = MavlinkLink([endpoint_from_url(url)], system_id, component_id, signing_key=signing_key,
-                                admit_unverified=True)
+                                admit_unverified=True, rx_budget=None)
         self.endpoint = self.link.endpoints[0]
         self.target: tuple[int, int] | None = None if target_system is None else (target_system, 1)
         self.last: dict[str, object] = {}  # latest message of each type from the vehicle
