@@ -90,7 +90,13 @@ def test_autopilot_version_and_home_on_request(gcs):
     for capability in (mv.MAV_PROTOCOL_CAPABILITY_MISSION_INT, mv.MAV_PROTOCOL_CAPABILITY_COMMAND_INT,
                        mv.MAV_PROTOCOL_CAPABILITY_PARAM_FLOAT, mv.MAV_PROTOCOL_CAPABILITY_MAVLINK2):
         assert version.capabilities & capability
-    assert gcs.command(mv.MAV_CMD_REQUEST_MESSAGE, mv.MAVLINK_MSG_ID_HOME_POSITION) == mv.MAV_RESULT_ACCEPTED
+    # No home before the first fix ("no home position yet", FAILED): asked again, as a ground
+    # station does, until the vessel just started has one.
+    deadline = time.monotonic() + START_TIMEOUT_S
+    while (result := gcs.command(mv.MAV_CMD_REQUEST_MESSAGE, mv.MAVLINK_MSG_ID_HOME_POSITION)) == mv.MAV_RESULT_FAILED \
+            and time.monotonic() < deadline:
+        gcs.recv(set(), 0.5)  # the vessel's messages meanwhile
+    assert result == mv.MAV_RESULT_ACCEPTED
     home = gcs.recv({"HOME_POSITION"}, TIMEOUT_S)
     assert home is not None and abs(home.x - 10.0) < 2.0
 
@@ -142,7 +148,13 @@ def test_arm_hold_loiter_and_guided_target_by_command_int(gcs):
     near = gcs.recv({"LOCAL_POSITION_NED"}, 90.0, lambda m: math.hypot(m.x - target[0], m.y - target[1]) < 0.3)
     assert near is not None, gcs.statustexts
     # RTL: back to home (where it was armed), then station keeping there.
-    assert gcs.command(mv.MAV_CMD_REQUEST_MESSAGE, mv.MAVLINK_MSG_ID_HOME_POSITION) == mv.MAV_RESULT_ACCEPTED
+    # No home before the first fix ("no home position yet", FAILED): asked again, as a ground
+    # station does, until the vessel just started has one.
+    deadline = time.monotonic() + START_TIMEOUT_S
+    while (result := gcs.command(mv.MAV_CMD_REQUEST_MESSAGE, mv.MAVLINK_MSG_ID_HOME_POSITION)) == mv.MAV_RESULT_FAILED \
+            and time.monotonic() < deadline:
+        gcs.recv(set(), 0.5)  # the vessel's messages meanwhile
+    assert result == mv.MAV_RESULT_ACCEPTED
     home = gcs.recv({"HOME_POSITION"}, TIMEOUT_S)
     assert gcs.command(mv.MAV_CMD_NAV_RETURN_TO_LAUNCH) == mv.MAV_RESULT_ACCEPTED
     back = gcs.recv({"LOCAL_POSITION_NED"}, 90.0, lambda m: math.hypot(m.x - home.x, m.y - home.y) < 0.3)
