@@ -100,7 +100,10 @@ class Daemon:
         self.dt_s = 1.0 / cfg.loop.rate_hz
         self.commander = Commander(cfg)  # armed, mode, state, fault episodes and failsafes
         self.sample_trigger = SampleTrigger()  # a fresh fix or heading starts the tick (loop.sample_trigger_window)
-        self.mailboxes = {name: Mailbox(self.sample_trigger.notifier(name) if name in SENSORS else None)
+        # Only where ticks start on samples: on the fixed grid (the in-process ports) nobody waits
+        # for the notification, and it cost 2% of an experiment's tick.
+        triggered = cfg.loop.sample_trigger_window > 0
+        self.mailboxes = {name: Mailbox(self.sample_trigger.notifier(name) if triggered and name in SENSORS else None)
                           for name in (*SENSORS, "yaw_rate")}
         self.intake = SampleIntake(self.mailboxes, self.clock, max_future_s=cfg.failsafe.max_future_s)
         self._set_timeouts(cfg)
