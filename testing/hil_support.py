@@ -183,8 +183,6 @@ class Bench:
                                    tmp_path / "simulator.log")
             self.session = session_for(sensor_ep, telemetry_ep)
         else:  # the test itself is the sensor source
-            from drivers.zenoh_session import open_session
-
             self.session = open_session(listen=[sensor_ep], connect=[telemetry_ep])
         self.daemon = spawn("autopilot.cli", ["run", "--guidance", guidance, *daemon_args], self.overrides,
                             tmp_path / "autopilot.log",
