@@ -410,6 +410,17 @@ def test_uploads_through_a_lossy_relay_arrive_whole_or_not_at_all(vessel, gcs):
             stored = new if same_items(got, new) else stored
         assert relay.dropped > 0.1 * (relay.dropped + relay.passed)
         assert "accepted" in outcomes, outcomes
+        # An upload the lossy client gave up on holds the vessel's one upload slot until it times
+        # out (item timeout x retries); then the clean link's upload is no longer DENIED.
+        deadline = time.monotonic() + TIMEOUT_S
+        while True:
+            try:
+                gcs.upload(plan(3))
+                break
+            except ClientError as exc:
+                if "DENIED" not in str(exc) or time.monotonic() > deadline:
+                    raise
+                gcs.recv(set(), 0.2)  # the vessel's messages meanwhile, then ask again
     finally:
         lossy.close()
         relay.close()
