@@ -163,6 +163,14 @@ class RobustConfig:
                                          "space of T (else the pseudo-inverse, clipped)")
     allocation_yaw_weight: float = param(1.0e4, "1/m^2", "beyond capacity, the allocation weighs a "
                                          "yaw-moment error against a force error by this", gt=0)
+    heading_recovery_rad: float = param(0.2, "rad", "a heading error beyond this is one the thrusters "
+                                        "could not hold (at speed and drift the hull's own yaw moment can "
+                                        "exceed theirs): the controller then asks for zero speed, allocating "
+                                        "with heading_recovery_yaw_weight so that braking gets thrust, until "
+                                        "the error is back under half of it (0: off)", ge=0, le=3.2)
+    heading_recovery_yaw_weight: float = param(4.0, "1/m^2", "the allocation's yaw weight while the "
+                                               "heading is recovered (4 prices a yaw error like the force "
+                                               "error that causes it at the bow thruster's 0.5 m arm)", gt=0)
     kt_zero_advance_ratio: float = param(1.0, "", "the open-water curve the controller assumes: "
                                          "advance ratio J at which K_T falls to zero (inf = K_T constant)",
                                          gt=0, inf_ok=True)

@@ -210,6 +210,16 @@ def test_a_capacity_episode_is_said_once_and_ends_after_a_second_within_capacity
     assert texts(k) == ["Thrust: demand beyond thruster capacity, allocating the nearest"]
 
 
+def test_a_heading_recovery_is_said_when_it_starts_and_when_the_heading_is_back():
+    k = commander()
+    for t_s, recovering in [(0.0, False), (0.01, True), (0.02, True), (0.5, False), (0.6, True)]:
+        k.note_heading_recovery(t_s, recovering)
+    assert k.heading_recoveries == 2
+    assert [(e.text, e.status) for e in k.events()] == [
+        ("Heading: beyond what the thrusters hold, braking to recover it", True), ("heading recovered", False),
+        ("Heading: beyond what the thrusters hold, braking to recover it", True)]
+
+
 def test_the_start_mode_arms_as_soon_as_the_checks_pass():
     k = commander()
     k.auto_start(0.0, GOOD, "start")  # not begun: estimation has not started

@@ -161,6 +161,23 @@ def test_no_gain_learns_from_a_demand_beyond_capacity():
     np.testing.assert_array_equal(c.gain_reverse, before[1])
 
 
+def test_a_heading_error_beyond_the_recovery_limit_asks_to_stop_until_it_is_back():
+    cfg, c = controller()
+    _, off = controller(["robust.heading_recovery_rad=0"])
+    limit = cfg.robust.heading_recovery_rad
+    moving = dict(nu=(0.2, -0.1, 0.0), bias=ZERO_BIAS)
+    ahead = ref((5.0, 0.0, 0.0))  # 5 m ahead: a speed demand ahead
+    lost = nav(eta=(0.0, 0.0, 1.5 * limit), **moving)
+    # Braking: the surge demand is against the motion, although the reference is ahead.
+    assert off.step(lost, ahead, 0.01).tau_n[0] > 0.0 and not off.recovering_heading
+    assert c.step(lost, ahead, 0.01).tau_n[0] < 0.0
+    assert c.recovering_heading and c.heading_recoveries == 1
+    c.step(nav(eta=(0.0, 0.0, 0.75 * limit), **moving), ahead, 0.01)
+    assert c.recovering_heading  # hysteresis: only under half the limit is it back
+    c.step(nav(eta=(0.0, 0.0, 0.25 * limit), **moving), ahead, 0.01)
+    assert not c.recovering_heading and c.heading_recoveries == 1
+
+
 def test_the_gains_learn_only_with_a_bias_estimate():
     # A small error within capacity: with the bias (integral action) the gains move; without it a
     # standing force would be learned as thrust error, so they stay.
@@ -384,6 +401,12 @@ RUNS = {
     "reverse 0.3": ("circle", REALISTIC, ["controller.type=robust", "plant.reverse_ratio=0.3"]),
     "dp": ("dp", REALISTIC, ["controller.type=robust"]),
     "dp-weathervane": ("dp-weathervane", REALISTIC, ["controller.type=robust"]),
+    # A heavy hull on weak thrusters (200 s, as in the robustness grid), with and without the
+    # heading recovery.
+    "heavy hull": ("circle", REALISTIC, ["controller.type=robust", "plant.thrust_scale=0.5",
+                                         "plant.mass_scale=1.5"], 200.0),
+    "heavy hull, no recovery": ("circle", REALISTIC, ["controller.type=robust", "plant.thrust_scale=0.5",
+                                                      "plant.mass_scale=1.5", "robust.heading_recovery_rad=0"], 200.0),
     # No shaft-speed limit: a bang-bang weathervane once limit-cycled here and drove the learning.
     "ideal dp-weathervane": ("dp-weathervane", None, ["controller.type=robust"]),
 }
@@ -401,6 +424,14 @@ def _run(job):
 def claims():
     with ProcessPoolExecutor(max_workers=2) as pool:
         return dict(zip(RUNS, pool.map(_run, RUNS.values())))
+
+
+@pytest.mark.scenario
+def test_a_heavy_hull_on_weak_thrusters_brakes_to_recover_its_heading(claims):
+    # Without the recovery every thruster goes to the heading, the hull's yaw moment at speed
+    # still turns it away, and the asymmetric ahead/astern thrust keeps it going: lost.
+    assert claims["heavy hull, no recovery"]["path_error_mean_m"] > 1.0
+    assert claims["heavy hull"]["path_error_mean_m"] < 0.2
 
 
 @pytest.mark.scenario

@@ -27,15 +27,19 @@ def _pid(cfg, dt_s: float) -> Controller:
 
 
 def _robust(cfg, dt_s: float) -> Controller:
-    allocator = None
+    allocator = recovery_allocator = None
     if cfg.robust.constrained_allocation:
         from autopilot.allocation import ConstrainedAllocator
 
-        allocator = ConstrainedAllocator(np.array(cfg.thrusters.configuration),
-                                         dof_weights=(1.0, 1.0, cfg.robust.allocation_yaw_weight))
+        configuration = np.array(cfg.thrusters.configuration)
+        allocator = ConstrainedAllocator(configuration, dof_weights=(1.0, 1.0, cfg.robust.allocation_yaw_weight))
+        if cfg.robust.heading_recovery_rad > 0.0:
+            recovery_allocator = ConstrainedAllocator(
+                configuration, dof_weights=(1.0, 1.0, cfg.robust.heading_recovery_yaw_weight))
     return RobustAdaptiveController(
         cfg.robust, VesselModel.from_config(cfg.vessel), np.array(cfg.thrusters.configuration),
         cfg.thrusters.diameter_m, cfg.vessel.rho_kgpm3, cfg.plant.max_shaft_speed_rps, allocator=allocator,
+        recovery_allocator=recovery_allocator,
     )
 
 

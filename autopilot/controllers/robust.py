@@ -130,13 +130,14 @@ class RobustAdaptiveController:
     exposes are built at the edges."""
 
     def __init__(self, params, model: VesselModel, configuration: np.ndarray, diameter_m, rho_kgpm3: float,
-                 limit_rps: float, allocator=None):
+                 limit_rps: float, allocator=None, recovery_allocator=None):
         self.model = model
         self.mass = model.mass_matrix()
         self.mass_inv = np.linalg.inv(self.mass)
         self.configuration = np.asarray(configuration, dtype=float)
         self.pinv = PseudoInverseAllocator(self.configuration).pinv
         self.allocator = allocator
+        self.recovery_allocator = recovery_allocator  # neutral yaw weight: while the heading is recovered
         self.gain_nominal = np.asarray(params.k_t_nominal) * rho_kgpm3 * np.asarray(diameter_m, dtype=float) ** 4
         self.thruster_map = KnownThrusterMap(self.gain_nominal, diameter_m, params.kt_zero_advance_ratio,
                                              params.wake_fraction)
@@ -175,6 +176,8 @@ class RobustAdaptiveController:
         self.weathervane_psi: float | None = None
         self.weathervane_force: tuple[float, float] | None = None  # local frame, N
         self.demand_beyond_capacity = False
+        self.recovering_heading = False
+        self.heading_recoveries = 0
         self.held_bias_ned: tuple[float, float, float] | None = None  # the bias the force law uses
 
     # The learned state, as arrays for whoever reads it (copies: the step keeps floats).
@@ -246,6 +249,20 @@ class RobustAdaptiveController:
         vf_u, vf_v = c * xd + s * yd, -s * xd + c * yd
         e_u = (vf_u + (c * dx + s * dy) / p.lookahead_s) - u
         e_v = (vf_v + (-s * dx + c * dy) / p.lookahead_s) - v
+        # The heading has the thrusters first (allocation_yaw_weight), which holds it while they
+        # can. An error beyond heading_recovery_rad says they could not: at speed and drift the
+        # hull's own yaw moment (the Munk moment) exceeded theirs, and with every thruster on the
+        # heading none was left to brake with, so a heavy hull on weak thrusters ran away
+        # (docs/robust_controller.md). Then stop first, with a neutral yaw weight, until it is back.
+        limit = p.heading_recovery_rad
+        if limit > 0.0:
+            if abs(dpsi) > limit:
+                self.heading_recoveries += not self.recovering_heading
+                self.recovering_heading = True
+            elif abs(dpsi) < 0.5 * limit:
+                self.recovering_heading = False
+        if self.recovering_heading:
+            e_u, e_v = -u, -v
         e_r = (rd + dpsi / p.heading_lookahead_s) - r
         previous = self.previous_v_ff
         if previous is None:
@@ -343,7 +360,8 @@ class RobustAdaptiveController:
             return [a * t0 + b * t1 + k * t2 for a, b, k in self._pinv_rows], list(tau), [False] * len(self._pinv_rows)
         # The thrust each thruster has at its shaft-speed limit, by the map learned so far.
         lower, upper = self.thruster_map.limit_lists(unloading_rps, gain_forward, gain_reverse, self.limit_rps)
-        thrust, achieved, feasible = self.allocator.allocate_floats(tau, lower, upper)
+        allocator = self.recovery_allocator if self.recovering_heading and self.recovery_allocator else self.allocator
+        thrust, achieved, feasible = allocator.allocate_floats(tau, lower, upper)
         self.demand_beyond_capacity = not feasible
         at_limit = [f >= hi * (1.0 - 1e-9) or f <= lo * (1.0 - 1e-9) for f, lo, hi in zip(thrust, lower, upper)]
         return thrust, achieved, at_limit

@@ -135,6 +135,8 @@ class Commander:
         self.dead_reckon_since_s: float | None = None  # when the estimate went unhealthy
         self.beyond_capacity_ticks = 0
         self.capacity_episodes = 0
+        self.heading_recoveries = 0
+        self._recovering_heading = False
         self.capacity_since_s: float | None = None  # an episode of demand beyond capacity is on
         self._capacity_last_s = 0.0
         self._announced = False  # the active faults were said (the wait for the first samples is not)
@@ -222,6 +224,16 @@ class Commander:
             self._say(6, f"thrust: demand within capacity again after "
                       f"{self._capacity_last_s - self.capacity_since_s:.1f} s", status=False)
             self.capacity_since_s = None
+
+    def note_heading_recovery(self, now_s: float, recovering: bool) -> None:
+        """The controller braking to get back a heading its thrusters could not hold: said when
+        it starts and when the heading is back (robust.heading_recovery_rad)."""
+        if recovering and not self._recovering_heading:
+            self.heading_recoveries += 1
+            self._say(4, "Heading: beyond what the thrusters hold, braking to recover it")
+        elif self._recovering_heading and not recovering:
+            self._say(6, "heading recovered", status=False)
+        self._recovering_heading = recovering
 
     def action(self, now_s: float, estimating: bool, estimate_ok: bool, controlling: bool) -> str:
         """What the thrusters do this tick, and the state: no estimate -> zero (waiting or fault);

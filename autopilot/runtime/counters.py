@@ -40,6 +40,7 @@ def counters(d, now_s: float) -> dict:
         "battery_source": None if b is None else b.source, "battery_failsafe": c.battery_failsafe.triggered,
         "commands_sent": d.commands_sent,
         "beyond_capacity_ticks": c.beyond_capacity_ticks, "beyond_capacity_episodes": c.capacity_episodes,
+        "heading_recoveries": c.heading_recoveries,
         "mavlink": None if d.ground is None else d.ground.counters(),
     }
 
