@@ -171,11 +171,11 @@ def test_a_heading_error_beyond_the_recovery_limit_asks_to_stop_until_it_is_back
     # Braking: the surge demand is against the motion, although the reference is ahead.
     assert off.step(lost, ahead, 0.01).tau_n[0] > 0.0 and not off.recovering_heading
     assert c.step(lost, ahead, 0.01).tau_n[0] < 0.0
-    assert c.recovering_heading and c.heading_recoveries == 1
+    assert c.recovering_heading
     c.step(nav(eta=(0.0, 0.0, 0.75 * limit), **moving), ahead, 0.01)
     assert c.recovering_heading  # hysteresis: only under half the limit is it back
     c.step(nav(eta=(0.0, 0.0, 0.25 * limit), **moving), ahead, 0.01)
-    assert not c.recovering_heading and c.heading_recoveries == 1
+    assert not c.recovering_heading
 
 
 def test_the_gains_learn_only_with_a_bias_estimate():

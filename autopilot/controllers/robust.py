@@ -176,8 +176,7 @@ class RobustAdaptiveController:
         self.weathervane_psi: float | None = None
         self.weathervane_force: tuple[float, float] | None = None  # local frame, N
         self.demand_beyond_capacity = False
-        self.recovering_heading = False
-        self.heading_recoveries = 0
+        self.recovering_heading = False  # the commander says and counts the episodes
         self.held_bias_ned: tuple[float, float, float] | None = None  # the bias the force law uses
 
     # The learned state, as arrays for whoever reads it (copies: the step keeps floats).
@@ -257,7 +256,6 @@ class RobustAdaptiveController:
         limit = p.heading_recovery_rad
         if limit > 0.0:
             if abs(dpsi) > limit:
-                self.heading_recoveries += not self.recovering_heading
                 self.recovering_heading = True
             elif abs(dpsi) < 0.5 * limit:
                 self.recovering_heading = False
