@@ -20,7 +20,8 @@ class ControlOutput:
     takes it as its input (None: this controller does not say); beyond_capacity: the force
     asked for is more than the thrusters have, and the allocation gave the nearest it could;
     accel_cmd_std_ned: how uncertain accel_cmd_ned is, 1 sigma per axis in the same frame and
-    units (None: as certain as the estimator assumes anyway).
+    units (None: as certain as the estimator assumes anyway); recovering_heading: the controller
+    is braking to get back a heading its thrusters could not hold (robust.heading_recovery_rad).
     """
 
     n_rps: np.ndarray
@@ -30,6 +31,7 @@ class ControlOutput:
     accel_cmd_ned: np.ndarray | None = None
     beyond_capacity: bool = False
     accel_cmd_std_ned: np.ndarray | None = None
+    recovering_heading: bool = False
 
 
 class Controller(Protocol):

@@ -315,7 +315,8 @@ class RobustAdaptiveController:
         return ControlOutput(n_rps=np.array(n_rps), tau_n=np.array(tau), thrust_n=np.array(thrust),
                              saturated=np.array(saturated), accel_cmd_ned=accel_ned,
                              beyond_capacity=self.demand_beyond_capacity,
-                             accel_cmd_std_ned=self._thrust_accel_std(achieved, c, s))
+                             accel_cmd_std_ned=self._thrust_accel_std(achieved, c, s),
+                             recovering_heading=self.recovering_heading)
 
     def _thrust_accel_std(self, achieved, c: float, s: float) -> np.ndarray | None:
         """1 sigma of the commanded acceleration: the thrust part is only as good as the map.

@@ -244,8 +244,6 @@ class Daemon:
         # write: once a tick, whatever was decided
         self._write(n_rps, by)
         c.note_capacity(now_s, beyond_capacity)
-        if by == "control":
-            c.note_heading_recovery(now_s, getattr(self.pipeline.controller, "recovering_heading", False))
         self.navigator.note_capacity(beyond_capacity, self.dt_s)  # the path-speed governor
         self._publish_events()
         self.flightlog.tick(now_s, now_s - getattr(self.loop, "due_s", now_s), started_s, c.state, c.armed, c.mode,
@@ -287,6 +285,7 @@ class Daemon:
         self.commander.note_control(self.clock.now_s(), finite)
         if finite:
             self.flightlog.control(out)
+            self.commander.note_heading_recovery(self.clock.now_s(), out.recovering_heading)
         if not finite:
             self.pipeline.controller.reset()
             return None, False
