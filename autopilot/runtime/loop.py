@@ -231,7 +231,7 @@ class PhaseLock:
     Each tick that reads a fresh sample gives its lead: its deadline minus that sample's arrival
     (W for an arrival as the window of width W opens, 0 at the deadline, above W for one left
     over from before the window). Once `STEADY` leads in a row lie within `W / 4` of each other
-    and all outside the middle half of the window, the grid moves by their median minus W / 2,
+    and not all inside the middle half of the window, the grid moves by their median minus W / 2,
     so that later arrivals land mid-window. Arrivals from sensors of different phases spread
     wider than that and never move it. Pure: the loop applies the shift to its grid."""
 
