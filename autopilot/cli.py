@@ -262,7 +262,8 @@ def _soak(args) -> int:
                 print("error: --resume needs --json (the parts are read back from beside it)", file=sys.stderr)
                 return 2
             try:
-                done = parts_done(args.json, args.days, args.seed, args.parts)
+                done = parts_done(args.json, args.days, args.seed, args.parts, args.mean_gap_s,
+                                  config_path=args.config, overrides=args.overrides)
             except (ValueError, OSError) as exc:
                 print(f"error: {exc}", file=sys.stderr)
                 return 2

@@ -91,3 +91,45 @@ def test_days_split_over_seeds_run_as_processes_and_merge(tmp_path):
     other = subprocess.run([sys.executable, "-m", "autopilot.cli", "soak", "--days", "0.0072", "--parts", "3",
                             "--seed", "20", "--json", str(out), "--resume"], capture_output=True, text=True, timeout=120)
     assert other.returncode == 2 and "split.seed20.json is a part of another run" in other.stderr, other.stderr
+
+
+def _part(seed: int, **fields) -> dict:
+    """A part's result as `autopilot soak --parts` writes it, with only what parts_done reads."""
+    return {"simulated_days": 0.25, "seed": seed, "mean_gap_s": 90.0, "code_digest": soak.code_digest(),
+            "config_digest": soak.config_digest(None, []), **fields}
+
+
+def test_a_resumed_run_takes_only_parts_of_the_same_code_config_and_faults(tmp_path):
+    out = tmp_path / "week.json"
+    soak.part_path(out, 100).write_text(json.dumps(_part(100)))
+    assert list(soak.parts_done(out, 1.0, 100, 4)) == [100]
+    for fields, why in (({"code_digest": "0123456789abcdef"}, "other code: code_digest 0123456789abcdef"),
+                        ({"code_digest": None}, "other code: code_digest not recorded"),
+                        ({"config_digest": soak.config_digest(None, ["loop.rate_hz=50"])}, "vessel file or overrides"),
+                        ({"mean_gap_s": 20.0}, "a fault every 20 s, not 90"),
+                        ({"simulated_days": 0.5}, "0.5 days")):
+        soak.part_path(out, 101).write_text(json.dumps(_part(101, **fields)))
+        with pytest.raises(ValueError, match="week.seed101.json is a part of another run") as refused:
+            soak.parts_done(out, 1.0, 100, 4)
+        assert why in str(refused.value)
+    soak.part_path(out, 101).write_text(json.dumps(_part(101)))
+    assert list(soak.parts_done(out, 1.0, 100, 4)) == [100, 101]
+    with pytest.raises(ValueError, match="vessel file or overrides"):  # the same parts, another vessel file
+        soak.parts_done(out, 1.0, 100, 4, config_path="configs/realistic.toml")
+
+
+def test_the_code_digest_follows_every_source_file_and_nothing_else(tmp_path):
+    package = tmp_path / "pkg"
+    (package / "sub").mkdir(parents=True)
+    (package / "a.py").write_text("x = 1\n")
+    (package / "sub" / "b.py").write_text("y = 2\n")
+    before = soak.code_digest([package])
+    (package / "notes.md").write_text("not code")
+    assert soak.code_digest([package]) == before
+    (package / "sub" / "b.py").write_text("y = 3\n")
+    assert soak.code_digest([package]) != before
+    (package / "sub" / "b.py").write_text("y = 2\n")
+    assert soak.code_digest([package]) == before
+    (package / "sub" / "b.py").rename(package / "b.py")  # the same bytes elsewhere is other code
+    assert soak.code_digest([package]) != before
+    assert len(soak.code_digest()) == 16 and soak.code_digest() == soak.code_digest()

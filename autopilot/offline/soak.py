@@ -31,6 +31,7 @@ recorded with its time and the seed, so `--seed` replays it:
 """
 from __future__ import annotations
 
+import hashlib
 import json
 import logging
 import math
@@ -66,6 +67,33 @@ DAY_S = 86400.0
 REQUEST_FAILURES = frozenset(f"{cls.__name__} failed" for cls in (
     v.Arm, v.SetMode, v.NewMission, v.SetMissionCurrent, v.GuidedTarget, v.GuidedReference, v.ChangeSpeed, v.NewConfig,
     v.ManualSticks))
+
+
+SOURCE_PACKAGES = ("autopilot", "drivers", "simulator")  # what decides a soak's ticks
+
+
+def code_digest(roots=None) -> str:
+    """What code ran: SHA-256 (16 hex digits) over every .py file of SOURCE_PACKAGES (or `roots`,
+    directories), each by its path from the package's parent and its bytes. A week's parts take
+    more than one session, so a resumed run must show that its parts ran the same code."""
+    if roots is None:
+        import importlib
+
+        roots = [Path(importlib.import_module(name).__file__).parent for name in SOURCE_PACKAGES]
+    h = hashlib.sha256()
+    for root in roots:
+        root = Path(root)
+        for path in sorted(root.rglob("*.py")):
+            h.update(path.relative_to(root.parent).as_posix().encode() + b"\0" + path.read_bytes() + b"\0")
+    return h.hexdigest()[:16]
+
+
+def config_digest(config_path, overrides) -> str:
+    """The vessel file's bytes (none: the defaults, which are code) and the --set overrides."""
+    h = hashlib.sha256(b"" if config_path is None else Path(config_path).read_bytes())
+    for text in overrides:
+        h.update(b"\0" + text.encode())
+    return h.hexdigest()[:16]
 
 
 def _rss_mb() -> float:
@@ -328,6 +356,7 @@ class Soak:
             self._violate("memory_growth", end_s, f"{rss['first_tenth']:.1f} MB -> {rss['end']:.1f} MB")
         return {
             "simulated_days": seconds / DAY_S, "simulated_s": seconds, "seed": self.seed, "ticks": self.ticks,
+            "mean_gap_s": self.mean_gap_s, "code_digest": code_digest(),
             "faults_injected": dict(sorted(self.injected.items())),
             "invariant_violations": {name: self.violations[name] for name in INVARIANTS},
             "invariant_violation_counts": {name: self.violation_counts[name] for name in INVARIANTS},
@@ -346,7 +375,9 @@ def run_soak(cfg, days: float, seed: int, mean_gap_s: float = 90.0) -> dict:
 def _run_part(config_path, overrides, days: float, seed: int, mean_gap_s: float) -> dict:
     from autopilot.config import load_config
 
-    return run_soak(load_config(config_path, overrides=overrides), days, seed, mean_gap_s)
+    result = run_soak(load_config(config_path, overrides=overrides), days, seed, mean_gap_s)
+    result["config_digest"] = config_digest(config_path, overrides)
+    return result
 
 
 def run_split(config_path, overrides, days: float, seed: int, parts: int, jobs: int, mean_gap_s: float = 90.0,
@@ -379,9 +410,13 @@ def part_path(out: Path, seed: int) -> Path:
     return out.with_name(f"{out.stem}.seed{seed}.json")
 
 
-def parts_done(out: Path, days: float, seed: int, parts: int) -> dict[int, dict]:
+def parts_done(out: Path, days: float, seed: int, parts: int, mean_gap_s: float = 90.0, *, config_path=None,
+               overrides=(), code: str | None = None) -> dict[int, dict]:
     """The parts of this split run already written beside OUT, by seed; ValueError for a file
-    that belongs to another run (other days per part or another seed)."""
+    that belongs to another run: other days per part, another seed or fault gap, another vessel
+    file or overrides, or other code (`code`: this code's digest, by default code_digest())."""
+    code = code or code_digest()
+    expected = {"config_digest": config_digest(config_path, overrides), "code_digest": code}
     done = {}
     for s in range(seed, seed + parts):
         path = part_path(out, s)
@@ -389,6 +424,14 @@ def parts_done(out: Path, days: float, seed: int, parts: int) -> dict[int, dict]
             r = json.loads(path.read_text())
             if abs(r["simulated_days"] - days / parts) > 1e-9 or r["seed"] != s:
                 raise ValueError(f"{path} is a part of another run ({r['simulated_days']:g} days, seed {r['seed']})")
+            if r.get("mean_gap_s", mean_gap_s) != mean_gap_s:
+                raise ValueError(f"{path} is a part of another run (a fault every {r['mean_gap_s']:g} s, "
+                                 f"not {mean_gap_s:g})")
+            for key, value in expected.items():
+                if r.get(key) != value:
+                    what = "vessel file or overrides" if key == "config_digest" else "code"
+                    raise ValueError(f"{path} is a part of another run (other {what}: {key} "
+                                     f"{r.get(key) or 'not recorded'}, this run's {value})")
             done[s] = r
     return done
 
@@ -407,6 +450,7 @@ def merge(results: list[dict], wall_s: float) -> dict:
             violations[name] += r["invariant_violations"][name][:MAX_RECORDED - len(violations[name])]
     return {
         "simulated_days": simulated_s / DAY_S, "simulated_s": simulated_s, "seeds": [r["seed"] for r in results],
+        "code_digests": sorted({r.get("code_digest", "not recorded") for r in results}),
         "ticks": ticks, "faults_injected": dict(sorted(faults.items())),
         "invariant_violations": violations,
         "invariant_violation_counts": {name: counts[name] for name in INVARIANTS},
