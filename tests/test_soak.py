@@ -69,6 +69,9 @@ def test_days_split_over_seeds_run_as_processes_and_merge(tmp_path):
     assert result["simulated_days"] == pytest.approx(0.0036) and all(p["simulated_days"] == pytest.approx(0.0012)
                                                                      for p in parts)
     assert result["ticks"] == sum(p["ticks"] for p in parts)
+    # Each part says what ran it, so a resumed run can tell its parts ran the same code.
+    assert result["code_digests"] == [soak.code_digest()]
+    assert all(p["config_digest"] == soak.config_digest(None, []) and p["mean_gap_s"] == 10.0 for p in parts)
     faults = {}
     for p in parts:
         for kind, n in p["faults_injected"].items():
