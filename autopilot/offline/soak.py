@@ -330,6 +330,7 @@ class Soak:
         end_s = start_s + seconds
         self.events = schedule(self.rng, start_s + 60.0, end_s, self.mean_gap_s)  # a minute to settle first
         rss = {}
+        code = code_digest()  # as the run starts: the files may change on disk while it runs
         wall0 = time.perf_counter()
         cpu0 = time.process_time()
         try:
@@ -356,7 +357,7 @@ class Soak:
             self._violate("memory_growth", end_s, f"{rss['first_tenth']:.1f} MB -> {rss['end']:.1f} MB")
         return {
             "simulated_days": seconds / DAY_S, "simulated_s": seconds, "seed": self.seed, "ticks": self.ticks,
-            "mean_gap_s": self.mean_gap_s, "code_digest": code_digest(),
+            "mean_gap_s": self.mean_gap_s, "code_digest": code,
             "faults_injected": dict(sorted(self.injected.items())),
             "invariant_violations": {name: self.violations[name] for name in INVARIANTS},
             "invariant_violation_counts": {name: self.violation_counts[name] for name in INVARIANTS},
