@@ -417,7 +417,8 @@ def parts_done(out: Path, days: float, seed: int, parts: int, mean_gap_s: float 
     that belongs to another run: other days per part, another seed or fault gap, another vessel
     file or overrides, or other code (`code`: this code's digest, by default code_digest())."""
     code = code or code_digest()
-    expected = {"config_digest": config_digest(config_path, overrides), "code_digest": code}
+    # The code first: a part written before the digests existed lacks both, and its code is why.
+    expected = {"code_digest": code, "config_digest": config_digest(config_path, overrides)}
     done = {}
     for s in range(seed, seed + parts):
         path = part_path(out, s)
