@@ -498,6 +498,26 @@ class FailsafeConfig:
 
 
 @dataclass(frozen=True)
+class FenceConfig:
+    """The geofence (docs/runtime.md, "Geofence"): polygons and circles uploaded as MAVLink's
+    MISSION_TYPE_FENCE, and a circle about home; what a breach does while armed."""
+
+    enable: bool = param(False, "", "FENCE_ENABLE: check the fence; off by default, as ArduPilot's, "
+                         "since a fence belongs to the water the vessel is on", mavlink="FENCE_ENABLE")
+    action: str = param("rtl", "", "FENCE_ACTION: what a breach does while armed: report (say it, "
+                        "steer on), hold (thrusters off), rtl (home, then station keeping; hold "
+                        "without a home). The operator may then steer back in any mode",
+                        choices=("report", "hold", "rtl"), mavlink="FENCE_ACTION",
+                        mavlink_values=("report", "rtl", "hold"))
+    radius_m: float = param(0.0, "m", "FENCE_RADIUS: the vessel must stay this close to home; 0: no "
+                            "circle about home, only the uploaded zones", ge=0, le=100_000,
+                            mavlink="FENCE_RADIUS")
+    margin_m: float = param(2.0, "m", "FENCE_MARGIN: after a breach the vessel is back inside once it "
+                            "is this far inside every boundary, so that a vessel on the line does "
+                            "not breach again at every wave", ge=0, le=1000, mavlink="FENCE_MARGIN")
+
+
+@dataclass(frozen=True)
 class DaemonConfig:
     """The onboard daemon (`autopilot run`)."""
 
@@ -684,6 +704,7 @@ class Config:
     gnss: GnssConfig = field(default_factory=GnssConfig)
     heading: HeadingConfig = field(default_factory=HeadingConfig)
     failsafe: FailsafeConfig = field(default_factory=FailsafeConfig)
+    fence: FenceConfig = field(default_factory=FenceConfig)
     autopilot: DaemonConfig = field(default_factory=DaemonConfig)
     mavlink: MavlinkConfig = field(default_factory=MavlinkConfig)
     mission: MissionConfig = field(default_factory=MissionConfig)

@@ -50,3 +50,4 @@ class VehicleHealth:
     heading_ok: bool = False  # a fresh, finite heading the estimator accepts
     estimate_ok: bool = False  # the estimate is healthy (the estimate failsafe is not active)
     battery_ok: bool = True  # the battery failsafe has not triggered (true while it is off or the voltage unknown)
+    fence: str = ""  # why the geofence forbids arming ("": it does not)

@@ -51,6 +51,17 @@ class EstimatorReading:
 
 
 @dataclass(frozen=True)
+class FenceReading:
+    """The geofence (for FENCE_STATUS and SYS_STATUS's geofence bits)."""
+
+    enabled: bool
+    defined: bool  # zones uploaded, or FENCE_RADIUS > 0
+    breached: bool
+    breaches: int
+    breach_t_s: float | None  # when the latest began (None: never)
+
+
+@dataclass(frozen=True)
 class VehicleSnapshot:
     t_s: float  # the loop's clock (monotonic)
     boot_t_s: float  # when the daemon started, for time_boot_ms
@@ -72,6 +83,7 @@ class VehicleSnapshot:
     battery: BatteryReading | None = None  # None: nothing fresh says what the battery is
     gnss: GnssReading | None = None  # None: no position sample yet
     estimator: EstimatorReading | None = None  # None: not estimating
+    fence: FenceReading | None = None
 
 
 # -- link -> loop --------------------------------------------------------------------------
@@ -90,6 +102,11 @@ class SetMode:
 
 @dataclass(frozen=True)
 class NewMission:
+    items: tuple
+
+
+@dataclass(frozen=True)
+class NewFence:
     items: tuple
 
 

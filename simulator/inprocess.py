@@ -9,8 +9,8 @@
                 and answer with esc.Status at 20 Hz (the simulated battery's voltage)
     ground      an in-process ground station: requests into the daemon's queue, the daemon's
                 events kept (the latest `max_events`), GCS heartbeats by `heartbeat(t_s)`,
-                parameters through the link's own ParamServer, whole missions through the
-                upload's checks into the daemon's mission store
+                parameters through the link's own ParamServer, whole missions and fences
+                through the upload's checks into the daemon's stores
 
 `InProcessVessel(cfg, guidance=...)` builds a real `Daemon` on these ports. The plant is a task of
 the daemon's own loop, first in its table: each tick it lets the ESCs take the last command,
@@ -36,12 +36,13 @@ from can.interfaces.virtual import VirtualBus, channels_lock
 
 from autopilot.config import with_values
 from autopilot.mavlink.params import ParamServer
+from autopilot.mission.fence import check_whole_fence
 from autopilot.mission.items import check_whole_mission
 from autopilot.runtime.clock import SimulatedClock
 from autopilot.runtime.daemon import Daemon
 from autopilot.runtime.loop import Task
 from autopilot.runtime.ports import Ports
-from autopilot.vehicle import NewConfig, NewMission
+from autopilot.vehicle import NewConfig, NewFence, NewMission
 from drivers.thruster_driver import ThrusterDriver
 from simulator.battery import Battery
 from simulator.esc import EscBank
@@ -134,6 +135,15 @@ class InProcessGround:
             return refusal[1]
         self._daemon.mission_store.save(list(items))
         self.send(NewMission(tuple(items)))
+        return None
+
+    def upload_fence(self, items) -> str | None:
+        """A whole geofence (MISSION_TYPE_FENCE items) as its upload ends; why it was refused, or None."""
+        refusal = check_whole_fence(list(items), self._daemon.limits(), self._daemon.frame.distance_m)
+        if refusal is not None:
+            return refusal[1]
+        self._daemon.fence_store.save(list(items))
+        self.send(NewFence(tuple(items)))
         return None
 
     def send(self, request) -> None:

@@ -3,6 +3,7 @@ pymavlink level: telemetry, commands, parameters, every mission-protocol error p
 through a lossy relay, and random bytes and wrong messages thrown at the link."""
 from __future__ import annotations
 
+import dataclasses
 import math
 import socket
 import time
@@ -15,6 +16,7 @@ from autopilot.offline.gcs_client import ClientError, GroundClient
 from autopilot.mavlink.link import mavlink as mv
 from autopilot.config import Config, get_value
 from autopilot.mavlink.params import PARAMS, to_float
+from autopilot.mission import fence
 from autopilot.mission import items as mi
 from autopilot.mission.items import MissionItem
 from autopilot.modes import Mode
@@ -365,14 +367,26 @@ def test_legacy_mission_item_and_nan_positions(gcs):
     assert [i.x for i in gcs.download()] == [i.x for i in downloaded]
 
 
-def test_fence_and_rally_are_unsupported_and_say_so(gcs):
-    for kind in (mi.FENCE, mi.RALLY):
-        send_count(gcs, 4, kind)
-        ack = mission_ack(gcs)
-        assert ack.type == mi.UNSUPPORTED and ack.mission_type == kind
-        gcs._send("mission_request_list", mission_type=kind)
-        count = gcs.recv({"MISSION_COUNT"}, TIMEOUT_S)
-        assert count.count == 0 and count.mission_type == kind
+def test_rally_points_are_unsupported_and_say_so(gcs):
+    send_count(gcs, 4, mi.RALLY)
+    ack = mission_ack(gcs)
+    assert ack.type == mi.UNSUPPORTED and ack.mission_type == mi.RALLY
+    gcs._send("mission_request_list", mission_type=mi.RALLY)
+    count = gcs.recv({"MISSION_COUNT"}, TIMEOUT_S)
+    assert count.count == 0 and count.mission_type == mi.RALLY
+
+
+def test_a_fence_goes_up_and_down_beside_the_mission_and_a_bad_one_is_refused(gcs):
+    mission = gcs.download()
+    circle = MissionItem(seq=0, frame=mi.FRAME_GLOBAL_INT, command=fence.CIRCLE_INCLUSION, param1=50.0,
+                         x=634389000, y=103990000, mission_type=mi.FENCE)
+    gcs.upload([circle], mission_type=mi.FENCE)
+    assert gcs.download(mission_type=mi.FENCE) == [circle] and gcs.download() == mission
+    with pytest.raises(ClientError, match="INVALID_PARAM1"):
+        gcs.upload([dataclasses.replace(circle, param1=-5.0)], mission_type=mi.FENCE)
+    assert gcs.download(mission_type=mi.FENCE) == [circle]
+    gcs._send("mission_clear_all", mission_type=mi.FENCE)
+    assert mission_ack(gcs).type == mi.ACCEPTED and gcs.download(mission_type=mi.FENCE) == []
 
 
 def test_too_big_a_mission_has_no_space(gcs):

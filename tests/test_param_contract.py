@@ -34,6 +34,8 @@ def new_value(spec):
         return 7  # SYSID_THISMAV: not the test's ground station (255)
     if spec.choices:
         return spec.choices[(spec.choices.index(default) + 1) % len(spec.choices)]
+    if spec.boolean:
+        return not default
     if spec.integer:
         return 255  # SYSID_MYGCS: the test's ground station
     info = next(p for p in iter_params() if p.key == spec.key)

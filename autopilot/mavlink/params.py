@@ -34,28 +34,33 @@ class ParamSpec:
     choices: tuple[str, ...] = ()  # a str key: the value is the index of the choice
     integer: bool = False
     restart: bool = False  # stored when set, in use from the next start (SYSID_THISMAV)
+    boolean: bool = False  # 0 or 1 (FENCE_ENABLE)
 
     @property
     def param_type(self) -> int:
-        return INT32 if self.choices or self.integer else REAL32
+        return INT32 if self.choices or self.integer or self.boolean else REAL32
 
 
 # Declared once, beside each configuration field (`param(..., mavlink="WP_SPEED")`).
-PARAMS = tuple(ParamSpec(p.name, p.key, choices=p.values or (), integer=p.kind == "int", restart=p.restart)
-               for p in mavlink_params())
+PARAMS = tuple(ParamSpec(p.name, p.key, choices=p.values or (), integer=p.kind == "int", restart=p.restart,
+                         boolean=p.kind == "bool") for p in mavlink_params())
 BY_NAME = {p.name: p for p in PARAMS}
 
 
 def to_float(spec: ParamSpec, value) -> float:
     if spec.choices:
         return float(spec.choices.index(value))
-    return float(value)
+    return float(value)  # a bool too: 0.0 or 1.0
 
 
 def from_float(spec: ParamSpec, value: float):
     """The configuration value a MAVLink float stands for; ValueError when none."""
     if not math.isfinite(value):
         raise ValueError(f"{value} is not a number")
+    if spec.boolean:
+        if value not in (0.0, 1.0):
+            raise ValueError(f"{value:g} is not 0 or 1")
+        return value == 1.0
     if spec.choices or spec.integer:
         if value != int(value):
             raise ValueError(f"{value} is not a whole number")

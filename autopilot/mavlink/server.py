@@ -80,6 +80,7 @@ class GroundLink:
             mv.MAVLINK_MSG_ID_BATTERY_STATUS: ("battery_status", telemetry.battery_status),
             mv.MAVLINK_MSG_ID_GPS_RAW_INT: ("gps_raw_int", lambda s: telemetry.gps_raw_int(s, self.frame)),
             mv.MAVLINK_MSG_ID_ESTIMATOR_STATUS: ("estimator_status", telemetry.estimator_status),
+            mv.MAVLINK_MSG_ID_FENCE_STATUS: ("fence_status", telemetry.fence_status),
             mv.MAVLINK_MSG_ID_GLOBAL_POSITION_INT: ("global_position_int",
                                                     lambda s: telemetry.global_position_int(s, self.frame)),
             mv.MAVLINK_MSG_ID_LOCAL_POSITION_NED: ("local_position_ned", telemetry.local_position_ned),

@@ -2,7 +2,7 @@
 
 What a ground station needs to draw the vessel: HEARTBEAT (1 Hz), SYS_STATUS, GLOBAL_POSITION_INT,
 LOCAL_POSITION_NED, ATTITUDE, VFR_HUD, ESC_TELEMETRY_1_TO_4, MISSION_CURRENT, BATTERY_STATUS, GPS_RAW_INT,
-ESTIMATOR_STATUS; HOME_POSITION and
+ESTIMATOR_STATUS, FENCE_STATUS (while the fence is enabled); HOME_POSITION and
 AUTOPILOT_VERSION on request. Intervals change with MAV_CMD_SET_MESSAGE_INTERVAL. Pure.
 
 Every builder turns whatever the snapshot holds into encodable fields: a non-finite number goes out
@@ -24,13 +24,14 @@ VERSION = (0, 1, 0)
 CAPABILITIES = (mv.MAV_PROTOCOL_CAPABILITY_MISSION_FLOAT | mv.MAV_PROTOCOL_CAPABILITY_MISSION_INT
                 | mv.MAV_PROTOCOL_CAPABILITY_COMMAND_INT | mv.MAV_PROTOCOL_CAPABILITY_PARAM_FLOAT
                 | mv.MAV_PROTOCOL_CAPABILITY_MAVLINK2 | mv.MAV_PROTOCOL_CAPABILITY_SET_POSITION_TARGET_LOCAL_NED
-                | mv.MAV_PROTOCOL_CAPABILITY_SET_POSITION_TARGET_GLOBAL_INT)
+                | mv.MAV_PROTOCOL_CAPABILITY_SET_POSITION_TARGET_GLOBAL_INT | mv.MAV_PROTOCOL_CAPABILITY_MISSION_FENCE)
 # onboard_control_sensors bits: what the vessel has and reports the health of. PREARM_CHECK is
 # what MAVSDK's health.is_armable and QGroundControl's "Ready to arm" read.
 SENSOR_BITS = {"position": mv.MAV_SYS_STATUS_SENSOR_GPS, "heading": mv.MAV_SYS_STATUS_SENSOR_3D_MAG,
                "escs": mv.MAV_SYS_STATUS_SENSOR_MOTOR_OUTPUTS, "ahrs": mv.MAV_SYS_STATUS_AHRS,
                "prearm": mv.MAV_SYS_STATUS_PREARM_CHECK}
 BATTERY_BIT = mv.MAV_SYS_STATUS_SENSOR_BATTERY  # present only while the battery's voltage is known
+GEOFENCE_BIT = mv.MAV_SYS_STATUS_GEOFENCE  # present when a fence is defined, enabled when on, healthy unbreached
 
 
 def _time_boot_ms(s: VehicleSnapshot) -> int:
@@ -68,6 +69,8 @@ def sensor_health(s: VehicleSnapshot) -> int:
         healthy |= SENSOR_BITS["prearm"]
     if s.battery is not None and h.battery_ok:
         healthy |= BATTERY_BIT
+    if s.fence is not None and s.fence.defined and not s.fence.breached:
+        healthy |= GEOFENCE_BIT
     return healthy
 
 
@@ -85,8 +88,12 @@ def _battery_remaining(b) -> int:
 
 def sys_status(s: VehicleSnapshot, errors_comm: int) -> dict:
     present = sum(SENSOR_BITS.values()) | (BATTERY_BIT if s.battery is not None else 0)
+    enabled = present
+    if s.fence is not None and s.fence.defined:
+        present |= GEOFENCE_BIT
+        enabled |= GEOFENCE_BIT if s.fence.enabled else 0
     healthy = sensor_health(s)
-    return {"onboard_control_sensors_present": present, "onboard_control_sensors_enabled": present,
+    return {"onboard_control_sensors_present": present, "onboard_control_sensors_enabled": enabled,
             "onboard_control_sensors_health": healthy, "load": scaled(s.loop_load, 1000, 0, 1000, UINT16_MAX),
             "voltage_battery": _battery_mv(s.battery), "current_battery": _battery_ca(s.battery),
             "battery_remaining": _battery_remaining(s.battery), "drop_rate_comm": 0,
@@ -234,6 +241,17 @@ def estimator_status(s: VehicleSnapshot) -> dict | None:
             "pos_horiz_accuracy": math.nan, "pos_vert_accuracy": math.nan}
 
 
+def fence_status(s: VehicleSnapshot) -> dict | None:
+    """While the fence is enabled (as ArduPilot sends it): breached or not, how often, since when."""
+    f = s.fence
+    if f is None or not f.enabled:
+        return None
+    breach_ms = 0 if f.breach_t_s is None else int(max(0.0, f.breach_t_s - s.boot_t_s) * 1000) & 0xFFFFFFFF
+    return {"breach_status": int(f.breached), "breach_count": min(f.breaches, UINT16_MAX),
+            "breach_type": mv.FENCE_BREACH_BOUNDARY if f.breached else mv.FENCE_BREACH_NONE,
+            "breach_time": breach_ms, "breach_mitigation": mv.FENCE_MITIGATE_NONE}
+
+
 def mission_current(s: VehicleSnapshot) -> dict:
     return {"seq": s.mission_seq, "total": max(0, s.mission_total - 1) if s.mission_total else 0xFFFF,
             "mission_state": s.mission_state,
@@ -267,7 +285,7 @@ class Streams:
                           mv.MAVLINK_MSG_ID_ATTITUDE: fast, mv.MAVLINK_MSG_ID_VFR_HUD: fast,
                           mv.MAVLINK_MSG_ID_ESC_TELEMETRY_1_TO_4: 1.0, mv.MAVLINK_MSG_ID_MISSION_CURRENT: 1.0,
                           mv.MAVLINK_MSG_ID_BATTERY_STATUS: 1.0, mv.MAVLINK_MSG_ID_GPS_RAW_INT: 1.0,
-                          mv.MAVLINK_MSG_ID_ESTIMATOR_STATUS: 1.0,
+                          mv.MAVLINK_MSG_ID_ESTIMATOR_STATUS: 1.0, mv.MAVLINK_MSG_ID_FENCE_STATUS: 1.0,
                           mv.MAVLINK_MSG_ID_HOME_POSITION: 0.0}  # 0: only on request
         self.interval_s = dict(self.default_s)
         self._next_s: dict[int, float] = {}

@@ -145,17 +145,18 @@ def check_item(item: MissionItem, limits: Limits, distance_m=None) -> int:
     if item.frame not in KNOWN_FRAMES:
         return UNSUPPORTED_FRAME
     if item.seq == 0:  # home: never sailed to, replaced by the real home; clients send zeros too
-        return _check_position(item, limits, None) if item.command == NAV_WAYPOINT else INVALID
+        return check_position(item, limits, None) if item.command == NAV_WAYPOINT else INVALID
     if item.command in NAV_COMMANDS:
         if item.frame not in POSITION_FRAMES:
             return UNSUPPORTED_FRAME
-        result = _check_position(item, limits, distance_m)
+        result = check_position(item, limits, distance_m)
         if result != ACCEPTED:
             return result
     return _check_params(item, limits)
 
 
-def _check_position(item: MissionItem, limits: Limits, distance_m) -> int:
+def check_position(item: MissionItem, limits: Limits, distance_m) -> int:
+    """A global item's latitude and longitude in range, and (distance_m) within max_range_m of the origin."""
     if item.frame in GLOBAL_FRAMES:
         if abs(item.x) > 90e7:
             return INVALID_PARAM5_X

@@ -96,9 +96,11 @@ class GroundClient:
         self.link.send(name, {"target_system": self.target[0], "target_component": self.target[1], **fields})
 
     # -- mission -----------------------------------------------------------------------------
-    def upload(self, items: list[MissionItem], timeout_s: float = 1.0, retries: int = 5) -> None:
-        """Upload a whole mission; ClientError unless the vehicle ACKs it ACCEPTED."""
-        self._send("mission_count", count=len(items), mission_type=mi.MISSION)
+    def upload(self, items: list[MissionItem], timeout_s: float = 1.0, retries: int = 5,
+               mission_type: int = mi.MISSION) -> None:
+        """Upload a whole mission (or, mission_type FENCE, a geofence); ClientError unless the
+        vehicle ACKs it ACCEPTED."""
+        self._send("mission_count", count=len(items), mission_type=mission_type)
         tries, last = 0, None
         while True:
             msg = self.recv({"MISSION_REQUEST_INT", "MISSION_REQUEST", "MISSION_ACK"}, timeout_s)
@@ -107,7 +109,7 @@ class GroundClient:
                 if tries > retries:
                     raise ClientError("mission upload: the vehicle stopped answering")
                 if last is None:
-                    self._send("mission_count", count=len(items), mission_type=mi.MISSION)
+                    self._send("mission_count", count=len(items), mission_type=mission_type)
                 else:
                     self._send_item(*last)
                 continue
@@ -131,10 +133,10 @@ class GroundClient:
         else:
             self._send("mission_item_int", x=item.x, y=item.y, **fields)
 
-    def download(self, timeout_s: float = 1.0, retries: int = 5) -> list[MissionItem]:
+    def download(self, timeout_s: float = 1.0, retries: int = 5, mission_type: int = mi.MISSION) -> list[MissionItem]:
         count = None
         for _ in range(retries + 1):
-            self._send("mission_request_list", mission_type=mi.MISSION)
+            self._send("mission_request_list", mission_type=mission_type)
             msg = self.recv({"MISSION_COUNT"}, timeout_s)
             if msg is not None:
                 count = msg.count
@@ -145,7 +147,7 @@ class GroundClient:
         while len(items) < count:
             seq = len(items)
             for _ in range(retries + 1):
-                self._send("mission_request_int", seq=seq, mission_type=mi.MISSION)
+                self._send("mission_request_int", seq=seq, mission_type=mission_type)
                 msg = self.recv({"MISSION_ITEM_INT", "MISSION_ACK"}, timeout_s,
                                 lambda m: m.get_type() == "MISSION_ACK" or m.seq == seq)
                 if msg is not None:
@@ -155,7 +157,7 @@ class GroundClient:
             if msg.get_type() == "MISSION_ACK":
                 raise ClientError(f"mission download: {mi.RESULT_NAMES.get(msg.type, msg.type)} at item {seq}")
             items.append(MissionItem.from_int_message(msg))
-        self._send("mission_ack", type=mi.ACCEPTED, mission_type=mi.MISSION)
+        self._send("mission_ack", type=mi.ACCEPTED, mission_type=mission_type)
         return items
 
     # -- commands ----------------------------------------------------------------------------

@@ -14,9 +14,10 @@ requests, the driver's CAN state and the battery's voltage, then reads what it d
     mode_log         every arm, disarm and mode change, {"t_s", "mode", "armed", "why"}
 
 Failsafes: the ground station lost (GcsFailsafe: no GCS heartbeat while armed in AUTO or GUIDED),
-the battery low (autopilot/battery.py, latched), the estimate unhealthy (FS_EKF_ACTION: dead
-reckoning for at most failsafe.dead_reckon_s, then zero thrust), a stale or rejected sensor
-(zero thrust until fresh data), a CAN send failure and a non-finite demand (episodes).
+the battery low (autopilot/battery.py, latched), the geofence breached (FenceFailsafe, FENCE_ACTION),
+the estimate unhealthy (FS_EKF_ACTION: dead reckoning for at most failsafe.dead_reckon_s, then zero
+thrust), a stale or rejected sensor (zero thrust until fresh data), a CAN send failure and a
+non-finite demand (episodes).
 """
 from __future__ import annotations
 
@@ -24,6 +25,7 @@ from collections import deque
 from dataclasses import dataclass, field
 
 from autopilot.battery import BatteryFailsafe
+from autopilot.mission.fence import Zone, breach
 from autopilot.modes import GCS_FAILSAFE_MODES, Mode, VehicleHealth
 
 WAITING, ACTIVE, FAULT = "waiting", "active", "fault"
@@ -31,6 +33,7 @@ CAN_FAULT = "can: send failed"
 CONTROL_FAULT = "control: non-finite demand"
 GCS_LOST = "ground station lost"
 BATTERY_LOW = "battery low"
+FENCE_BREACHED = "fence breached"
 MAX_FAULTS_KEPT = 1000
 CAPACITY_CLEAR_S = 1.0  # a beyond-capacity episode ends after this long within capacity
 
@@ -58,6 +61,8 @@ def prearm_failures(health: VehicleHealth, mode: Mode) -> list[str]:
         failures.append("no mission")
     if not health.battery_ok:
         failures.append("battery low")
+    if health.fence:
+        failures.append(health.fence)
     return failures
 
 
@@ -104,6 +109,74 @@ class GcsFailsafe:
         return {"hold": Mode.HOLD, "loiter": Mode.LOITER, "rtl": Mode.RTL, "continue": mode}[self.action]
 
 
+@dataclass
+class FenceFailsafe:
+    """The geofence over the uploaded zones (autopilot/mission/fence.py) and FENCE_RADIUS about home.
+
+    `check` says when a breach begins, and when the vessel is back inside with margin_m to spare.
+    A breach acts once: the operator may then steer back in any mode (ArduPilot's manual recovery),
+    and the fence acts again only after the vessel was back inside.
+    """
+
+    enabled: bool
+    action: str = "rtl"
+    radius_m: float = 0.0
+    margin_m: float = 2.0
+    zones: tuple[Zone, ...] = ()
+    breached: str = ""  # what is breached, while it lasts
+    breaches: int = 0
+    breach_t_s: float | None = None  # when the latest began
+
+    @classmethod
+    def from_cfg(cls, cfg) -> "FenceFailsafe":
+        f = cfg.fence
+        return cls(f.enable, f.action, f.radius_m, f.margin_m)
+
+    def update_params(self, cfg) -> None:
+        f = cfg.fence
+        self.enabled, self.action, self.radius_m, self.margin_m = f.enable, f.action, f.radius_m, f.margin_m
+        if not self.enabled:
+            self.breached = ""
+
+    def params_in_use(self) -> dict:
+        return {"fence.enable": self.enabled, "fence.action": self.action, "fence.radius_m": self.radius_m,
+                "fence.margin_m": self.margin_m}
+
+    @property
+    def defined(self) -> bool:
+        return bool(self.zones) or self.radius_m > 0
+
+    def check(self, now_s: float, x_n_m: float, y_e_m: float, home_ne_m: tuple[float, float] | None) -> str | None:
+        """"breach" when one begins, "clear" when it is over, else None."""
+        if not self.enabled:
+            return None
+        if not self.breached:
+            self.breached = breach(x_n_m, y_e_m, self.zones, home_ne_m, self.radius_m) or ""
+            if not self.breached:
+                return None
+            self.breaches += 1
+            self.breach_t_s = now_s
+            return "breach"
+        if breach(x_n_m, y_e_m, self.zones, home_ne_m, self.radius_m, self.margin_m) is None:
+            self.breached = ""
+            return "clear"
+        return None
+
+    def prearm(self) -> str:
+        """Why the fence forbids arming ("": it does not)."""
+        if not self.enabled:
+            return ""
+        if not self.defined:
+            return "fence enabled but none defined"
+        return f"fence: {self.breached}" if self.breached else ""
+
+    def mode(self, home_set: bool) -> Mode | None:
+        """What the action switches to (None: report only); RTL without a home holds."""
+        if self.action == "report":
+            return None
+        return Mode.RTL if self.action == "rtl" and home_set else Mode.HOLD
+
+
 @dataclass(frozen=True)
 class Event:
     """Something to say. `text` goes to the ground station (STATUSTEXT) unless `status` is False;
@@ -127,6 +200,7 @@ class Commander:
         self.gcs_failsafe = GcsFailsafe(cfg.mavlink.gcs_timeout_s, cfg.mavlink.gcs_failsafe_action)
         self.battery_failsafe = BatteryFailsafe(cfg.failsafe.batt_voltage_v, cfg.failsafe.batt_timer_s,
                                                 cfg.failsafe.batt_action)
+        self.fence = FenceFailsafe.from_cfg(cfg)
         self.estimate_action, self.dead_reckon_s = cfg.failsafe.estimate_action, cfg.failsafe.dead_reckon_s
         self.start_mode: Mode | None = None  # autopilot.guidance's mode, until it could arm
         self.active_faults: tuple[str, ...] = ()  # the supervisor's and the estimate's, this tick
@@ -330,12 +404,35 @@ class Commander:
             self.request_mode(now_s, mode, health, "battery failsafe")
         return True
 
+    def check_fence(self, now_s: float, x_n_m: float, y_e_m: float, home_ne_m: tuple[float, float] | None,
+                    health: VehicleHealth) -> None:
+        """The geofence at the estimated position (a healthy estimate's: a glitch must not breach)."""
+        fs = self.fence
+        change = fs.check(now_s, x_n_m, y_e_m, home_ne_m)
+        if change == "clear":
+            self._say(5, "Fence: back inside")
+        if change != "breach":
+            return
+        if not self.armed:  # said, and arming refused; nothing to stop
+            self._say(4, f"Fence: {fs.breached}")
+            return
+        mode = fs.mode(home_ne_m is not None)
+        action = "report only" if mode is None else mode.name
+        self._episode(now_s, FENCE_BREACHED)
+        # (the mode change says itself: "Mode RTL (fence breached)"; STATUSTEXT holds 50 characters)
+        self._say(2, f"Fence breached: {fs.breached}", log_text=(
+            f"FAILSAFE: fence breached at [{x_n_m:.1f}, {y_e_m:.1f}] ({fs.breached}): {action}"))
+        if mode is not None and mode != self.mode:
+            self.request_mode(now_s, mode, health, "fence breached")
+
     # -- parameters --------------------------------------------------------------------------
     def update_params(self, cfg) -> None:
         self.estimate_action, self.dead_reckon_s = cfg.failsafe.estimate_action, cfg.failsafe.dead_reckon_s
         self.gcs_failsafe.update_params(cfg)
         self.battery_failsafe.update_params(cfg)
+        self.fence.update_params(cfg)
 
     def params_in_use(self) -> dict:
         return {"failsafe.estimate_action": self.estimate_action, "failsafe.dead_reckon_s": self.dead_reckon_s,
-                **self.gcs_failsafe.params_in_use(), **self.battery_failsafe.params_in_use()}
+                **self.gcs_failsafe.params_in_use(), **self.battery_failsafe.params_in_use(),
+                **self.fence.params_in_use()}

@@ -9,7 +9,8 @@ and converted once:
                           estimator's gates, the battery, commands sent, capacity episodes,
                           the ground link's counters (JSON: telemetry and the report)
     readings(d, now_s)    the same sources as typed readings for the ground-station link
-                          (ESCs, GNSS, the estimator's test ratios, the loop's load, the battery)
+                          (ESCs, GNSS, the estimator's test ratios, the loop's load, the battery,
+                          the geofence)
 """
 from __future__ import annotations
 
@@ -40,7 +41,7 @@ def counters(d, now_s: float) -> dict:
         "battery_source": None if b is None else b.source, "battery_failsafe": c.battery_failsafe.triggered,
         "commands_sent": d.commands_sent,
         "beyond_capacity_ticks": c.beyond_capacity_ticks, "beyond_capacity_episodes": c.capacity_episodes,
-        "heading_recoveries": c.heading_recoveries,
+        "heading_recoveries": c.heading_recoveries, "fence_breaches": c.fence.breaches,
         "mavlink": None if d.ground is None else d.ground.counters(),
     }
 
@@ -57,7 +58,7 @@ def wire_counters(d) -> dict | None:
 
 
 def readings(d, now_s: float) -> dict:
-    """VehicleSnapshot's readings: escs, gnss, estimator, loop_load, battery."""
+    """VehicleSnapshot's readings: escs, gnss, estimator, loop_load, battery, fence."""
     escs = []
     for mailbox in d.driver.esc_status:
         status, t_s = mailbox.get()
@@ -74,4 +75,7 @@ def readings(d, now_s: float) -> dict:
                                        health.position_glitch, health.heading_glitch)
     stats = d.loop.stats if d.loop else None
     load = stats.work_total_s / stats.ticks / d.dt_s if stats and stats.ticks else 0.0
-    return {"escs": tuple(escs), "gnss": gnss, "estimator": estimator, "loop_load": load, "battery": d._battery}
+    f = d.commander.fence
+    fence = v.FenceReading(f.enabled, f.defined, bool(f.breached), f.breaches, f.breach_t_s)
+    return {"escs": tuple(escs), "gnss": gnss, "estimator": estimator, "loop_load": load, "battery": d._battery,
+            "fence": fence}

@@ -51,7 +51,8 @@ from autopilot.mavlink.params import ParamStore, apply_stored
 from autopilot.messages import Reference
 from autopilot.mission.geo import LocalFrame
 from autopilot.mission.items import Limits
-from autopilot.mission.store import MissionStore
+from autopilot.mission import fence
+from autopilot.mission.store import MissionStore, fence_store
 from autopilot.modes import Mode, VehicleHealth
 from autopilot.pipeline import ControlPipeline
 from autopilot.runtime import commander as cmd
@@ -77,7 +78,7 @@ SENSORS = ("position", "heading")
 CAN_FAULT, CONTROL_FAULT = cmd.CAN_FAULT, cmd.CONTROL_FAULT
 
 
-STATE_FILES = ("mission.json", "params.json", "signing.json")
+STATE_FILES = ("mission.json", "fence.json", "params.json", "signing.json")
 START_MODES = {"hold": None, "station_keeping": Mode.LOITER, "circle": Mode.CIRCLE}
 _LOG_LEVEL = {0: logging.CRITICAL, 1: logging.CRITICAL, 2: logging.ERROR, 3: logging.ERROR, 4: logging.WARNING}
 
@@ -129,6 +130,10 @@ class Daemon:
         self.navigator = Navigator(self.frame, mission_settings(cfg), make_governor(cfg), stick_map=ManualMap(cfg))
         # Loaded through the upload's checks: a mission an upload would refuse is set aside.
         self.navigator.mission, mission_problem = self.mission_store.load_checked(self.limits(), self.frame.distance_m)
+        self.fence_store = fence_store(state_dir(cfg))  # the geofence's items (MISSION_TYPE_FENCE)
+        self.fence_items, fence_problem = self.fence_store.load_checked(self.limits(), self.frame.distance_m)
+        self._fence_origin = None  # the local origin the commander's fence zones were made in
+        self._make_fence_zones()
         self.reached: deque[int] = deque(maxlen=1000)  # mission items reached, in order (the latest 1000)
         self._battery = None  # this tick's BatteryReading (None: unknown)
         self._health = VehicleHealth(sensors_fresh=False, escs_alive=False)
@@ -139,8 +144,9 @@ class Daemon:
                                         mission=lambda: self.navigator.mission, frame=self.frame,
                                         guidance=self.guidance_name)
         self.events = self.flightlog.tap(self.events)  # STATUSTEXTs and items reached go into the log too
-        if mission_problem:
-            self._say(4, mission_problem)
+        for problem in (mission_problem, fence_problem):
+            if problem:
+                self._say(4, problem)
         # The ports: sensors, thrusters, ground link (sockets by default; in-process ones in
         # simulator/inprocess.py). A factory that fails closes what it opened.
         self.ports = (ports or socket_ports)(self)
@@ -210,7 +216,7 @@ class Daemon:
                                      position_ok=estimate is not None and not estimate.position_glitch,
                                      heading_ok=estimate is not None and not estimate.heading_glitch,
                                      estimate_ok=estimate is not None and estimate.ok,
-                                     battery_ok=not c.battery_failsafe.triggered,
+                                     battery_ok=not c.battery_failsafe.triggered, fence=c.fence.prearm(),
                                      mission_items=len(self.navigator.mission),
                                      home_set=self.navigator.home_xy is not None)
         self._apply_requests(now_s, nav)
@@ -223,6 +229,8 @@ class Daemon:
             c.check_gcs(now_s, heard_s, live)
             self._enter_modes(now_s, nav)
         self._check_battery(now_s, nav, live, escs, battery)
+        if c.fence.enabled and estimate is not None and estimate.ok:
+            self._check_fence(now_s, nav, live)
         controlling = c.armed and self._last["ref"] is not None and c.mode != Mode.MANUAL
         action = c.action(now_s, estimate is not None, estimate is not None and estimate.ok, controlling)
         # update: the mode's output (or the failsafe's reference) -> shaft speeds
@@ -364,6 +372,8 @@ class Daemon:
             if c.mode == Mode.AUTO:  # in AUTO the new mission starts over from item 1 at once
                 c.switch_silently(Mode.AUTO if len(r.items) > 1 else Mode.LOITER)
             log.info("mission replaced: %d items", len(r.items))
+        elif isinstance(r, v.NewFence):
+            self.set_fence(list(r.items))
         elif isinstance(r, v.SetMissionCurrent):
             if self.navigator.set_current(r.seq, nav, now_s):  # the running item again: nothing to do
                 self._say(6, f"mission: current item {r.seq}")
@@ -434,6 +444,24 @@ class Daemon:
         if self.commander.check_battery(now_s, voltage_v, live):
             self._health = replace(self._health, battery_ok=False)
             self._enter_modes(now_s, nav)
+
+    def _check_fence(self, now_s: float, nav, live: VehicleHealth) -> None:
+        """The geofence at a healthy estimate (a glitch rejected by the gates never breaches it)."""
+        if (self.frame.lat0_deg, self.frame.lon0_deg) != self._fence_origin:  # moved at the first fix
+            self._make_fence_zones()
+        self.commander.check_fence(now_s, float(nav.eta[0]), float(nav.eta[1]), self.navigator.home_xy, live)
+        self._enter_modes(now_s, nav)
+
+    def set_fence(self, items: list) -> None:
+        """A new geofence (already checked and stored): in use from the next tick."""
+        self.fence_items = list(items)
+        self._make_fence_zones()
+        log.info("fence replaced: %d items", len(items))
+
+    def _make_fence_zones(self) -> None:
+        """The fence's items are lat/lon: its zones are made in the local frame as it is now."""
+        self.commander.fence.zones = fence.zones(self.fence_items, self.frame.item_position)
+        self._fence_origin = (self.frame.lat0_deg, self.frame.lon0_deg)
 
     # -- what the link sees ------------------------------------------------------------------
     def _say(self, severity: int, text: str) -> None:

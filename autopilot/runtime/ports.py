@@ -105,11 +105,11 @@ def socket_ports(daemon) -> Ports:
 
 
 def open_ground_link(daemon):
-    """MAVLink over UDP (autopilot/mavlink/server.py), its mission and parameter servers on the
-    daemon's stores, requests into the daemon's queue."""
+    """MAVLink over UDP (autopilot/mavlink/server.py), its mission (and fence) and parameter servers
+    on the daemon's stores, requests into the daemon's queue."""
     from autopilot import vehicle as v
     from autopilot.mavlink.link import MavlinkLink, RxBudget, load_signing_key
-    from autopilot.mavlink.mission_protocol import MissionServer
+    from autopilot.mavlink.mission_protocol import MissionServer, fence_plan
     from autopilot.mavlink.params import ParamServer
     from autopilot.mavlink.server import GroundLink
     from autopilot.mavlink.signing import SigningStore
@@ -130,7 +130,10 @@ def open_ground_link(daemon):
                             save=daemon.mission_store.save, distance_m=daemon.frame.distance_m,
                             home_item=daemon.home_item,
                             on_change=lambda items: daemon.requests.put(v.NewMission(tuple(items))),
-                            item_timeout_s=mc.item_timeout_s, retries=mc.item_retries)
+                            item_timeout_s=mc.item_timeout_s, retries=mc.item_retries,
+                            fence=fence_plan(daemon.fence_items, daemon.limits(), save=daemon.fence_store.save,
+                                             distance_m=daemon.frame.distance_m,
+                                             on_change=lambda items: daemon.requests.put(v.NewFence(tuple(items)))))
     params = ParamServer(cfg, daemon.params_store.load(), save=daemon.params_store.save,
                          on_change=lambda new_cfg, name: daemon.requests.put(v.NewConfig(new_cfg, name)))
     log.info("MAVLink: system %d component %d, %s%s", m.system_id, m.component_id, ", ".join(m.endpoints),

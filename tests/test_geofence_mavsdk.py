@@ -1,0 +1,113 @@
+"""MAVSDK's Geofence plugin against the daemon and simulator as separate processes: with the fence
+enabled and none defined the vessel will not arm; a fence it is outside keeps it from arming and
+FENCE_STATUS says breached; MAVSDK downloads what it uploaded; a fence around it lets it arm; a
+clear takes the fence away. A pymavlink ground station beside it reads the texts and FENCE_STATUS."""
+from __future__ import annotations
+
+import asyncio
+
+import pytest
+
+from autopilot.config import Config
+from autopilot.mavlink.link import mavlink as mv
+from autopilot.mission.geo import LocalFrame
+from testing.hil_support import START_TIMEOUT_S
+from testing.mavlink_rig import Vessel
+
+pytest.importorskip("mavsdk.asyncio", reason="MAVSDK-Python is a test dependency (pyproject [test])")
+from mavsdk.asyncio import ComponentType, Configuration, Mavsdk  # noqa: E402
+from mavsdk.asyncio.plugins.action import ActionAsync  # noqa: E402
+from mavsdk.asyncio.plugins.geofence import GeofenceAsync  # noqa: E402
+from mavsdk.asyncio.plugins.telemetry import TelemetryAsync  # noqa: E402
+from mavsdk.plugins.action import ActionError  # noqa: E402
+from mavsdk.plugins.geofence import Circle, FenceType, GeofenceData, Point, Polygon  # noqa: E402
+
+pytestmark = pytest.mark.hil
+
+TIMEOUT_S = 10.0
+M = Config().mavlink
+FRAME = LocalFrame(M.origin_lat_deg, M.origin_lon_deg)
+START = Config().simulator.initial_pose[:2]  # where the simulated vessel starts (local, m)
+
+
+def square(cx: float, cy: float, half_m: float, fence_type) -> Polygon:
+    corners = [(cx - half_m, cy - half_m), (cx + half_m, cy - half_m), (cx + half_m, cy + half_m),
+               (cx - half_m, cy + half_m)]
+    return Polygon(points=[Point(*FRAME.to_global(x, y)) for x, y in corners], fence_type=fence_type)
+
+
+async def armable_becomes(telemetry, wanted: bool, timeout_s: float) -> bool:
+    loop = asyncio.get_running_loop()
+    deadline = loop.time() + timeout_s
+    while loop.time() < deadline:
+        if (await telemetry.health()).is_armable == wanted:
+            return True
+        await asyncio.sleep(0.2)  # the poll interval; the deadline bounds the wait
+    return False
+
+
+def test_a_fence_from_mavsdk_keeps_the_vessel_from_arming_outside_it_and_lets_it_inside(tmp_path):
+    rig = Vessel(tmp_path, ports=2, extra=["fence.enable=true"])
+    watcher = rig.client(1)
+
+    def said(text: str) -> bool:
+        return text in watcher.statustexts or watcher.recv({"STATUSTEXT"}, TIMEOUT_S, lambda m: m.text == text)
+
+    def fence_status(breached: int):
+        return watcher.recv({"FENCE_STATUS"}, TIMEOUT_S, lambda m: m.breach_status == breached)
+
+    async def scenario() -> None:
+        sdk = Mavsdk(Configuration.create_with_component_type(ComponentType.GROUND_STATION))
+        await sdk.add_any_connection(f"udpin://127.0.0.1:{rig.ports[0]}")
+        system = await sdk.first_autopilot(START_TIMEOUT_S)
+        assert system is not None, rig.logs()
+        telemetry, action, geofence = TelemetryAsync(system), ActionAsync(system), GeofenceAsync(system)
+        assert watcher.recv({"LOCAL_POSITION_NED"}, 60.0) is not None, rig.logs()  # sensors fresh
+        assert said("PreArm: fence enabled but none defined"), watcher.statustexts
+        assert not (await telemetry.health()).is_armable
+
+        # A fence the vessel is outside of: 30 m south of where it floats.
+        away = GeofenceData(polygons=[square(START[0] - 30.0, START[1], 10.0, FenceType.INCLUSION)], circles=[])
+        await geofence.upload_geofence(away)
+        assert said("Fence: outside inclusion polygon 1"), watcher.statustexts
+        status = fence_status(1)
+        assert status is not None and status.breach_count == 1 and status.breach_type == mv.FENCE_BREACH_BOUNDARY
+        sys_status = watcher.recv({"SYS_STATUS"}, TIMEOUT_S)
+        assert sys_status.onboard_control_sensors_enabled & mv.MAV_SYS_STATUS_GEOFENCE
+        assert not sys_status.onboard_control_sensors_health & mv.MAV_SYS_STATUS_GEOFENCE
+        with pytest.raises(ActionError):
+            await action.arm()
+        # The refusal's text goes to whoever asked: the pymavlink station asks too.
+        assert watcher.command(mv.MAV_CMD_COMPONENT_ARM_DISARM, 1) == mv.MAV_RESULT_FAILED
+        assert said("PreArm: fence: outside inclusion polygon 1"), "|".join(watcher.statustexts)
+        back = await geofence.download_geofence()
+        assert len(back.polygons) == 1 and back.polygons[0].fence_type == FenceType.INCLUSION
+        for got, sent in zip(back.polygons[0].points, away.polygons[0].points, strict=True):
+            assert got.latitude_deg == pytest.approx(sent.latitude_deg, abs=1e-7)
+            assert got.longitude_deg == pytest.approx(sent.longitude_deg, abs=1e-7)
+
+        # One around it, with a hole elsewhere: back inside, armable, and it arms.
+        around = GeofenceData(polygons=[square(*START, 20.0, FenceType.INCLUSION)],
+                              circles=[Circle(Point(*FRAME.to_global(START[0] + 15.0, START[1])), 3.0,
+                                              FenceType.EXCLUSION)])
+        await geofence.upload_geofence(around)
+        assert said("Fence: back inside"), watcher.statustexts
+        assert fence_status(0) is not None
+        assert await armable_becomes(telemetry, True, TIMEOUT_S), watcher.statustexts
+        await action.arm()
+        await action.disarm()
+        back = await geofence.download_geofence()
+        assert len(back.polygons) == 1 and len(back.circles) == 1 and back.circles[0].radius == pytest.approx(3.0)
+
+        await geofence.clear_geofence()
+        assert await armable_becomes(telemetry, False, TIMEOUT_S)
+        assert watcher.command(mv.MAV_CMD_COMPONENT_ARM_DISARM, 1) == mv.MAV_RESULT_FAILED
+        assert watcher.recv({"STATUSTEXT"}, TIMEOUT_S, lambda m: m.text == "PreArm: fence enabled but none defined")
+
+    try:
+        asyncio.run(scenario())
+        report = rig.stop_daemon()
+        assert report["fence_breaches"] == 1 and not report["faults"]  # disarmed: a warning, no fault
+    finally:
+        watcher.close()
+        rig.close()
