@@ -124,7 +124,7 @@ class InProcessGround:
         """PARAM_SET as the MAVLink link takes it (ParamServer: checked, stored, then applied
         between ticks); False when refused."""
         accepted = self.params.counters["sets_accepted"]
-        self.params._set(name, value)
+        self.params.set_param(name, value)
         return self.params.counters["sets_accepted"] > accepted
 
     def upload(self, items) -> str | None:

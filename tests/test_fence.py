@@ -4,6 +4,7 @@ recovery, the store, and the real daemon in-process leaving a fence and coming h
 from __future__ import annotations
 
 import dataclasses
+import itertools
 import json
 import math
 import random
@@ -83,7 +84,7 @@ def test_the_distance_is_to_the_nearest_edge_inside_and_out():
         # The boundary, densely: the nearest of 2000 points an edge is within 1/2000 of an edge's length.
         t = np.linspace(0.0, 1.0, 2001)[:, None]
         ring = np.array(vertices + [vertices[0]])
-        dense = np.concatenate([a + t * (b - a) for a, b in zip(ring[:-1], ring[1:])])
+        dense = np.concatenate([a + t * (b - a) for a, b in itertools.pairwise(ring)])
         for _ in range(20):
             p = np.array([rng.uniform(-25, 25), rng.uniform(-25, 25)])
             want = np.min(np.hypot(*(dense - p).T))
@@ -236,7 +237,10 @@ def test_the_fence_store_round_trips_and_sets_a_bad_file_aside():
 
 
 # -- the commander ---------------------------------------------------------------------------------
-def commander(*overrides: str, zones=(f.Polygon(tuple(square(0, 0, 10)), True, 1),)) -> Commander:
+BOX = (f.Polygon(tuple(square(0, 0, 10)), True, 1),)  # 20 m square about the origin
+
+
+def commander(*overrides: str, zones=BOX) -> Commander:
     k = Commander(load_config(overrides=["fence.enable=true", *overrides]))
     k.fence.zones = zones
     return k

@@ -4,13 +4,8 @@ MAVSDK-Python (`log_files`), byte for byte against the file on the vessel's disk
 with pymavlink's DFReader; and the protocol's bad requests, answered over a real socket."""
 from __future__ import annotations
 
-import os
 import queue
-import shutil
 import signal
-import subprocess
-import sys
-import threading
 import time
 from pathlib import Path
 
@@ -20,6 +15,7 @@ from pymavlink import DFReader
 from autopilot.mavlink.link import mavlink as mv
 from testing.hil_support import START_TIMEOUT_S
 from testing.mavlink_rig import Vessel
+from testing.mavproxy import Mavproxy
 
 pytestmark = pytest.mark.hil
 TIMEOUT_S = 30.0
@@ -119,51 +115,21 @@ def test_a_log_per_arming_reads_back_with_dataflash_reader(logged_vessel):
 
 
 def test_mavproxy_lists_and_downloads_a_log_byte_for_byte(logged_vessel, tmp_path):
-    rig, client, folder = logged_vessel
-    mavproxy = shutil.which("mavproxy.py", path=os.path.dirname(sys.executable))
-    assert mavproxy, "MAVProxy is a test dependency (pyproject [test])"
+    rig, _, folder = logged_vessel
     out = tmp_path / "log1.bin"
-    process = subprocess.Popen([sys.executable, mavproxy, f"--master=udpin:127.0.0.1:{rig.ports[1]}",
-                                "--source-system=250", f"--state-basedir={tmp_path}", "--nowait"],
-                               stdin=subprocess.PIPE, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
-                               cwd=tmp_path)
-    lines: queue.Queue = queue.Queue()
-    seen: list[str] = []
-    threading.Thread(target=lambda: [lines.put(line) for line in process.stdout], daemon=True).start()
-
-    def expect(text: str, timeout_s: float = 60.0) -> str:
-        deadline = time.monotonic() + timeout_s
-        while time.monotonic() < deadline:
-            try:
-                line = lines.get(timeout=0.5)
-            except queue.Empty:
-                continue
-            seen.append(line)
-            if text in line:
-                return line
-        raise AssertionError(f"MAVProxy never printed {text!r}:\n{''.join(seen[-40:])}")
-
-    def send(command: str) -> None:
-        process.stdin.write(command + "\n")
-        process.stdin.flush()
-
+    mavproxy = Mavproxy(rig.ports[1], tmp_path)
     try:
-        expect("Detected vehicle")
-        send("log list")
-        entry = expect("Log 1 ")
+        mavproxy.expect("Detected vehicle")
+        mavproxy.send("log list")
+        entry = mavproxy.expect("Log 1 ")
         assert "numLogs 2" in entry
         size = int(entry.split("size")[1].split()[0])
         assert size == (folder / "00000001.BIN").stat().st_size
-        send(f"log download 1 {out}")
-        expect("Finished downloading")
+        mavproxy.send(f"log download 1 {out}")
+        mavproxy.expect("Finished downloading")
         assert out.read_bytes() == (folder / "00000001.BIN").read_bytes()
     finally:
-        send("exit")
-        try:
-            process.wait(timeout=10)
-        except subprocess.TimeoutExpired:
-            process.kill()
-            process.wait()
+        mavproxy.close()
 
 
 def test_mavsdk_lists_and_downloads_a_log_byte_for_byte(logged_vessel, tmp_path):

@@ -124,10 +124,11 @@ class ParamServer:
                 return []
             return [self._value(index, source)]
         if name == "PARAM_SET":
-            return self._set(_param_id(msg), msg.param_value, source)
+            return self.set_param(_param_id(msg), msg.param_value, source)
         return []
 
-    def _set(self, param_id: str, value: float, source: Address = (0, 0)) -> list[Out]:
+    def set_param(self, param_id: str, value: float, source: Address = (0, 0)) -> list[Out]:
+        """PARAM_SET: checked, stored, applied; the PARAM_VALUE answers (the old value when refused)."""
         index = self._index(param_id)
         if index is None:
             self.counters["unknown"] += 1

@@ -239,7 +239,7 @@ class GroundLink:
         cmd = commands.Command.from_long(msg) if name == "COMMAND_LONG" else commands.Command.from_int(msg)
         after = []  # replies that follow the ACK
         try:
-            outcome = self._outcome(cmd, snapshot, after)
+            outcome = self._outcome(cmd, snapshot, after, rec)
         except Exception:  # every command gets its ACK, even one that finds a bug here
             log.exception("command %d: unexpected error", cmd.command)
             self.ignored["command error"] += 1
@@ -253,7 +253,7 @@ class GroundLink:
         for msg_id in outcome.messages:
             self._send_message_id(msg_id, snapshot, rec)
 
-    def _outcome(self, cmd: commands.Command, snapshot, after: list) -> commands.Outcome:
+    def _outcome(self, cmd: commands.Command, snapshot, after: list, rec: Received) -> commands.Outcome:
         if snapshot is None:
             outcome = commands.Outcome(commands.FAILED, text="autopilot starting")
         elif cmd.command == mv.MAV_CMD_SET_MESSAGE_INTERVAL:
@@ -264,9 +264,24 @@ class GroundLink:
             outcome = commands.Outcome(commands.ACCEPTED if self.streams.supports(msg_id) else commands.UNSUPPORTED)
             if self.streams.supports(msg_id):
                 after.append(("message_interval", {"message_id": msg_id, "interval_us": self.streams.interval_us(msg_id)}))
+        elif cmd.command == mv.MAV_CMD_DO_FENCE_ENABLE:
+            outcome = self._fence_enable(cmd.params[0], rec.address)
         else:
             outcome = commands.handle(cmd, snapshot, self.frame, **self._limits(), supports_stream=self.streams.supports)
         return outcome
+
+    def _fence_enable(self, value: float, source) -> commands.Outcome:
+        """MAV_CMD_DO_FENCE_ENABLE (MAVProxy's `fence enable`): FENCE_ENABLE set as by PARAM_SET,
+        so the parameter, what is stored and what is checked never disagree. 2 (a floor only) is
+        nothing on a boat."""
+        if value == 2:
+            return commands.Outcome(commands.ACCEPTED)
+        if value not in (0, 1):
+            return commands.Outcome(commands.DENIED, text=f"fence enable: param1 {value:g} is not 0, 1 or 2")
+        accepted = self.params.counters["sets_accepted"]
+        self._send_outs(self.params.set_param("FENCE_ENABLE", float(value), source))
+        ok = self.params.counters["sets_accepted"] > accepted
+        return commands.Outcome(commands.ACCEPTED if ok else commands.FAILED)
 
     def _apply(self, outcome: commands.Outcome) -> None:
         for request in outcome.requests:

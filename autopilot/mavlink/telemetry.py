@@ -31,7 +31,7 @@ SENSOR_BITS = {"position": mv.MAV_SYS_STATUS_SENSOR_GPS, "heading": mv.MAV_SYS_S
                "escs": mv.MAV_SYS_STATUS_SENSOR_MOTOR_OUTPUTS, "ahrs": mv.MAV_SYS_STATUS_AHRS,
                "prearm": mv.MAV_SYS_STATUS_PREARM_CHECK}
 BATTERY_BIT = mv.MAV_SYS_STATUS_SENSOR_BATTERY  # present only while the battery's voltage is known
-GEOFENCE_BIT = mv.MAV_SYS_STATUS_GEOFENCE  # present when a fence is defined, enabled when on, healthy unbreached
+GEOFENCE_BIT = mv.MAV_SYS_STATUS_GEOFENCE  # present when a fence is defined, enabled when on, healthy unless breached
 
 
 def _time_boot_ms(s: VehicleSnapshot) -> int:
@@ -69,7 +69,7 @@ def sensor_health(s: VehicleSnapshot) -> int:
         healthy |= SENSOR_BITS["prearm"]
     if s.battery is not None and h.battery_ok:
         healthy |= BATTERY_BIT
-    if s.fence is not None and s.fence.defined and not s.fence.breached:
+    if s.fence is None or not s.fence.breached:  # as ArduPilot: healthy unless breached, fence or none
         healthy |= GEOFENCE_BIT
     return healthy
 

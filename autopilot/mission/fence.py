@@ -16,8 +16,8 @@ so a polygon that crosses itself is still one answer, never an error at sea.
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
 from dataclasses import dataclass
-from typing import Callable
 
 from autopilot.mission import items as mi
 from autopilot.mission.items import Limits, MissionItem

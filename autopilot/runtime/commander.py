@@ -128,7 +128,7 @@ class FenceFailsafe:
     breach_t_s: float | None = None  # when the latest began
 
     @classmethod
-    def from_cfg(cls, cfg) -> "FenceFailsafe":
+    def from_cfg(cls, cfg) -> FenceFailsafe:
         f = cfg.fence
         return cls(f.enable, f.action, f.radius_m, f.margin_m)
 

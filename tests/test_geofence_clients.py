@@ -1,7 +1,13 @@
-"""MAVSDK's Geofence plugin against the daemon and simulator as separate processes: with the fence
-enabled and none defined the vessel will not arm; a fence it is outside keeps it from arming and
-FENCE_STATUS says breached; MAVSDK downloads what it uploaded; a fence around it lets it arm; a
-clear takes the fence away. A pymavlink ground station beside it reads the texts and FENCE_STATUS."""
+"""Real ground stations' fence tools against the daemon as a process.
+
+MAVSDK's Geofence plugin, with the simulator: with the fence enabled and none defined the vessel
+will not arm; a fence it is outside keeps it from arming and FENCE_STATUS says breached; MAVSDK
+downloads what it uploaded; a fence around it lets it arm; a clear takes the fence away. A
+pymavlink ground station beside it reads the texts and FENCE_STATUS.
+
+MAVProxy's fence module: `fence load` of a classic ArduPilot fence file (return point, vertices,
+closing point) goes up as MISSION_TYPE_FENCE (the daemon says MISSION_FENCE in its capabilities),
+`fence enable` is MAV_CMD_DO_FENCE_ENABLE, and `fence list` reads it back."""
 from __future__ import annotations
 
 import asyncio
@@ -10,17 +16,20 @@ import pytest
 
 from autopilot.config import Config
 from autopilot.mavlink.link import mavlink as mv
+from autopilot.mission import fence
+from autopilot.mission import items as mi
 from autopilot.mission.geo import LocalFrame
 from testing.hil_support import START_TIMEOUT_S
 from testing.mavlink_rig import Vessel
+from testing.mavproxy import Mavproxy
 
 pytest.importorskip("mavsdk.asyncio", reason="MAVSDK-Python is a test dependency (pyproject [test])")
-from mavsdk.asyncio import ComponentType, Configuration, Mavsdk  # noqa: E402
-from mavsdk.asyncio.plugins.action import ActionAsync  # noqa: E402
-from mavsdk.asyncio.plugins.geofence import GeofenceAsync  # noqa: E402
-from mavsdk.asyncio.plugins.telemetry import TelemetryAsync  # noqa: E402
-from mavsdk.plugins.action import ActionError  # noqa: E402
-from mavsdk.plugins.geofence import Circle, FenceType, GeofenceData, Point, Polygon  # noqa: E402
+from mavsdk.asyncio import ComponentType, Configuration, Mavsdk
+from mavsdk.asyncio.plugins.action import ActionAsync
+from mavsdk.asyncio.plugins.geofence import GeofenceAsync
+from mavsdk.asyncio.plugins.telemetry import TelemetryAsync
+from mavsdk.plugins.action import ActionError
+from mavsdk.plugins.geofence import Circle, FenceType, GeofenceData, Point, Polygon
 
 pytestmark = pytest.mark.hil
 
@@ -111,3 +120,36 @@ def test_a_fence_from_mavsdk_keeps_the_vessel_from_arming_outside_it_and_lets_it
     finally:
         watcher.close()
         rig.close()
+
+
+def test_mavproxy_loads_a_classic_fence_file_enables_it_and_lists_it(tmp_path):
+    rig = Vessel(tmp_path, ports=2, simulator=False)  # the fence needs no sensors to be kept
+    watcher = rig.client(1)
+    corners = [(START[0] - 20.0, START[1] - 20.0), (START[0] + 20.0, START[1] - 20.0),
+               (START[0] + 20.0, START[1] + 20.0), (START[0] - 20.0, START[1] + 20.0)]
+    points = [FRAME.to_global(*START), *(FRAME.to_global(*c) for c in corners), FRAME.to_global(*corners[0])]
+    plan = tmp_path / "fence.txt"
+    plan.write_text("".join(f"{lat:.7f} {lon:.7f}\n" for lat, lon in points))
+    mavproxy = Mavproxy(rig.ports[0], tmp_path)
+    try:
+        mavproxy.expect("Detected vehicle")
+        mavproxy.send(f"fence load {plan}")
+        mavproxy.expect("Sent all 5 fence items")
+        stored = watcher.download(mission_type=mi.FENCE)
+        assert [i.command for i in stored] == [fence.RETURN_POINT] + [fence.POLYGON_INCLUSION] * 4
+        assert all(i.param1 == 4 for i in stored[1:])
+        for item, (lat, lon) in zip(stored, points[:5], strict=True):  # MAVProxy truncates to 1e-7 degree
+            assert abs(item.x - lat * 1e7) < 1 and abs(item.y - lon * 1e7) < 1
+        mavproxy.send("fence enable")
+        value = watcher.recv({"PARAM_VALUE"}, TIMEOUT_S, lambda m: m.param_id == "FENCE_ENABLE")
+        assert value is not None and value.param_value == 1.0
+        mavproxy.send("fence list")
+        mavproxy.expect("Requesting 5 fence items")
+        mavproxy.expect("Saved 5 fence items")  # (MAVProxy's words for a finished download)
+        mavproxy.expect("fence enabled")  # from SYS_STATUS's geofence bits
+    finally:
+        mavproxy.close()
+        watcher.close()
+    report = rig.stop_daemon()
+    rig.close()
+    assert report["params_in_use"]["fence.enable"] is True
