@@ -82,8 +82,7 @@ class MissionServer:
                  on_change: Callable[[list[MissionItem]], None] = lambda items: None,
                  item_timeout_s: float = 1.5, retries: int = 5, fence: Plan | None = None):
         """fence: the geofence's plan (fence_plan); None answers fence uploads UNSUPPORTED."""
-        self.limits, self.distance_m = limits, distance_m
-        self.home_item = home_item
+        self.limits, self.home_item = limits, home_item
         self.item_timeout_s, self.retries = item_timeout_s, retries
         self.plans = {mi.MISSION: Plan(list(items), lambda item: mi.check_item(item, limits, distance_m),
                                        mi.check_mission, MissionItem.describe, save, on_change)}
