@@ -5,13 +5,13 @@ sees the "PreArm: ..." texts that say why, before anyone tries to arm."""
 from __future__ import annotations
 
 import asyncio
-import time
 
 import pytest
 
 from autopilot.mavlink.link import mavlink as mv
 from testing.hil_support import START_TIMEOUT_S, spawn, stop
 from testing.mavlink_rig import Vessel
+from testing.mavsdk_support import armable_becomes
 
 mavsdk_asyncio = pytest.importorskip("mavsdk.asyncio", reason="MAVSDK-Python is a test dependency (pyproject [test])")
 from mavsdk.asyncio import ComponentType, Configuration, Mavsdk  # noqa: E402
@@ -22,16 +22,6 @@ from mavsdk.plugins.action import ActionError  # noqa: E402
 pytestmark = pytest.mark.hil
 
 TIMEOUT_S = 10.0
-
-
-async def armable_becomes(telemetry, wanted: bool, timeout_s: float) -> bool:
-    """Polls health() (it returns the current value) until is_armable is `wanted`."""
-    deadline = time.monotonic() + timeout_s
-    while time.monotonic() < deadline:
-        if (await telemetry.health()).is_armable == wanted:
-            return True
-        await asyncio.sleep(0.2)  # the poll interval; the deadline bounds the wait
-    return False
 
 
 def test_is_armable_is_true_exactly_when_arming_would_be_accepted(tmp_path):

@@ -22,6 +22,7 @@ from autopilot.mission.geo import LocalFrame
 from testing.hil_support import START_TIMEOUT_S
 from testing.mavlink_rig import Vessel
 from testing.mavproxy import Mavproxy
+from testing.mavsdk_support import armable_becomes
 
 pytest.importorskip("mavsdk.asyncio", reason="MAVSDK-Python is a test dependency (pyproject [test])")
 from mavsdk.asyncio import ComponentType, Configuration, Mavsdk
@@ -43,16 +44,6 @@ def square(cx: float, cy: float, half_m: float, fence_type) -> Polygon:
     corners = [(cx - half_m, cy - half_m), (cx + half_m, cy - half_m), (cx + half_m, cy + half_m),
                (cx - half_m, cy + half_m)]
     return Polygon(points=[Point(*FRAME.to_global(x, y)) for x, y in corners], fence_type=fence_type)
-
-
-async def armable_becomes(telemetry, wanted: bool, timeout_s: float) -> bool:
-    loop = asyncio.get_running_loop()
-    deadline = loop.time() + timeout_s
-    while loop.time() < deadline:
-        if (await telemetry.health()).is_armable == wanted:
-            return True
-        await asyncio.sleep(0.2)  # the poll interval; the deadline bounds the wait
-    return False
 
 
 def test_a_fence_from_mavsdk_keeps_the_vessel_from_arming_outside_it_and_lets_it_inside(tmp_path):
