@@ -46,8 +46,17 @@ def square(cx: float, cy: float, half_m: float, fence_type) -> Polygon:
     return Polygon(points=[Point(*FRAME.to_global(x, y)) for x, y in corners], fence_type=fence_type)
 
 
-def test_a_fence_from_mavsdk_keeps_the_vessel_from_arming_outside_it_and_lets_it_inside(tmp_path):
-    rig = Vessel(tmp_path, ports=2, extra=["fence.enable=true"])
+@pytest.fixture
+def vessel():
+    """Vessel(...) for the test, closed at its end whatever failed: no process outlives a test."""
+    made: list[Vessel] = []
+    yield lambda *args, **kwargs: made.append(Vessel(*args, **kwargs)) or made[-1]
+    for rig in made:
+        rig.close()
+
+
+def test_a_fence_from_mavsdk_keeps_the_vessel_from_arming_outside_it_and_lets_it_inside(tmp_path, vessel):
+    rig = vessel(tmp_path, ports=2, extra=["fence.enable=true"])
     watcher = rig.client(1)
 
     def said(text: str) -> bool:
@@ -110,11 +119,10 @@ def test_a_fence_from_mavsdk_keeps_the_vessel_from_arming_outside_it_and_lets_it
         assert report["fence_breaches"] == 1 and not report["faults"]  # disarmed: a warning, no fault
     finally:
         watcher.close()
-        rig.close()
 
 
-def test_mavproxy_loads_a_classic_fence_file_enables_it_and_lists_it(tmp_path):
-    rig = Vessel(tmp_path, ports=2, simulator=False)  # the fence needs no sensors to be kept
+def test_mavproxy_loads_a_classic_fence_file_enables_it_and_lists_it(tmp_path, vessel):
+    rig = vessel(tmp_path, ports=2, simulator=False)  # the fence needs no sensors to be kept
     watcher = rig.client(1)
     corners = [(START[0] - 20.0, START[1] - 20.0), (START[0] + 20.0, START[1] - 20.0),
                (START[0] + 20.0, START[1] + 20.0), (START[0] - 20.0, START[1] + 20.0)]
@@ -138,9 +146,7 @@ def test_mavproxy_loads_a_classic_fence_file_enables_it_and_lists_it(tmp_path):
         mavproxy.expect("Requesting 5 fence items")
         mavproxy.expect("Saved 5 fence items")  # (MAVProxy's words for a finished download)
         mavproxy.expect("fence enabled")  # from SYS_STATUS's geofence bits
+        assert rig.stop_daemon()["params_in_use"]["fence.enable"] is True
     finally:
         mavproxy.close()
         watcher.close()
-    report = rig.stop_daemon()
-    rig.close()
-    assert report["params_in_use"]["fence.enable"] is True
