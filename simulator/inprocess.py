@@ -36,8 +36,6 @@ from can.interfaces.virtual import VirtualBus, channels_lock
 
 from autopilot.config import with_values
 from autopilot.mavlink.params import ParamServer
-from autopilot.mission.fence import check_whole_fence
-from autopilot.mission.items import check_whole_mission
 from autopilot.runtime.clock import SimulatedClock
 from autopilot.runtime.daemon import Daemon
 from autopilot.runtime.loop import Task
@@ -130,20 +128,19 @@ class InProcessGround:
     def upload(self, items) -> str | None:
         """A whole mission as a MAVLink upload ends: the upload's checks, stored, then applied
         between ticks; why it was refused, or None."""
-        refusal = check_whole_mission(list(items), self._daemon.limits(), self._daemon.frame.distance_m)
-        if refusal is not None:
-            return refusal[1]
-        self._daemon.mission_store.save(list(items))
-        self.send(NewMission(tuple(items)))
-        return None
+        return self._keep(items, self._daemon.mission_store, NewMission)
 
     def upload_fence(self, items) -> str | None:
         """A whole geofence (MISSION_TYPE_FENCE items) as its upload ends; why it was refused, or None."""
-        refusal = check_whole_fence(list(items), self._daemon.limits(), self._daemon.frame.distance_m)
+        return self._keep(items, self._daemon.fence_store, NewFence)
+
+    def _keep(self, items, store, request) -> str | None:
+        """Through the store's own checks (those an upload makes), onto disk, then to the daemon."""
+        refusal = store.check(list(items), self._daemon.limits(), self._daemon.frame.distance_m)
         if refusal is not None:
             return refusal[1]
-        self._daemon.fence_store.save(list(items))
-        self.send(NewFence(tuple(items)))
+        store.save(list(items))
+        self.send(request(tuple(items)))
         return None
 
     def send(self, request) -> None:
