@@ -1098,10 +1098,11 @@ def to_toml(cfg: Config) -> str:
     """The full effective configuration as TOML that load_config reads back unchanged."""
     lines = ["# Autopilot configuration. Comments: unit; range; meaning."]
     derived = dict(zip(DERIVED_KEYS, derived_identity(cfg.vessel.name, cfg.vessel.number)))
+    params = list(iter_params())  # once: each ParamInfo formats its range text
     for section, cls in _SECTIONS.items():
         lines += ["", f"[{section}]"] + [f"# {ln}".rstrip() for ln in
                                          inspect.cleandoc(cls.__doc__).splitlines()]
-        for p in iter_params():
+        for p in params:
             if not p.key.startswith(section + "."):
                 continue
             name, value = p.key.partition(".")[2], get_value(cfg, p.key)
@@ -1133,11 +1134,12 @@ def params_markdown() -> str:
            "accepted. A float key also accepts an integer; an int key rejects floats and "
            "booleans. Per-thruster lists, and the columns of `thrusters.configuration`, must "
            "have one entry per name in `thrusters.names`."]
+    params = list(iter_params())
     for section, cls in _SECTIONS.items():
         out += ["", f"## [{section}]", "", inspect.cleandoc(cls.__doc__), "",
                 "| Key | Type | Default | Unit | Range | Meaning |",
                 "|---|---|---|---|---|---|"]
-        for p in iter_params():
+        for p in params:
             if p.key.startswith(section + "."):
                 name = _SPECS[p.key].meta["mavlink"]
                 cells = [f"`{p.key}`" + (f" (MAVLink `{name}`)" if name else ""), p.type, f"`{_toml_value(p.default)}`", p.unit, p.range,
