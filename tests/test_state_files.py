@@ -74,7 +74,7 @@ def test_a_state_file_of_the_wrong_shape_does_not_stop_the_start(tmp_path, missi
 
 @pytest.mark.parametrize("items, why", [
     ([item(0), item(1, frame=mi.FRAME_GLOBAL_INT, x=round((63.4389 + 3.42) * 1e7), y=103990000)], "INVALID_PARAM5_X"),
-    ([item(i) for i in range(100_000)], "NO_SPACE"),
+    (lambda: [item(i) for i in range(100_000)], "NO_SPACE"),  # built when it runs, not at collection
     ([item(0), item(1, x="634389000")], "unreadable"),  # a string coordinate
     ([item(0), item(1, param2=-3.0)], "INVALID_PARAM2"),
     ([item(0), item(1, command=mi.DO_JUMP, frame=mi.FRAME_MISSION, param1=7.0, param2=1.0)], "INVALID_PARAM1"),
@@ -82,7 +82,7 @@ def test_a_state_file_of_the_wrong_shape_does_not_stop_the_start(tmp_path, missi
 def test_a_stored_mission_an_upload_would_refuse_is_set_aside_and_said(tmp_path, items, why):
     state = tmp_path / "state"
     state.mkdir()
-    (state / "mission.json").write_text(stored(items))
+    (state / "mission.json").write_text(stored(items() if callable(items) else items))
     with Started(tmp_path, state) as s:
         said = [t for t in s.gcs.statustexts if t.startswith("Stored mission")]
         said = said[0] if said else s.gcs.recv({"STATUSTEXT"}, TIMEOUT_S, lambda m: m.text.startswith("Stored mission")).text

@@ -8,7 +8,7 @@ never sailed to. Pure: no I/O, no clocks.
 from __future__ import annotations
 
 import math
-from dataclasses import asdict, dataclass, replace
+from dataclasses import dataclass, fields, replace
 
 # MAV_CMD
 NAV_WAYPOINT, NAV_LOITER_UNLIM, NAV_LOITER_TURNS, NAV_LOITER_TIME, NAV_RETURN_TO_LAUNCH = 16, 17, 18, 19, 20
@@ -88,7 +88,8 @@ class MissionItem:
         return replace(self, seq=seq)
 
     def to_dict(self) -> dict:
-        return asdict(self)
+        # Every field is a number: asdict's deep copy is not needed, and costs 10x.
+        return {f.name: getattr(self, f.name) for f in fields(self)}
 
     @classmethod
     def from_dict(cls, d: dict) -> "MissionItem":
