@@ -44,10 +44,19 @@ def main(argv: list[str]) -> int:
     if job == "demo":
         command = [str(BIN / "autopilot"), *(rest or DEMO)]
     else:
-        # Both cores (pytest-xdist): most of the suite waits on processes and sockets, so two
-        # workers take it from about 14 to 9 minutes here. `-n 0` (or any -n) overrides.
+        # Both cores (pytest-xdist): most of the suite waits on processes and sockets. `-n 0`
+        # (or any -n) overrides. loadgroup keeps a module's tests on one worker where they share
+        # a module-scoped fixture (tests/conftest.py marks them), so it is built once.
         workers = [] if any(a == "-n" or a.startswith(("-n", "--numprocesses")) for a in rest) else ["-n", "2"]
-        command = [str(BIN / "python"), "-m", "pytest", *workers, *rest]
+        # The order is tests/conftest.py's (longest tiers first), not xdist's largest group first.
+        dist = [] if any(a.startswith("--dist") for a in rest) else ["--dist", "loadgroup", "--no-loadscope-reorder"]
+        command = [str(BIN / "python"), "-m", "pytest", *workers, *dist, *rest]
+        # The suite starts hundreds of Python processes (daemons, simulators, ground stations);
+        # with PYTHONDONTWRITEBYTECODE each compiled every source again, and pytest re-rewrote
+        # every test module in each worker. The byte code goes into .venv, not the tree.
+        env = {k: v for k, v in os.environ.items() if k != "PYTHONDONTWRITEBYTECODE"}
+        env["PYTHONPYCACHEPREFIX"] = str(VENV / "pycache")
+        return subprocess.run(command, cwd=ROOT, env=env).returncode
     return subprocess.run(command, cwd=ROOT).returncode
 
 

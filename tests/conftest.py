@@ -13,11 +13,27 @@ settings.register_profile("shared-machine", deadline=None)
 settings.load_profile("shared-machine")
 
 TIERS = ("hil", "scenario", "vm")
+# The order the tiers are handed to the two workers: the longest first, so that the many short
+# unit tests fill the end of the run instead of one worker waiting on the other's last long test.
+FIRST_TO_LAST = ("vm", "scenario", "hil", "unit")
 
 
+@pytest.hookimpl(tryfirst=True)  # before xdist reads the groups
 def pytest_collection_modifyitems(items):
     for item in items:
         if item.path.parent.name == "vm":  # tests/vm/: run inside the VM by test_socketcan_vm
             item.add_marker(pytest.mark.vm)
         if not any(item.get_closest_marker(tier) for tier in TIERS):
             item.add_marker(pytest.mark.unit)
+        if not item.get_closest_marker("unit") and _shares_a_module_fixture(item):
+            # One worker for the module's tests (dev.py runs xdist's loadgroup): a module-scoped
+            # fixture split over two workers is built twice, and outside the unit tier these are
+            # costly (the experiments behind the docs' claims, the VM, a daemon and simulator).
+            item.add_marker(pytest.mark.xdist_group(item.nodeid.partition("::")[0]))
+    items.sort(key=lambda item: next(i for i, tier in enumerate(FIRST_TO_LAST) if item.get_closest_marker(tier)))
+
+
+def _shares_a_module_fixture(item) -> bool:
+    module = item.nodeid.partition("::")[0]
+    return any(d.scope in ("module", "package", "session") and d.baseid == module
+               for defs in item._fixtureinfo.name2fixturedefs.values() for d in defs)

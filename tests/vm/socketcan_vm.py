@@ -511,6 +511,10 @@ def guest_env(extra: dict[str, str] | None = None) -> dict[str, str]:
     env = {"PATH": "/usr/local/sbin:/usr/local/bin:/usr/sbin:/usr/bin:/sbin:/bin", "HOME": "/root",
            "LANG": "C.UTF-8", "TERM": "dumb", "COLUMNS": "200", "TMPDIR": "/tmp", "PYTHONUNBUFFERED": "1",
            "AUTOPILOT_IN_VM": "1"}
+    if os.environ.get("PYTHONPYCACHEPREFIX"):
+        # The host's byte code (dev.py keeps it in .venv), read through the mount: under emulation
+        # compiling the sources and rewriting the tests again would cost the guest tens of seconds.
+        env["PYTHONPYCACHEPREFIX"] = os.environ["PYTHONPYCACHEPREFIX"]
     env.update(extra or {})
     return env
 
