@@ -178,32 +178,40 @@ def test_input_uncertainty_widens_the_prediction_and_bad_values_are_refused():
     assert unsure.state(2.0).nu is not None
 
 
-@pytest.mark.scenario
-@pytest.mark.parametrize("uncertainty, within_target", [(0.3, True), (0.0, False)])
-def test_the_input_uncertainty_is_what_keeps_weak_thrusters_on_the_path(uncertainty, within_target):
-    """Thrust x0.5 against the paper's K_T (the thrusters give a third of what the map says):
-    with the input's uncertainty the estimator leans on the fixes and the vessel keeps within
-    10 cm of the path; without it (governor and back-calculation still on) it does not."""
+@pytest.fixture(scope="module")
+def weak_circle():
+    """The realistic circle's summary under robust and the given overrides, each run once: the
+    default input uncertainty (0.3) at thrust x0.5 is both tests' case."""
+    from functools import cache
+
     from autopilot.offline.experiments.runner import run_closed_loop
     from autopilot.offline.experiments.scenarios import EXPERIMENTS
 
-    cfg = load_config(REALISTIC, overrides=["controller.type=robust", "plant.thrust_scale=0.5",
-                                            f"robust.thrust_uncertainty={uncertainty}"])
-    setup = EXPERIMENTS["circle"].build(None, None)
-    summary = run_closed_loop(cfg, setup.guidance, setup.eta0, setup.duration_s).summary
-    assert (summary["path_error_mean_m"] <= 0.10) is within_target
+    @cache
+    def summary(*overrides: str) -> dict:
+        cfg = load_config(REALISTIC, overrides=["controller.type=robust", *overrides])
+        setup = EXPERIMENTS["circle"].build(None, None)
+        return run_closed_loop(cfg, setup.guidance, setup.eta0, setup.duration_s).summary
+
+    return summary
+
+
+@pytest.mark.scenario
+@pytest.mark.parametrize("uncertainty, within_target", [(0.3, True), (0.0, False)])
+def test_the_input_uncertainty_is_what_keeps_weak_thrusters_on_the_path(weak_circle, uncertainty, within_target):
+    """Thrust x0.5 against the paper's K_T (the thrusters give a third of what the map says):
+    with the input's uncertainty the estimator leans on the fixes and the vessel keeps within
+    10 cm of the path; without it (governor and back-calculation still on) it does not."""
+    assert load_config(REALISTIC).robust.thrust_uncertainty == 0.3  # the default: the next test's run
+    overrides = ("plant.thrust_scale=0.5",) + (() if uncertainty == 0.3 else (f"robust.thrust_uncertainty={uncertainty}",))
+    assert (weak_circle(*overrides)["path_error_mean_m"] <= 0.10) is within_target
 
 
 @pytest.mark.parametrize("departures", [("plant.thrust_scale=0.5",),
                                         ("plant.thrust_scale=0.7", "plant.reverse_ratio=0.3")])
 @pytest.mark.scenario
-def test_issue_16_targets_beyond_capacity_keep_within_10_cm_of_the_path(departures):
-    from autopilot.offline.experiments.runner import run_closed_loop
-    from autopilot.offline.experiments.scenarios import EXPERIMENTS
-
-    cfg = load_config(REALISTIC, overrides=["controller.type=robust", *departures])
-    setup = EXPERIMENTS["circle"].build(None, None)
-    summary = run_closed_loop(cfg, setup.guidance, setup.eta0, setup.duration_s).summary
+def test_issue_16_targets_beyond_capacity_keep_within_10_cm_of_the_path(weak_circle, departures):
+    summary = weak_circle(*departures)
     assert not summary["diverged"] and summary["estimator_rejected_samples"] == 0
     assert summary["path_error_mean_m"] <= 0.10
     assert summary["beyond_capacity_fraction"] > 0.0 and summary["governor_active_fraction"] > 0.0
