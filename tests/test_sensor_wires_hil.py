@@ -19,6 +19,9 @@ pytestmark = pytest.mark.hil
 
 # The simulator's fixes claim HDOP 0.6; this UERE makes that the 1 cm the Zenoh path assumes.
 UERE = "gnss.uere_m=0.0167"
+# Tracking is judged from 5 s (settled) to END_S after the circle starts: 700 fixes through the
+# wire at 100 Hz, and seven wires of real time in the suite.
+END_S = 12.0
 
 
 def _cases(tmp_path):
@@ -56,18 +59,18 @@ def test_the_circle_over_a_sensor_wire(tmp_path, case):
         start = bench.wait_active()
         t0 = start["guidance_t0_s"]
         guidance = Arc.circle(radius_m=10.0, speed_mps=0.2)
-        assert bench.truth.wait_for(lambda s: s["t_s"] >= t0 + 20.0, 60.0) is not None, bench.logs()
+        assert bench.truth.wait_for(lambda s: s["t_s"] >= t0 + END_S, 60.0) is not None, bench.logs()
         errors = [math.hypot(s["eta"][0] - guidance.reference(s["t_s"] - t0).eta_d[0],
                              s["eta"][1] - guidance.reference(s["t_s"] - t0).eta_d[1])
-                  for s in bench.truth.samples if t0 + 5.0 <= s["t_s"] <= t0 + 20.0]
+                  for s in bench.truth.samples if t0 + 5.0 <= s["t_s"] <= t0 + END_S]
         assert errors and max(errors) < 1.0 and sum(errors) / len(errors) < 0.3  # as over Zenoh
         # The daemon's heading against the truth at the nearest instant: a sign or offset wrong on
         # the wire (a compass mounted 12 degrees off: 0.21 rad) would show here.
-        truth = [(s["t_s"], s["eta"][2]) for s in bench.truth.samples if t0 + 5.0 <= s["t_s"] <= t0 + 20.0]
+        truth = [(s["t_s"], s["eta"][2]) for s in bench.truth.samples if t0 + 5.0 <= s["t_s"] <= t0 + END_S]
         heading_errors = sorted(abs(math.remainder(seen["eta"][2] - min(truth, key=lambda p: abs(p[0] - seen["t_s"]))[1],
                                                    2 * math.pi))
                                 for seen in bench.telemetry.samples
-                                if seen["eta"] is not None and t0 + 5.0 <= seen["t_s"] <= t0 + 20.0)
+                                if seen["eta"] is not None and t0 + 5.0 <= seen["t_s"] <= t0 + END_S)
         assert heading_errors and heading_errors[len(heading_errors) // 2] < 0.02, heading_errors[-5:]
         seen = bench.telemetry.samples[-1]
         wire = seen["sensor_wire"]
