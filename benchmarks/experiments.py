@@ -21,11 +21,11 @@ from autopilot.offline.experiments.runner import run_closed_loop
 from autopilot.offline.experiments.scenarios import EXPERIMENTS
 from benchmarks.common import Context, Figure
 
-CIRCLE = {"full": (400.0, 3), "quick": (400.0, 1), "smoke": (20.0, 1)}       # (simulated s, repeats)
-RIVER_S = {"full": None, "quick": 640.0, "smoke": 60.0}                    # None: the whole voyage
+CIRCLE = {"full": (400.0, 3), "quick": (400.0, 1), "smoke": (10.0, 1)}       # (simulated s, repeats)
+RIVER_S = {"full": None, "quick": 640.0, "smoke": 20.0}                    # None: the whole voyage
 NEURONS = (50, 100, 300, 1000, 2000)
-NEURON_RUN_S = {"full": 100.0, "quick": 40.0, "smoke": 5.0}
-DURATIONS_S = {"full": (100.0, 200.0, 400.0, 800.0), "quick": (50.0, 100.0, 200.0), "smoke": (5.0, 10.0)}
+NEURON_RUN_S = {"full": 100.0, "quick": 40.0, "smoke": 2.0}
+DURATIONS_S = {"full": (100.0, 200.0, 400.0, 800.0), "quick": (50.0, 100.0, 200.0), "smoke": (2.0, 4.0)}
 
 
 def _run(name: str, duration_s: float | None, overrides=(), controller: str = "adaptive"):
