@@ -280,8 +280,11 @@ def _soak(args) -> int:
                            args.mean_gap_s, on_part=part, done=done)
     counts = result["invariant_violation_counts"]
     seeds = f"seed {args.seed}" if args.parts == 1 else f"seeds {args.seed}-{args.seed + args.parts - 1}"
-    print(f"soak: {result['simulated_days']:g} simulated days ({seeds}) in {result['wall_s']:.0f} s "
-          f"({result['tick_us']:.0f} us a tick, {result['wall_s_per_simulated_day'] / 60:.1f} min a day); "
+    per_day_s = result["wall_s_per_simulated_day"]
+    ran = "all resumed" if per_day_s is None else f"{per_day_s / 60:.1f} min a day"
+    resumed = f", {len(result['parts_resumed'])} parts resumed" if result.get("parts_resumed") else ""
+    print(f"soak: {result['simulated_days']:g} simulated days ({seeds}) in {result['wall_s']:.0f} s{resumed} "
+          f"({result['tick_us']:.0f} us a tick, {ran}); "
           f"faults {result['faults_injected']}; violations {sum(counts.values())} {counts}")
     if args.json:
         write_json(args.json, result)

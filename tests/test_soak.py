@@ -136,3 +136,18 @@ def test_the_code_digest_follows_every_source_file_and_nothing_else(tmp_path):
     (package / "sub" / "b.py").rename(package / "b.py")  # the same bytes elsewhere is other code
     assert soak.code_digest([package]) != before
     assert len(soak.code_digest()) == 16 and soak.code_digest() == soak.code_digest()
+
+
+def test_a_resumed_runs_time_a_day_counts_only_the_parts_it_ran():
+    def result(seed):
+        return {"seed": seed, "ticks": 100, "simulated_s": 0.25 * soak.DAY_S, "cpu_s": 600.0, "armed_fraction": 1.0,
+                "faults_injected": {"restart": 1}, "mission_items_reached": 2,
+                "invariant_violation_counts": dict.fromkeys(soak.INVARIANTS, 0),
+                "invariant_violations": {name: [] for name in soak.INVARIANTS}}
+
+    parts = [result(s) for s in range(4)]
+    assert soak.merge(parts, 1200.0)["wall_s_per_simulated_day"] == pytest.approx(1200.0)
+    # Three parts resumed, one run in 600 s: a day costs 2400 s, not 600.
+    resumed = soak.merge(parts, 600.0, ran_s=0.25 * soak.DAY_S)
+    assert resumed["simulated_days"] == 1.0 and resumed["wall_s_per_simulated_day"] == pytest.approx(2400.0)
+    assert soak.merge(parts, 1.0, ran_s=0.0)["wall_s_per_simulated_day"] is None  # all resumed: no rate

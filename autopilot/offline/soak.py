@@ -401,7 +401,8 @@ def run_split(config_path, overrides, days: float, seed: int, parts: int, jobs: 
             results.append(future.result())
             if on_part is not None:
                 on_part(results[-1])
-    merged = merge(sorted(results, key=lambda r: r["seed"]), time.perf_counter() - wall0)
+    merged = merge(sorted(results, key=lambda r: r["seed"]), time.perf_counter() - wall0,
+                   ran_s=len(todo) * days / parts * DAY_S)
     merged["parts_resumed"] = sorted(s for s in done if seed <= s < seed + parts)
     return merged
 
@@ -438,10 +439,13 @@ def parts_done(out: Path, days: float, seed: int, parts: int, mean_gap_s: float 
     return done
 
 
-def merge(results: list[dict], wall_s: float) -> dict:
-    """Several runs' results as one: counts summed, violations kept with their seeds."""
+def merge(results: list[dict], wall_s: float, ran_s: float | None = None) -> dict:
+    """Several runs' results as one: counts summed, violations kept with their seeds. wall_s ran
+    ran_s simulated seconds of them (all, by default): a resumed run's wall time covers only the
+    parts it ran, and dividing it by the whole week once made a day look five times cheaper."""
     ticks = sum(r["ticks"] for r in results)
     simulated_s = sum(r["simulated_s"] for r in results)
+    ran_s = simulated_s if ran_s is None else ran_s
     cpu_s = sum(r["cpu_s"] for r in results)
     faults, counts = Counter(), Counter()
     violations: dict[str, list] = {name: [] for name in INVARIANTS}
@@ -459,6 +463,6 @@ def merge(results: list[dict], wall_s: float) -> dict:
         "armed_fraction": sum(r["armed_fraction"] * r["ticks"] for r in results) / max(1, ticks),
         "mission_items_reached": sum(r["mission_items_reached"] for r in results),
         "wall_s": wall_s, "cpu_s": cpu_s, "tick_us": cpu_s / max(1, ticks) * 1e6,
-        "wall_s_per_simulated_day": wall_s / simulated_s * DAY_S if simulated_s else math.nan,
+        "wall_s_per_simulated_day": wall_s / ran_s * DAY_S if ran_s else None,
         "parts": results,
     }
