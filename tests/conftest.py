@@ -13,9 +13,12 @@ settings.register_profile("shared-machine", deadline=None)
 settings.load_profile("shared-machine")
 
 TIERS = ("hil", "scenario", "vm")
-# The order the tiers are handed to the two workers: the longest first, so that the many short
-# unit tests fill the end of the run instead of one worker waiting on the other's last long test.
-FIRST_TO_LAST = ("vm", "scenario", "hil", "unit")
+# The order the tiers are handed to the two workers. The VM first, beside the HIL tests (real
+# time, light on CPU): beside the CPU-bound experiments the emulated guest's daemon and simulator
+# missed their deadlines and its HIL tests failed (the docs' claims run two processes of their
+# own). Then the long experiments, and the many short unit tests fill the end of the run instead
+# of one worker waiting on the other's last long test.
+FIRST_TO_LAST = ("vm", "hil", "scenario", "unit")
 
 
 @pytest.hookimpl(tryfirst=True)  # before xdist reads the groups
