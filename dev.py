@@ -48,7 +48,7 @@ def main(argv: list[str]) -> int:
         # (or any -n) overrides. loadgroup keeps a module's tests on one worker where they share
         # a module-scoped fixture (tests/conftest.py marks them), so it is built once.
         workers = [] if any(a == "-n" or a.startswith(("-n", "--numprocesses")) for a in rest) else ["-n", "2"]
-        # The order is tests/conftest.py's (longest tiers first), not xdist's largest group first.
+        # The order is tests/conftest.py's (VM, HIL, experiments, unit), not xdist's largest group first.
         dist = [] if any(a.startswith("--dist") for a in rest) else ["--dist", "loadgroup", "--no-loadscope-reorder"]
         command = [str(BIN / "python"), "-m", "pytest", *workers, *dist, *rest]
         # The suite starts hundreds of Python processes (daemons, simulators, ground stations);
