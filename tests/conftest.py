@@ -1,7 +1,7 @@
 """Test tiers. `hil` starts processes (daemon, simulator, ground stations), `scenario` runs long
 experiments in-process, `vm` boots the SocketCAN VM; every other test is `unit`, marked here so
-that `python3 dev.py test -m unit` runs the fast tier (under a minute) and a test needs no mark
-to belong to it."""
+that `python3 dev.py test -m unit` runs the fast tier and a test needs no mark to belong to it.
+How dev.py distributes them over the two workers: docs/testing.md."""
 from __future__ import annotations
 
 import pytest
