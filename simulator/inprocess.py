@@ -136,10 +136,11 @@ class InProcessGround:
 
     def _keep(self, items, store, request) -> str | None:
         """Through the store's own checks (those an upload makes), onto disk, then to the daemon."""
-        refusal = store.check(list(items), self._daemon.limits(), self._daemon.frame.distance_m)
+        items = list(items)  # once: an iterator would reach the store and the daemon empty
+        refusal = store.check(items, self._daemon.limits(), self._daemon.frame.distance_m)
         if refusal is not None:
             return refusal[1]
-        store.save(list(items))
+        store.save(items)
         self.send(request(tuple(items)))
         return None
 
