@@ -41,6 +41,7 @@ def main(argv: list[str]) -> int:
         return 2
     ensure_venv()
     job, rest = argv[0], argv[1:]
+    env = None  # this environment
     if job == "demo":
         command = [str(BIN / "autopilot"), *(rest or DEMO)]
     else:
@@ -56,8 +57,7 @@ def main(argv: list[str]) -> int:
         # every test module in each worker. The byte code goes into .venv, not the tree.
         env = {k: v for k, v in os.environ.items() if k != "PYTHONDONTWRITEBYTECODE"}
         env["PYTHONPYCACHEPREFIX"] = str(VENV / "pycache")
-        return subprocess.run(command, cwd=ROOT, env=env).returncode
-    return subprocess.run(command, cwd=ROOT).returncode
+    return subprocess.run(command, cwd=ROOT, env=env).returncode
 
 
 if __name__ == "__main__":

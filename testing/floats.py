@@ -13,23 +13,15 @@ import struct
 from hypothesis import strategies as st
 
 _SPECIALS = (0.0, -0.0, 1.0, -1.0, 0.5, math.inf, -math.inf, math.nan)
+_FORMAT = {16: "<e", 32: "<f"}
+_LARGEST = {16: 65504.0, 32: 3.4028234663852886e38}
 
 
-def _from_bits(width: int):
-    fmt, bits = {16: ("<e", 16), 32: ("<f", 32)}[width]
-    largest = struct.unpack(fmt, struct.pack(fmt, {16: 65504.0, 32: 3.4028234663852886e38}[width]))[0]
-    specials = st.sampled_from(_SPECIALS + (largest, -largest))
-    patterns = st.integers(0, 2**bits - 1).map(lambda b: struct.unpack(fmt, b.to_bytes(bits // 8, "little"))[0])
-    return specials | patterns
-
-
-def float16s(allow_infinity: bool = True):
-    """Every float16, NaN included; without infinities if asked (dronecan saturates them)."""
-    s = _from_bits(16)
-    return s if allow_infinity else s.filter(lambda v: not math.isinf(v))
-
-
-def float32s(allow_infinity: bool = True):
-    """Every float32, NaN included; without infinities if asked."""
-    s = _from_bits(32)
-    return s if allow_infinity else s.filter(lambda v: not math.isinf(v))
+def wire_floats(width: int, *, allow_infinity: bool = True):
+    """Every float of `width` bits (16 or 32), NaN included; without infinities if asked
+    (dronecan saturates them)."""
+    fmt = _FORMAT[width]
+    specials = st.sampled_from(_SPECIALS + (_LARGEST[width], -_LARGEST[width]))
+    patterns = st.integers(0, 2**width - 1).map(lambda b: struct.unpack(fmt, b.to_bytes(width // 8, "little"))[0])
+    floats = specials | patterns
+    return floats if allow_infinity else floats.filter(lambda v: not math.isinf(v))

@@ -28,15 +28,16 @@ def pytest_collection_modifyitems(items):
             item.add_marker(pytest.mark.vm)
         if not any(item.get_closest_marker(tier) for tier in TIERS):
             item.add_marker(pytest.mark.unit)
-        if not item.get_closest_marker("unit") and _shares_a_module_fixture(item):
+        module = item.nodeid.partition("::")[0]
+        if not item.get_closest_marker("unit") and _uses_a_fixture_of(module, item):
             # One worker for the module's tests (dev.py runs xdist's loadgroup): a module-scoped
             # fixture split over two workers is built twice, and outside the unit tier these are
             # costly (the experiments behind the docs' claims, the VM, a daemon and simulator).
-            item.add_marker(pytest.mark.xdist_group(item.nodeid.partition("::")[0]))
+            item.add_marker(pytest.mark.xdist_group(module))
     items.sort(key=lambda item: next(i for i, tier in enumerate(FIRST_TO_LAST) if item.get_closest_marker(tier)))
 
 
-def _shares_a_module_fixture(item) -> bool:
-    module = item.nodeid.partition("::")[0]
+def _uses_a_fixture_of(module: str, item) -> bool:
+    """Whether item uses a fixture the module defines that outlives one test."""
     return any(d.scope in ("module", "package", "session") and d.baseid == module
                for defs in item._fixtureinfo.name2fixturedefs.values() for d in defs)

@@ -10,9 +10,9 @@ from hypothesis import given, settings, strategies as st
 from drivers import can_checks
 from drivers.can_checks import bad_field
 from drivers.dronecan_codec import BatteryInfo, EscStatus, NodeStatus, RawCommand
-from testing.floats import float16s, float32s
+from testing.floats import wire_floats
 
-f16 = float16s()  # every float16, NaN and inf included
+f16 = wire_floats(16)  # every float16, NaN and inf included
 esc_statuses = st.builds(EscStatus, st.integers(0, 2**32 - 1), f16, f16, f16, st.integers(-(2**17), 2**17 - 1),
                          st.integers(0, 127), st.integers(0, 31))
 battery_infos = st.builds(BatteryInfo, *[f16] * 7, st.integers(0, 2**11 - 1), *[st.integers(0, 127)] * 3,
@@ -53,7 +53,7 @@ def test_other_messages_are_not_judged_here():
 # ---------------------------------------------------------------- GNSS, compass, AHRS
 from drivers.dronecan_codec import AhrsSolution, EcefPositionVelocity, Fix2, MagneticFieldStrength2  # noqa: E402
 
-f32 = float32s()
+f32 = wire_floats(32)
 layouts6 = st.sampled_from([0, 1, 2, 6, 21, 36]).flatmap(lambda n: st.lists(f16, min_size=n, max_size=n).map(tuple))
 fix2s = st.builds(Fix2, st.integers(-(2**36), 2**36 - 1), st.integers(-(2**36), 2**36 - 1), st.integers(0, 3),
                   st.integers(0, 15), st.integers(0, 63), st.integers(0, 63), ned_velocity_mps=st.tuples(f32, f32, f32),

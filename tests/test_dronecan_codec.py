@@ -21,7 +21,7 @@ from drivers.dronecan_codec import (
     MagneticFieldStrength2, NodeStatus, RawCommand, TransferReassembler, crc16_ccitt, encode_frames, raw_to_rps,
     rps_to_raw, transfer_crc,
 )
-from testing.floats import float16s, float32s
+from testing.floats import wire_floats
 
 try:
     import dronecan
@@ -148,8 +148,8 @@ def counts(r: TransferReassembler) -> dict[str, int]:
     return {k: v for k, v in r.counters.items() if v}
 
 
-f16 = float16s()                                 # every float16, incl. NaN and +-inf
-f16_finite = float16s(allow_infinity=False)      # dronecan saturates inf to 65504
+f16 = wire_floats(16)                               # every float16, incl. NaN and +-inf
+f16_finite = wire_floats(16, allow_infinity=False)      # dronecan saturates inf to 65504
 raw_cmds = st.builds(RawCommand, st.lists(st.integers(-8192, 8191), max_size=20).map(tuple))
 node_statuses = st.builds(NodeStatus, st.integers(0, 2**32 - 1), st.integers(0, 3), st.integers(0, 7),
                           st.integers(0, 7), st.integers(0, 0xFFFF))
@@ -165,7 +165,7 @@ def battery_infos(floats):
                      st.integers(0, 255), st.integers(0, 2**32 - 1), st.binary(max_size=31))
 
 
-f32 = float32s(allow_infinity=False)   # dronecan saturates float32 inf too
+f32 = wire_floats(32, allow_infinity=False)   # dronecan saturates float32 inf too
 uint56 = st.integers(0, 2**56 - 1)
 
 
