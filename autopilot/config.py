@@ -337,6 +337,11 @@ class CanConfig:
     bitrate_bps: int = param(1_000_000, "bit/s", "CAN bit rate (set on the interface with ip link; "
                              "used for bus-load figures)", gt=0)
     node_id: int = param(10, "", "the autopilot's DroneCAN node id", ge=1, le=127)
+    rx_buffer_bytes: int = param(4 << 20, "B", "SocketCAN receive buffer: frames that arrive while the "
+                                 "process is stalled wait here instead of being dropped (the kernel's "
+                                 "default, about 200 kB, holds a few hundred frames). Set with "
+                                 "SO_RCVBUFFORCE when privileged, else capped at net.core.rmem_max",
+                                 ge=16384, le=100_000_000)
     zenoh_endpoint: str = param("tcp/127.0.0.1:7448", "", "zenoh CAN transport: the daemon "
                                 "listens here; simulated ESCs and bus monitors connect")
 

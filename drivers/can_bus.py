@@ -7,7 +7,11 @@
 """
 from __future__ import annotations
 
+import socket
+
 import can
+
+SO_RCVBUFFORCE = getattr(socket, "SO_RCVBUFFORCE", 33)  # Linux's value; Python 3.11 does not name it
 
 ROLES = ("autopilot", "simulator")
 
@@ -27,7 +31,22 @@ def open_bus(can_cfg, role: str) -> can.BusABC:
     if can_cfg.interface == "virtual":
         return can.Bus(interface="virtual", channel=can_cfg.channel, receive_own_messages=False)
     try:
-        return can.Bus(interface="socketcan", channel=can_cfg.channel)
+        bus = can.Bus(interface="socketcan", channel=can_cfg.channel)
     except OSError as exc:  # no such interface, or no SocketCAN in this kernel: say which bus
         raise OSError(exc.errno, f"can: cannot open SocketCAN channel {can_cfg.channel!r} "
                                  f"(can.interface = socketcan): {exc.strerror or exc}") from exc
+    enlarge_receive_buffer(bus.socket, can_cfg.rx_buffer_bytes)
+    return bus
+
+
+def enlarge_receive_buffer(sock: socket.socket, size_bytes: int) -> int:
+    """Ask for size_bytes of receive buffer; returns what the kernel granted (it doubles the request
+    for its bookkeeping). A full buffer drops every frame that arrives, and one lost frame spoils a
+    whole multi-frame transfer (a GNSS Fix2 is a dozen): a stall of the process longer than the
+    kernel's default buffer lasts must delay frames, not lose them. Only root may exceed
+    net.core.rmem_max (SO_RCVBUFFORCE); anyone else gets at most that."""
+    try:
+        sock.setsockopt(socket.SOL_SOCKET, SO_RCVBUFFORCE, size_bytes)
+    except OSError:  # EPERM without CAP_NET_ADMIN
+        sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, size_bytes)
+    return sock.getsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF)

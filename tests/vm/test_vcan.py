@@ -25,7 +25,7 @@ import pytest
 
 from autopilot.config import load_config
 from autopilot.runtime.clock import MonotonicClock
-from drivers.can_bus import open_bus
+from drivers.can_bus import enlarge_receive_buffer, open_bus
 from drivers.dronecan_codec import DATA_TYPE_IDS, EscStatus, NodeStatus, RawCommand, TransferReassembler, rps_to_raw
 from drivers.sensor_link import key
 from drivers.thruster_driver import ACTIVE, ThrusterDriver
@@ -56,10 +56,7 @@ class RawCanMonitor:
 
     def __init__(self, channel: str = CHANNEL):
         self.sock = socket.socket(socket.AF_CAN, socket.SOCK_RAW, socket.CAN_RAW)
-        try:
-            self.sock.setsockopt(socket.SOL_SOCKET, getattr(socket, "SO_RCVBUFFORCE", 33), 4 << 20)
-        except OSError:
-            self.sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, 4 << 20)
+        enlarge_receive_buffer(self.sock, 4 << 20)
         self.sock.bind((channel,))
         self.sock.settimeout(0.05)
         self.frames: list[tuple[float, int, bytes]] = []  # (monotonic time, can_id with flags, data)
@@ -181,6 +178,8 @@ def test_the_driver_sends_dronecan_rawcommand_through_socketcan(monitor):
                             esc_node_ids=cfg.esc.node_ids)
     try:
         assert type(bus).__name__ == "SocketcanBus", type(bus)
+        # The guest runs as root: the whole buffer asked for, which the kernel doubles.
+        assert bus.socket.getsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF) == 2 * cfg.can.rx_buffer_bytes
         assert cfg.esc.indices == (0, 1, 2, 3) and cfg.esc.full_scale_rps == 100.0 and cfg.can.node_id == 10
         commands = [(12.5, -30.0, 55.0, -99.0), (0.0, 0.0, 0.0, 0.0), (100.0, -100.0, 0.5, -0.5),
                     (250.0, -1e9, 0.01, 7.0)]
