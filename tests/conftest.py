@@ -13,12 +13,14 @@ settings.register_profile("shared-machine", deadline=None)
 settings.load_profile("shared-machine")
 
 TIERS = ("hil", "scenario", "vm")
-# The order the tiers are handed to the two workers. The VM first, beside the HIL tests (real
-# time, light on CPU): beside the CPU-bound experiments the emulated guest's daemon and simulator
-# missed their deadlines and its HIL tests failed (the docs' claims run two processes of their
-# own). Then the long experiments, and the many short unit tests fill the end of the run instead
-# of one worker waiting on the other's last long test.
-FIRST_TO_LAST = ("vm", "hil", "scenario", "unit")
+# The order the tiers are handed to the two workers. The VM first, beside the unit tests: one
+# process, and nothing in real time. Beside anything more the emulated guest's daemon and
+# simulator stall: beside the experiments (the docs' claims run two processes of their own) and,
+# in CI, beside the HIL tests' daemons and simulators, its sensors went stale and its CAN frames
+# were lost. Then the HIL tests, and the long experiments last, the longest first
+# (SLOWEST_FIRST, as measured in docs/testing.md), so that no worker waits long on the other.
+FIRST_TO_LAST = ("vm", "unit", "hil", "scenario")
+SLOWEST_FIRST = ("tests/test_robust_controller.py", "tests/test_soak.py", "tests/test_paper_claims.py")
 
 
 @pytest.hookimpl(tryfirst=True)  # before xdist reads the groups
@@ -34,7 +36,14 @@ def pytest_collection_modifyitems(items):
             # fixture split over two workers is built twice, and outside the unit tier these are
             # costly (the experiments behind the docs' claims, the VM, a daemon and simulator).
             item.add_marker(pytest.mark.xdist_group(module))
-    items.sort(key=lambda item: next(i for i, tier in enumerate(FIRST_TO_LAST) if item.get_closest_marker(tier)))
+    items.sort(key=_place)
+
+
+def _place(item) -> tuple[int, int]:
+    tier = next(i for i, tier in enumerate(FIRST_TO_LAST) if item.get_closest_marker(tier))
+    module = item.nodeid.partition("::")[0]
+    slow = module in SLOWEST_FIRST and item.get_closest_marker("scenario")
+    return tier, SLOWEST_FIRST.index(module) if slow else len(SLOWEST_FIRST)
 
 
 def _uses_a_fixture_of(module: str, item) -> bool:
