@@ -371,7 +371,9 @@ def _derivative_from_the_model(plant: Plant, psi, u, v, r):
     rb = model.coriolis_rigid_body_force(u, v, r)
     ca = model.coriolis_added_mass_force(u_r, v_r, r)
     dm = model.damping_force(u_r, v_r, r)
-    tx, ty, tn = plant.thrusters.force_xyn(u_r, v_r, r)
+    tx = ty = tn = 0.0  # T f from each thruster's thrust, summed in column order
+    for f, (cx, cy, cn) in zip(plant.thrusters.thrust_n(u_r, v_r, r), plant.thrusters.columns):
+        tx, ty, tn = tx + cx * f, ty + cy * f, tn + cn * f
     added = model.added_mass()
     ma = (added[0, 0] * r * v_c, added[1, 1] * (-r * u_c), added[2, 1] * (-r * u_c))
     fx = tx + c * plant.force_x_n + s * plant.force_y_n - rb[0] - ca[0] - dm[0] + ma[0]
