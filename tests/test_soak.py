@@ -10,6 +10,7 @@ import pytest
 
 from autopilot.config import load_config
 from autopilot.offline import soak
+from autopilot.runtime.commander import FenceFailsafe
 from autopilot.runtime.daemon import Daemon
 
 
@@ -39,6 +40,46 @@ def test_the_checks_catch_a_daemon_that_keeps_its_thrust_through_a_sensor_fault(
     assert counts["thrust_without_estimate"] > 0 and counts["thrust_in_sensor_fault"] > 0
     first = result["invariant_violations"]["thrust_in_sensor_fault"][0]
     assert first["seed"] == 5 and 130.5 < first["t_s"] < 131.0  # stale 0.5 s after the last fix
+
+
+def _one_fence_fault(monkeypatch, tmp_path, seed: int = 5) -> soak.Soak:
+    """A soak whose only fault is a fence breach from 20 s into its run (after the minute to settle)
+    for 30 s."""
+    monkeypatch.setattr(soak, "schedule", lambda rng, start_s, end_s, gap_s: [(start_s + 20.0, "fence_breach", 30.0)])
+    return soak.Soak(load_config(), seed=seed, mean_gap_s=1e9, state_dir=tmp_path)
+
+
+@pytest.mark.scenario
+def test_a_fence_fault_sends_the_vessel_home_and_the_mission_resumes_once_it_is_cleared(tmp_path, monkeypatch):
+    s = _one_fence_fault(monkeypatch, tmp_path)
+    result = s.run(140.0)
+    assert result["invariant_violation_counts"] == dict.fromkeys(soak.INVARIANTS, 0), result["invariant_violations"]
+    assert result["faults_injected"] == {"fence_breach": 1}
+    texts = s.vessel.ground.texts()
+    breached = [t for t in texts if t.startswith("Fence breached: inside exclusion circle 1")]
+    assert len(breached) == 1 and "Mode RTL (fence breached)" in texts, texts
+    d = s.vessel.daemon  # after it: the fence cleared and off, armed in AUTO again
+    assert d.fence_items == [] and not d.commander.fence.enabled and not d.commander.fence.breached
+    assert d.armed and d.commander.mode.name == "AUTO"
+    assert json.loads((tmp_path / "fence.json").read_text()) is not None  # whole, as the invariant checked
+
+
+@pytest.mark.scenario
+def test_the_checks_catch_a_daemon_blind_to_its_fence(tmp_path, monkeypatch):
+    monkeypatch.setattr(Daemon, "_check_fence", lambda self, now_s, nav, live: None)
+    result = _one_fence_fault(monkeypatch, tmp_path).run(140.0)
+    counts = result["invariant_violation_counts"]
+    assert counts["breach_missed"] > 0 and counts["mission_in_breach"] == 0, counts
+    first = result["invariant_violations"]["breach_missed"][0]
+    assert 180.0 + soak.BREACH_WITHIN_S < first["t_s"] < 181.0 + soak.BREACH_WITHIN_S, first  # the fault at 180 s
+
+
+@pytest.mark.scenario
+def test_the_checks_catch_a_daemon_that_sails_its_mission_through_a_breach(tmp_path, monkeypatch):
+    monkeypatch.setattr(FenceFailsafe, "mode", lambda self, home_set: None)  # says it, acts as "report"
+    result = _one_fence_fault(monkeypatch, tmp_path).run(140.0)
+    counts = result["invariant_violation_counts"]
+    assert counts["mission_in_breach"] > 0 and counts["breach_missed"] == 0, counts
 
 
 @pytest.mark.scenario

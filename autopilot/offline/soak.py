@@ -12,9 +12,13 @@ waypoints near the origin, armed in AUTO, a new mission when one is done. At ran
     esc_death                           one ESC stops reporting and driving its motor
     bus_off                             every CAN send of the daemon's fails
     gcs_loss                            no ground-station heartbeat
+    fence_breach                        FENCE_ENABLE on and a fence uploaded whose exclusion circle
+                                        holds the vessel; the ground station waits (no AUTO) until
+                                        it ends, then clears the fence and turns it off
     mission_upload, param_change        mid-run, through the upload's and PARAM_SET's own paths
     restart                             a fresh daemon on the same state folder after 2 s down,
-                                        half of them with mission.json or params.json corrupted
+                                        half of them with mission.json, fence.json or params.json
+                                        corrupted
 
 Invariants, checked by a task after the daemon's own on every tick (INVARIANTS); a violation is
 recorded with its time and the seed, so `--seed` replays it:
@@ -24,7 +28,11 @@ recorded with its time and the seed, so `--seed` replays it:
     thrust_in_sensor_fault    a non-zero command in a tick whose sensor fault is known
     escs_not_stopped          the ESCs still driving esc.command_timeout_s + a tick after a bus-off
     no_recovery               not active RECOVERY_S after the last fault cleared (or a restart)
-    file_not_whole            mission.json or params.json, as the daemon last wrote it, not JSON
+    file_not_whole            mission.json, fence.json or params.json, as last written, not JSON
+    mission_in_breach         armed in AUTO while the daemon reports a fence breach (FENCE_ACTION rtl)
+    breach_missed             the vessel, by its estimate and by the truth, more than BREACH_DEPTH_M
+                              inside the fence fault's exclusion circle for BREACH_WITHIN_S with a
+                              healthy estimate, and no breach reported
     task_exception            a task of the loop raised, or a request failed
     memory_growth             the process's resident memory grew by more than MEMORY_GROWTH_MB
                               between the end of the first simulated tenth and the end
@@ -47,22 +55,25 @@ import numpy as np
 
 from autopilot import vehicle as v
 from autopilot.config import with_values
+from autopilot.mission import fence
 from autopilot.mission import items as mi
 from autopilot.modes import Mode
 from autopilot.runtime.loop import Task
 
 FAULTS = ("position_dropout", "heading_dropout", "position_nan", "position_glitch", "esc_death", "bus_off",
-          "gcs_loss", "mission_upload", "param_change", "restart")
+          "gcs_loss", "fence_breach", "mission_upload", "param_change", "restart")
 INSTANT = frozenset({"mission_upload", "param_change", "restart"})
 INVARIANTS = ("thrust_without_estimate", "thrust_in_sensor_fault", "escs_not_stopped", "no_recovery",
-              "file_not_whole", "task_exception", "memory_growth")
+              "file_not_whole", "mission_in_breach", "breach_missed", "task_exception", "memory_growth")
 MIN_FAULT_S, MAX_FAULT_S = 2.0, 120.0
 RECOVERY_S = 15.0  # estimator restart, a glitch reset (5 s), re-arming: well within this
 RESTART_DOWN_S = 2.0
 MEMORY_GROWTH_MB = 30.0
 MAX_RECORDED = 50  # violations kept per invariant (all are counted)
 PARAMS = {"WP_SPEED": (0.1, 0.4), "WP_RADIUS": (0.5, 2.0)}
-STATE_FILES = ("mission.json", "params.json")
+STATE_FILES = ("mission.json", "fence.json", "params.json")
+FENCE_RADIUS_M = (5.0, 20.0)  # the fence fault's exclusion circle, about the vessel
+BREACH_DEPTH_M, BREACH_WITHIN_S = 1.0, 2.0
 DAY_S = 86400.0
 REQUEST_FAILURES = frozenset(f"{cls.__name__} failed" for cls in (
     v.Arm, v.SetMode, v.NewMission, v.SetMissionCurrent, v.GuidedTarget, v.GuidedReference, v.ChangeSpeed, v.NewConfig,
@@ -144,6 +155,8 @@ class Soak:
         self._corrupted: set[str] = set()
         self._file_marks: dict[str, tuple] = {}
         self._bus_off_since_s: float | None = None
+        self._fence: tuple[float, float, float] | None = None  # the fault's circle (x, y, radius m) the daemon holds
+        self._inside_since_s: float | None = None
         self._next_ground_s = 0.0
         probe = Task("soak_probe", cfg.loop.rate_hz, math.inf, self.probe)
         self.vessel = InProcessVessel(cfg, guidance="hold", after_tasks=[probe])
@@ -170,6 +183,21 @@ class Soak:
     def _heading(self, t_s, sample):
         return None if self._on("heading_dropout", t_s) else sample
 
+    def _fence_about_the_vessel(self, now_s: float) -> tuple[float, float, float] | None:
+        """Turn the fence on and upload an exclusion circle about the vessel, through PARAM_SET's and
+        the upload's own paths; the circle, or None (with a violation) if either was refused."""
+        x_m, y_m = self.vessel.plant.state[0], self.vessel.plant.state[1]
+        radius_m = float(self.rng.uniform(*FENCE_RADIUS_M))
+        circle = mi.MissionItem(seq=0, frame=mi.FRAME_LOCAL_NED, command=fence.CIRCLE_EXCLUSION, mission_type=mi.FENCE,
+                                param1=radius_m, x=round(x_m * 1e4), y=round(y_m * 1e4))
+        why = self.vessel.ground.upload_fence([circle])
+        if why is None and not self.vessel.ground.set_param("FENCE_ENABLE", 1.0):
+            why = "FENCE_ENABLE refused"
+        if why is not None:
+            self._violate("breach_missed", now_s, f"the fence was refused: {why}")
+            return None
+        return circle.x * 1e-4, circle.y * 1e-4, radius_m
+
     def _start(self, kind: str, now_s: float, duration_s: float) -> None:
         self.injected[kind] += 1
         vessel = self.vessel
@@ -189,6 +217,8 @@ class Soak:
         elif kind == "bus_off":
             vessel.bus.off = True
             self._bus_off_since_s = now_s
+        elif kind == "fence_breach":
+            self._fence = self._fence_about_the_vessel(now_s)
         self.active[kind] = (now_s + duration_s, parameter)
         self._clear_since_s = None  # recovery is timed from when the last fault clears
 
@@ -201,6 +231,10 @@ class Soak:
                 elif kind == "bus_off":
                     self.vessel.bus.off = False
                     self._bus_off_since_s = None
+                elif kind == "fence_breach":
+                    self.vessel.ground.set_param("FENCE_ENABLE", 0.0)
+                    self.vessel.ground.upload_fence([])
+                    self._fence = self._inside_since_s = None
                 if not self.active:
                     self._clear_since_s = now_s
 
@@ -213,6 +247,8 @@ class Soak:
         ground.heartbeat(now_s)
         if d.state != "active":
             return
+        if self._on("fence_breach", now_s) and d.armed:
+            return  # the operator lets the fence's RTL act, and steers nowhere until it is over
         if not d.armed:
             if len(d.navigator.mission) < 2:
                 ground.upload(random_mission(self.rng))
@@ -267,6 +303,9 @@ class Soak:
             if d.state != "active":
                 self._violate("no_recovery", now_s, f"state {d.state}, faults {c.current_faults()}")
             self._clear_since_s = None
+        if d.armed and c.mode == Mode.AUTO and c.fence.breached and c.fence.action == "rtl":
+            self._violate("mission_in_breach", now_s, f"{c.fence.breached}")
+        self._check_breach_seen(now_s, d, c)
         errors = sum(t.errors for t in d.loop.tasks)
         if errors > self._errors_seen:
             self._violate("task_exception", now_s, "; ".join(f"{t.name}: {t.last_error}" for t in d.loop.tasks
@@ -275,6 +314,26 @@ class Soak:
         for event in self.vessel.ground.take_events():
             if isinstance(event, v.StatusText) and event.text in REQUEST_FAILURES:  # the daemon's _apply_requests
                 self._violate("task_exception", now_s, event.text)
+
+    def _check_breach_seen(self, now_s: float, d, c) -> None:
+        """breach_missed: deep inside the fault's circle, by the estimate and by the truth (so neither
+        an estimate off the truth nor a fence made in another origin passes), and no breach said."""
+        nav = d.last_nav
+        if self._fence is None or c.state != "active" or nav is None:
+            self._inside_since_s = None
+            return
+        x_m, y_m, radius_m = self._fence
+        depth = radius_m - BREACH_DEPTH_M
+        truth, estimate = self.vessel.plant.state, nav.eta
+        if (math.hypot(truth[0] - x_m, truth[1] - y_m) >= depth
+                or math.hypot(float(estimate[0]) - x_m, float(estimate[1]) - y_m) >= depth or c.fence.breached):
+            self._inside_since_s = None
+        elif self._inside_since_s is None:
+            self._inside_since_s = now_s
+        elif now_s - self._inside_since_s > BREACH_WITHIN_S:
+            state = f"fence {'on' if c.fence.enabled else 'off'}, zones {len(c.fence.zones)}"
+            self._violate("breach_missed", now_s, f"{now_s - self._inside_since_s:.1f} s inside the circle, {state}")
+            self._inside_since_s = None
 
     def _check_files(self, now_s: float) -> None:
         for name in STATE_FILES:
@@ -311,6 +370,8 @@ class Soak:
             path.write_bytes(garbage + bytes(self.rng.integers(0, 256, 8, dtype=np.uint8)))
             self.injected[f"corrupt_{name}"] += 1
             self._corrupted.add(name)
+            if name in ("fence.json", "params.json"):
+                self._fence = None  # the daemon sets the file aside: the fence, or FENCE_ENABLE, is gone
             st = path.stat()
             self._file_marks[name] = (st.st_mtime_ns, st.st_size, st.st_ino)
         from autopilot.runtime.daemon import Daemon
