@@ -8,10 +8,13 @@
 from __future__ import annotations
 
 import socket
+import struct
 
 import can
 
-SO_RCVBUFFORCE = getattr(socket, "SO_RCVBUFFORCE", 33)  # Linux's value; Python 3.11 does not name it
+SO_RCVBUFFORCE = getattr(socket, "SO_RCVBUFFORCE", 33)  # Linux's values; Python 3.11 names neither
+SO_MEMINFO = 55
+SK_MEMINFO = struct.Struct("9I")  # the socket's memory counters (linux/sock_diag.h); the last: drops
 
 ROLES = ("autopilot", "simulator")
 
@@ -50,3 +53,22 @@ def enlarge_receive_buffer(sock: socket.socket, size_bytes: int) -> int:
     except OSError:  # EPERM without CAP_NET_ADMIN
         sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, size_bytes)
     return sock.getsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF)
+
+
+def receive_drops(sock: socket.socket) -> int | None:
+    """What the kernel dropped for this socket because its receive buffer was full (sk_drops), or
+    None where the kernel does not say (not Linux, a closed socket)."""
+    try:
+        raw = sock.getsockopt(socket.SOL_SOCKET, SO_MEMINFO, SK_MEMINFO.size)
+    except OSError:
+        return None
+    return SK_MEMINFO.unpack(raw)[8] if len(raw) == SK_MEMINFO.size else None
+
+
+def kernel_drops(bus: can.BusABC) -> int | None:
+    """Frames SocketCAN dropped before the daemon read them: a process too slow or stalled for its
+    receive buffer (can.rx_buffer_bytes). None on the other interfaces, which queue in-process."""
+    sock = getattr(bus, "socket", None)
+    if not isinstance(sock, socket.socket) or sock.family != getattr(socket, "AF_CAN", None):
+        return None
+    return receive_drops(sock)

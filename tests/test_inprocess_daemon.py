@@ -36,6 +36,7 @@ def test_the_daemon_runs_its_own_loop_on_the_in_process_ports_and_the_escs_decod
         assert report["ticks"] == 500 and report["state"] == "active" and report["armed"]
         assert report["tasks"]["plant"]["runs"] == 500 and report["tasks"]["control"]["errors"] == 0
         assert vs.escs.commands_rx >= 499 and report["can_frames_rx"] > 0 and report["can_bad_frames"] == 0
+        assert report["can_rx_kernel_drops"] is None  # no kernel between the in-process ports
         assert vs.distance_from(vs.cfg.simulator.initial_pose[:2]) > 0.1  # the circle moved it
         assert vs.deliver() >= 3 and vs.escs.shaft_targets() == [0.0] * 4  # run() ends with zero, three times
     finally:

@@ -15,6 +15,7 @@ and converted once:
 from __future__ import annotations
 
 from autopilot import vehicle as v
+from drivers.can_bus import kernel_drops
 
 
 def vehicle(d) -> dict:
@@ -34,6 +35,7 @@ def counters(d, now_s: float) -> dict:
         "estimator": None if d.pipeline is None else d.pipeline.estimator.summary(now_s),
         "can_frames_tx": drv.frames_tx, "can_frames_rx": drv.frames_rx, "can_bad_frames": drv.bad_frames,
         "can_bad_frame_kinds": drv.bad_frame_kinds(), "can_send_errors": drv.send_errors,
+        "can_rx_kernel_drops": kernel_drops(drv.bus),
         # per node (a copy: the receive thread adds nodes)
         "esc_foreign_status": {str(node): n for node, n in dict(drv.foreign_esc_status).items()},
         "battery_foreign_info": {str(node): n for node, n in dict(drv.foreign_battery_info).items()},

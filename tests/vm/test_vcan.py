@@ -438,8 +438,11 @@ def test_sigint_stops_the_thrusters_and_the_report_counts_every_frame(bench):
     # three-frame esc.Status transfers cut short, when the daemon joined the bus in the middle of
     # one, when vcan0 went down or came back in the middle of one, or when a stall of the emulated
     # machine outlasted the 0.5 s transfer timeout. A handful, never a trend.
-    kinds = report["can_bad_frame_kinds"]
-    assert set(kinds) <= {"incomplete", "bad_tail"} and report["can_bad_frames"] * 100 < report["can_frames_rx"], kinds
+    # Frames the kernel dropped for a full receive buffer (the daemon starved) say why, if any are bad.
+    kinds, drops = report["can_bad_frame_kinds"], report["can_rx_kernel_drops"]
+    assert isinstance(drops, int) and drops >= 0, drops
+    assert set(kinds) <= {"incomplete", "bad_tail"} and report["can_bad_frames"] * 100 < report["can_frames_rx"], (
+        kinds, f"{drops} dropped by the kernel")
     # Every frame the daemon sent is on the wire, in full; the last commands are zero. Only the one
     # frame in flight as vcan0 went down may be lost without an error: it passed can_send()'s IFF_UP
     # check, then netif_rx() dropped its copy to the local sockets (the device was no longer running).

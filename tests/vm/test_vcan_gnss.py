@@ -168,7 +168,8 @@ def test_hil_circle_with_the_dronecan_gnss_and_compass_over_vcan0(tmp_path):
         assert stop(daemon) == 0, logs()
         report = json.loads(report_path.read_text())
         assert report["sensor_source"] == "dronecan" and report["heading_source"] == "dronecan_mag"
-        assert not report["faults"] and report["sensor_samples_rejected"] == {}, report["faults"]
+        assert not report["faults"] and report["sensor_samples_rejected"] == {}, (
+            report["faults"], f"{report['can_rx_kernel_drops']} frames dropped by the kernel")
         assert set(report["can_sensors"]) == {"source", "connected", "fixes", "positions", "compass", "headings"}
     finally:
         for process in (daemon, simulator):
