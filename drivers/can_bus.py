@@ -45,7 +45,7 @@ def open_bus(can_cfg, role: str) -> can.BusABC:
 def enlarge_receive_buffer(sock: socket.socket, size_bytes: int) -> int:
     """Ask for size_bytes of receive buffer; returns what the kernel granted (it doubles the request
     for its bookkeeping). A full buffer drops every frame that arrives, and one lost frame spoils a
-    whole multi-frame transfer (a GNSS Fix2 is a dozen): a stall of the process longer than the
+    whole multi-frame transfer (a GNSS Fix2 takes ten frames or more): a stall of the process longer than the
     kernel's default buffer lasts must delay frames, not lose them. Only root may exceed
     net.core.rmem_max (SO_RCVBUFFORCE); anyone else gets at most that."""
     try:
