@@ -13,14 +13,16 @@ settings.register_profile("shared-machine", deadline=None)
 settings.load_profile("shared-machine")
 
 TIERS = ("hil", "scenario", "vm")
-# The order the tiers are handed to the two workers. The VM first, beside the unit tests: one
-# process, and nothing in real time. Beside anything more the emulated guest's daemon and
-# simulator stall: beside the experiments (the docs' claims run two processes of their own) and,
-# in CI, beside the HIL tests' daemons and simulators, its sensors went stale and its CAN frames
-# were lost. Then the HIL tests, and the long experiments last, the longest first
-# (SLOWEST_FIRST, as measured in docs/testing.md), so that no worker waits long on the other.
+# The order the tiers are handed to the two workers. The VM first, beside the unit tests and then
+# the simulated hour of the soak (BESIDE_THE_VM): one process each, and nothing in real time,
+# which together outlast the VM. Beside anything more the emulated guest's daemon and simulator
+# stall: beside the experiments (the docs' claims run two processes of their own) and, in CI,
+# beside the HIL tests' daemons and simulators, its sensors went stale and its CAN frames were
+# lost. Then the HIL tests, and the long experiments last, the longest first (SLOWEST_FIRST, as
+# measured in docs/testing.md), so that no worker waits long on the other.
 FIRST_TO_LAST = ("vm", "unit", "hil", "scenario")
-SLOWEST_FIRST = ("tests/test_robust_controller.py", "tests/test_soak.py", "tests/test_paper_claims.py")
+BESIDE_THE_VM = ("tests/test_soak.py::test_a_simulated_hour_of_dense_faults_breaks_no_invariant",)
+SLOWEST_FIRST = ("tests/test_robust_controller.py", "tests/test_paper_claims.py")
 
 
 @pytest.hookimpl(tryfirst=True)  # before xdist reads the groups
@@ -40,6 +42,8 @@ def pytest_collection_modifyitems(items):
 
 
 def _place(item) -> tuple[int, int]:
+    if item.nodeid in BESIDE_THE_VM:
+        return FIRST_TO_LAST.index("unit"), len(SLOWEST_FIRST) + 1  # after the unit tests
     tier = next(i for i, tier in enumerate(FIRST_TO_LAST) if item.get_closest_marker(tier))
     module = item.nodeid.partition("::")[0]
     slow = module in SLOWEST_FIRST and item.get_closest_marker("scenario")

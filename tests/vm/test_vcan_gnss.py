@@ -10,6 +10,7 @@ from __future__ import annotations
 import json
 import math
 import os
+import signal
 import socket
 import struct
 import time
@@ -21,6 +22,7 @@ from autopilot.mission.geo import LocalFrame
 from autopilot.runtime.clock import MonotonicClock
 from autopilot.common.mailbox import Mailbox
 from drivers.can_bus import open_bus
+from drivers.sensor_sources import sensor_timeouts_s
 from drivers.dronecan_sensors import open_can_sensors
 from drivers.sensor_intake import SampleIntake
 from drivers.thruster_driver import ThrusterDriver
@@ -137,7 +139,8 @@ def test_hil_circle_with_the_dronecan_gnss_and_compass_over_vcan0(tmp_path):
                                  "sensors.heading_rate_hz=10"), state_dir=tmp_path / "state")
     report_path = tmp_path / "report.json"
     monitor = RawCanMonitor(CHANNEL)
-    simulator = spawn("simulator.cli", ["run"], overrides, tmp_path / "simulator.log")
+    simulator_report = tmp_path / "simulator.json"
+    simulator = spawn("simulator.cli", ["run", "--report", str(simulator_report)], overrides, tmp_path / "simulator.log")
     session = session_for(value(overrides, "link.sensor_endpoint"), value(overrides, "link.telemetry_endpoint"))
     telemetry = Watch(session, key(value(overrides, "link.vessel_id"), "telemetry"))
     daemon = spawn("autopilot.cli", ["run", "--guidance", "circle", "--report", str(report_path)], overrides,
@@ -168,8 +171,20 @@ def test_hil_circle_with_the_dronecan_gnss_and_compass_over_vcan0(tmp_path):
         assert stop(daemon) == 0, logs()
         report = json.loads(report_path.read_text())
         assert report["sensor_source"] == "dronecan" and report["heading_source"] == "dronecan_mag"
-        assert not report["faults"] and report["sensor_samples_rejected"] == {}, (
-            report["faults"], f"{report['can_rx_kernel_drops']} frames dropped by the kernel")
+        assert report["sensor_samples_rejected"] == {}, report["sensor_samples_rejected"]
+        if report["faults"]:
+            # As tests/test_sensor_wires_hil.py: only a stalled process explains one. The emulated
+            # machine, on a host whose other worker runs tests too, can stop either process for
+            # longer than a sensor's timeout; the daemon is then right to stop. Anything else, or a
+            # stale sensor without such a stall, is a defect.
+            assert stop(simulator, signal.SIGINT) == 0, logs()
+            stalled_s = max(json.loads(simulator_report.read_text())["lateness_ms_max"],
+                            report["tick_lateness_max_ms"]) / 1e3
+            timeout_s = min(sensor_timeouts_s(load_config(None, overrides=overrides)).values())
+            explained = all(f["reason"].endswith((": stale", ": no data")) or
+                            f["reason"].startswith("estimate: no position accepted") for f in report["faults"])
+            assert explained and stalled_s >= timeout_s, (report["faults"], stalled_s, timeout_s,
+                                                          f"{report['can_rx_kernel_drops']} frames dropped by the kernel")
         assert set(report["can_sensors"]) == {"source", "connected", "fixes", "positions", "compass", "headings"}
     finally:
         for process in (daemon, simulator):
