@@ -145,7 +145,8 @@ class Simulator:
             self._stop.set()
             self._rx.join(timeout=1.0)
         summary = loop.stats.summary()
-        summary.update(frames_tx=self.frames_tx, frames_rx=self.frames_rx, esc_commands_rx=self.escs.commands_rx,
+        summary.update(frames_tx=self.frames_tx, frames_rx=self.frames_rx, can_send_errors=self.send_errors,
+                       esc_commands_rx=self.escs.commands_rx,
                        esc_timeouts=self.escs.timeouts, bad_frames=self.escs.reassembler.bad_frames,
                        sensor_source=self.cfg.gnss.source,
                        sensor_wire=None if self.wire is None else self.wire.report(),

@@ -63,6 +63,16 @@ def spawn(module: str, args, overrides, log_path: Path, env_extra=None, preexec_
                             cwd=ROOT, env=env, preexec_fn=preexec_fn)
 
 
+def longest_stall_s(report: dict) -> float:
+    """The longest a process (its --report) went without starting a tick on time: a tick that began
+    late, or one whose work ran long. After a long tick the loop skips the ticks it missed and the
+    next one starts on the grid, so lateness alone does not show it (a 4 s control task in the VM
+    came with a lateness of 76 ms)."""
+    lateness_ms = report.get("tick_lateness_max_ms", report.get("lateness_ms_max", 0.0))
+    work_ms = max([report.get("work_ms_max", 0.0), *(t["max_ms"] for t in report.get("tasks", {}).values())])
+    return max(lateness_ms, work_ms) / 1e3
+
+
 def stop(process: subprocess.Popen, sig=signal.SIGINT, timeout_s: float = 10.0) -> int:
     if process.poll() is None:
         process.send_signal(sig)

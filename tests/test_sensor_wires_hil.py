@@ -13,7 +13,7 @@ import pytest
 from autopilot.config import load_config
 from autopilot.guidance.legs import Arc
 from drivers.sensor_sources import sensor_timeouts_s
-from testing.hil_support import Bench, free_udp_port, stop
+from testing.hil_support import Bench, free_udp_port, longest_stall_s, stop
 
 pytestmark = pytest.mark.hil
 
@@ -86,7 +86,7 @@ def test_the_circle_over_a_sensor_wire(tmp_path, case):
             # that did not run for longer than a sensor's timeout leaves it stale, and the daemon
             # is right to stop. Anything else, or a stale sensor without such a stall, is a defect.
             simulator = bench.stop_simulator()
-            stalled_s = max(simulator["lateness_ms_max"], summary["tick_lateness_max_ms"]) / 1e3
+            stalled_s = max(longest_stall_s(simulator), longest_stall_s(summary))
             timeout_s = min(sensor_timeouts_s(load_config(None, overrides=bench.overrides)).values())
             assert all(f["reason"].endswith((": stale", ": no data")) for f in summary["faults"]), summary["faults"]
             assert stalled_s >= timeout_s, (summary["faults"], stalled_s, timeout_s)

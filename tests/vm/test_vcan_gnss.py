@@ -14,6 +14,7 @@ import signal
 import socket
 import struct
 import time
+from pathlib import Path
 
 import pytest
 
@@ -129,7 +130,7 @@ def test_hil_circle_with_the_dronecan_gnss_and_compass_over_vcan0(tmp_path):
     """`simulator run` plays the GNSS/compass module on vcan0 (nodes 40 and 41) beside its ESCs;
     `autopilot run --guidance circle` steers by it. Fixes and headings at 10 Hz: the emulated CPU
     is scarce, and a real module sends 5-10 Hz."""
-    from testing.hil_support import Watch, bench_overrides, session_for, spawn, stop, value
+    from testing.hil_support import Watch, bench_overrides, longest_stall_s, session_for, spawn, stop, value
     from tests.vm.test_vcan import START_TIMEOUT_S, VM_RATES, RawCanMonitor
     from drivers.sensor_link import key
 
@@ -178,13 +179,17 @@ def test_hil_circle_with_the_dronecan_gnss_and_compass_over_vcan0(tmp_path):
             # longer than a sensor's timeout; the daemon is then right to stop. Anything else, or a
             # stale sensor without such a stall, is a defect.
             assert stop(simulator, signal.SIGINT) == 0, logs()
-            stalled_s = max(json.loads(simulator_report.read_text())["lateness_ms_max"],
-                            report["tick_lateness_max_ms"]) / 1e3
+            sim = json.loads(simulator_report.read_text())
+            stalled_s = max(longest_stall_s(sim), longest_stall_s(report))
             timeout_s = min(sensor_timeouts_s(load_config(None, overrides=overrides)).values())
             explained = all(f["reason"].endswith((": stale", ": no data")) or
                             f["reason"].startswith("estimate: no position accepted") for f in report["faults"])
-            assert explained and stalled_s >= timeout_s, (report["faults"], stalled_s, timeout_s,
-                                                          f"{report['can_rx_kernel_drops']} frames dropped by the kernel")
+            # What the next one needs to find the cause: where the frames went, and when.
+            where = {"kernel_drops": report["can_rx_kernel_drops"], "bad_frames": report["can_bad_frame_kinds"],
+                     "can_sensors": report["can_sensors"], "sim_can_sensors": sim["can_sensors"],
+                     "sim_can_send_errors": sim["can_send_errors"], "sailed_until_s": later["t_s"],
+                     "softnet": Path("/proc/net/softnet_stat").read_text()}
+            assert explained and stalled_s >= timeout_s, (report["faults"], stalled_s, timeout_s, where, logs())
         assert set(report["can_sensors"]) == {"source", "connected", "fixes", "positions", "compass", "headings"}
     finally:
         for process in (daemon, simulator):
