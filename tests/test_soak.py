@@ -61,7 +61,7 @@ def test_a_fence_fault_sends_the_vessel_home_and_the_mission_resumes_once_it_is_
     d = s.vessel.daemon  # after it: the fence cleared and off, armed in AUTO again
     assert d.fence_items == [] and not d.commander.fence.enabled and not d.commander.fence.breached
     assert d.armed and d.commander.mode.name == "AUTO"
-    assert json.loads((tmp_path / "fence.json").read_text()) is not None  # whole, as the invariant checked
+    assert json.loads((tmp_path / "fence.json").read_text())["items"] == []  # whole, and the cleared fence
 
 
 @pytest.mark.scenario
