@@ -30,8 +30,14 @@ pytestmark = pytest.mark.vm
 REPO = Path(__file__).resolve().parents[1]
 INNER_FILES = ("tests/test_zenoh_can.py", "tests/vm/test_vcan.py", "tests/vm/test_vcan_gnss.py")
 SELECT = ("-m", "socketcan", "-p", "no:cacheprovider", *INNER_FILES)
-INNER_ARGS = ("-q", "-rfEsxXp", *SELECT)  # -r: a PASSED/SKIPPED/... line per test in the summary
-VM_TIMEOUT_S = 420.0  # the whole VM run; it takes about 100 s
+# -v: each test's name as it starts, so a VM killed at its timeout shows which test it was in;
+# -r: a PASSED/SKIPPED/... line per test in the summary; a test that runs on past the fault
+# handler's timeout prints every thread's stack.
+INNER_ARGS = ("-v", "-rfEsxXp", "-o", "faulthandler_timeout=240", *SELECT)
+# The whole VM run: 140 s alone here, 195 s beside one busy core. Longer than the inner tests'
+# own timeouts (a HIL test waits up to 180 s twice), so that a slow test fails with its message
+# rather than with a kill.
+VM_TIMEOUT_S = 900.0
 
 
 def _unavailable(reason: str):
@@ -79,18 +85,20 @@ def vm_run(image):
     boot = "none" if result.boot_s is None else f"{result.boot_s:.1f} s"
     inner = result.output.strip().splitlines()[-1:] or ["no output"]
     print(f"\nVM ({image.manifest['kernel_package']}): prepare {prepare_s:.1f} s, boot {boot}, "
-          f"whole run {result.elapsed_s:.1f} s; inside: {inner[0]}")
+          f"whole run {result.elapsed_s:.1f} s, QEMU's niceness {result.niceness}; inside: {inner[0]}")
     return result, expected
 
 
 def _diagnosis(result) -> str:
-    return (f"exit code {result.returncode} {result.error}\n--- inner output (tail)\n{result.output[-6000:]}"
+    return (f"exit code {result.returncode} {result.error} (QEMU's niceness {result.niceness})\n--- inner output (tail)\n{result.output[-6000:]}"
             f"\n--- kernel console (tail)\n{result.console[-2000:]}")
 
 
 def test_the_vm_booted_and_the_inner_pytest_passed(vm_run):
     result, expected = vm_run
     assert result.returncode == 0, _diagnosis(result)
+    if os.geteuid() == 0:  # permitted here: the guest's real-time processes get the host's CPU first
+        assert result.niceness == max(-20, os.getpriority(os.PRIO_PROCESS, 0) + socketcan_vm.QEMU_NICENESS)
     summary = result.output.strip().splitlines()[-1]
     counts = dict((word, int(n)) for n, word in re.findall(r"(\d+) (\w+)", summary.split(" in ")[0]))
     assert counts.get("passed") == len(expected) and set(counts) <= {"passed", "deselected"}, \

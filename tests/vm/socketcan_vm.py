@@ -66,6 +66,13 @@ MOUNT_TAG = "hostroot"
 # about 8 times faster than the FMA ones (np.tanh: 0.2 s instead of 1.9 s for 600k values).
 TCG_CPU = "max,fma=off"
 DEFAULT_TIMEOUT_S = 600.0
+# The guest's daemon and simulator run in real time on an emulated CPU some ten times slower than
+# the host's, so a busy host core beside them stalls them: the GNSS circle took 26 s alone, 67 s
+# beside one busy core, and did not end within 390 s in stop 25's CI. Where the host permits it
+# (root), QEMU runs at a higher priority than what shares the host with it; at -10 a contended core
+# gives its threads about nine parts in ten (CFS weights 9548 against 1024). The same circle then
+# took 34 s beside the busy core.
+QEMU_NICENESS = -10
 
 # PID 1 of the VM (busybox sh). @MODULES@ is the load order; the run folder (on the host's
 # filesystem, seen at the same path through the 9p mount) holds cmd.sh and the marker nonce.
@@ -492,6 +499,7 @@ class RunResult:
     error: str = ""            # why there is no exit code
     guest_uptime_at_start_s: float | None = None
     qemu_command: list[str] = field(default_factory=list)
+    niceness: int | None = None  # QEMU's, as the host's scheduler saw it
 
 
 def _accel() -> str:
@@ -499,6 +507,12 @@ def _accel() -> str:
     if accel not in ("tcg", "kvm"):
         raise VMUnavailable(f"AUTOPILOT_VM_ACCEL must be tcg or kvm, got {accel!r}")
     return accel
+
+
+def _priority_prefix() -> list[str]:
+    """`nice -n QEMU_NICENESS` where the host permits a higher priority (root), else nothing."""
+    nice = shutil.which("nice")
+    return [nice, "-n", str(QEMU_NICENESS)] if nice and os.geteuid() == 0 else []
 
 
 def write_command(run_dir: Path, argv: list[str], cwd: Path, env: dict[str, str]) -> None:
@@ -558,7 +572,7 @@ def run(argv: list[str], cwd: Path | str | None = None, env: dict[str, str] | No
     output: list[str] = []
     result = RunResult(None, "", None, 0.0, qemu_command=command)
     t0 = time.monotonic()
-    process = subprocess.Popen(command, stdin=subprocess.DEVNULL, stdout=subprocess.PIPE,
+    process = subprocess.Popen(_priority_prefix() + command, stdin=subprocess.DEVNULL, stdout=subprocess.PIPE,
                                stderr=open(run_dir / "qemu.stderr", "w"))
     timer = threading.Timer(timeout_s, process.kill)
     timer.start()
@@ -567,6 +581,8 @@ def run(argv: list[str], cwd: Path | str | None = None, env: dict[str, str] | No
             line = raw.decode("utf-8", "replace").rstrip("\r\n").replace("\r", "")
             if line.startswith(booted):
                 result.boot_s = time.monotonic() - t0
+                with contextlib.suppress(OSError):  # by now QEMU (nice exec()s it: the same pid)
+                    result.niceness = os.getpriority(os.PRIO_PROCESS, process.pid)
                 with contextlib.suppress(ValueError, IndexError):
                     result.guest_uptime_at_start_s = float(line.split("uptime=")[1])
                 continue
