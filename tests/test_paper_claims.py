@@ -5,13 +5,12 @@ every figure it quotes true of the code as it is.
 """
 from __future__ import annotations
 
-from concurrent.futures import ProcessPoolExecutor
-
 import pytest
 
 from autopilot.config import load_config
 from autopilot.offline.experiments.runner import run_closed_loop
 from autopilot.offline.experiments.scenarios import EXPERIMENTS, K_SWEEP_VALUES
+from testing.batch import batch_pool
 
 pytestmark = pytest.mark.scenario
 
@@ -35,7 +34,7 @@ def _run(name_and_overrides):
 
 @pytest.fixture(scope="module")
 def results() -> dict[str, dict]:
-    with ProcessPoolExecutor(max_workers=2) as pool:
+    with batch_pool() as pool:
         summaries = pool.map(_run, RUNS.values())
         return dict(zip(RUNS, summaries))
 
