@@ -16,6 +16,7 @@ pytestmark = pytest.mark.scenario
 
 RUNS = {
     "circle/adaptive": ("circle", ["controller.type=adaptive"]),
+    "circle/robust": ("circle", ["controller.type=robust"]),
     "circle/pid": ("circle", ["controller.type=pid"]),
     "dp/adaptive": ("dp", ["controller.type=adaptive"]),
     "dp/pid": ("dp", ["controller.type=pid"]),
@@ -44,6 +45,13 @@ def test_circle_adaptive_tracks_and_pid_is_at_least_five_times_worse(results):
     assert not adaptive["diverged"] and not pid["diverged"]
     assert adaptive["rse_steady_mean_m"] <= 0.10
     assert pid["rse_steady_mean_m"] >= 5.0 * adaptive["rse_steady_mean_m"]
+
+
+def test_on_the_papers_circle_the_robust_default_is_no_worse_than_the_paper_faithful_controller(results):
+    robust, adaptive = results["circle/robust"], results["circle/adaptive"]
+    assert not robust["diverged"]
+    assert robust["rse_steady_mean_m"] <= adaptive["rse_steady_mean_m"]
+    assert robust["beyond_capacity_fraction"] == 0.0  # the paper's thrusters have no shaft-speed limit
 
 
 def test_station_keeping_in_current(results):

@@ -222,7 +222,7 @@ def test_the_daemon_says_when_the_demand_is_beyond_the_thrusters(caplog):
 
 @pytest.mark.scenario
 def test_experiments_report_the_share_of_ticks_beyond_capacity(claims):
-    assert claims["ideal/robust"]["beyond_capacity_fraction"] == 0.0  # no shaft-speed limit
+    assert claims["ideal river/robust"]["beyond_capacity_fraction"] == 0.0  # no shaft-speed limit
     assert 0.0 < claims["thrust x0.7"]["beyond_capacity_fraction"] < 1.0
 
 
@@ -394,8 +394,6 @@ RUNS = {
     "river": ("river", REALISTIC, ["controller.type=robust"]),
     "ideal river/robust": ("river", None, ["controller.type=robust"], IDEAL_RIVER_S),
     "ideal river/adaptive": ("river", None, ["controller.type=adaptive"], IDEAL_RIVER_S),
-    "ideal/robust": ("circle", None, ["controller.type=robust"]),
-    "ideal/adaptive": ("circle", None, ["controller.type=adaptive"]),
     "realistic": ("circle", REALISTIC, ["controller.type=robust"]),
     "thrust x0.7": ("circle", REALISTIC, ["controller.type=robust", "plant.thrust_scale=0.7"]),
     "thrust x1.5": ("circle", REALISTIC, ["controller.type=robust", "plant.thrust_scale=1.5"]),
@@ -458,9 +456,9 @@ def test_it_learns_a_wrong_thruster_map_online(claims, name):
 
 
 @pytest.mark.scenario
-@pytest.mark.parametrize("name", ["ideal", "ideal river"])
-def test_in_the_papers_ideal_setting_it_is_no_worse_than_the_paper_faithful_controller(claims, name):
-    robust, adaptive = claims[f"{name}/robust"], claims[f"{name}/adaptive"]
+def test_on_the_papers_ideal_river_it_is_no_worse_than_the_paper_faithful_controller(claims):
+    # The paper's circle: tests/test_paper_claims.py, which runs the paper-faithful one there anyway.
+    robust, adaptive = claims["ideal river/robust"], claims["ideal river/adaptive"]
     assert not robust["diverged"] and not adaptive["diverged"]
     assert robust["rse_steady_mean_m"] <= adaptive["rse_steady_mean_m"]
 
