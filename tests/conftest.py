@@ -4,8 +4,12 @@ that `python3 dev.py test -m unit` runs the fast tier and a test needs no mark t
 How dev.py distributes them over the two workers: docs/testing.md."""
 from __future__ import annotations
 
+import os
+
 import pytest
 from hypothesis import settings
+
+from testing import batch
 
 # No per-example deadline: on a shared 2-core machine one example can take seconds of wall time
 # for reasons that are not the code's (hypothesis' DeadlineExceeded was a flake, not a finding).
@@ -23,6 +27,9 @@ TIERS = ("hil", "scenario", "vm")
 FIRST_TO_LAST = ("vm", "unit", "hil", "scenario")
 BESIDE_THE_VM = ("tests/test_soak.py::test_a_simulated_hour_of_dense_faults_breaks_no_invariant",)
 SLOWEST_FIRST = ("tests/test_robust_controller.py", "tests/test_paper_claims.py")
+# The modules whose fixture runs long experiments through testing.batch, and that fixture: under
+# xdist they start ahead of time at a low priority, in the CPU the real-time tests leave idle.
+AHEAD = {"tests/test_robust_controller.py": "claims", "tests/test_paper_claims.py": "results"}
 
 
 @pytest.hookimpl(tryfirst=True)  # before xdist reads the groups
@@ -54,3 +61,17 @@ def _uses_a_fixture_of(module: str, item) -> bool:
     """Whether item uses a fixture the module defines that outlives one test."""
     return any(d.scope in ("module", "package", "session") and d.baseid == module
                for defs in item._fixtureinfo.name2fixturedefs.values() for d in defs)
+
+
+def pytest_collection_finish(session):
+    worker = getattr(session.config, "workerinput", None)
+    factory = getattr(session.config, "_tmp_path_factory", None)  # what tmp_path uses
+    if worker is None or factory is None or os.environ.get("AUTOPILOT_TEST_AHEAD") == "0":
+        return  # one process: each fixture runs its experiments when first used
+    wanted = {item.module.__name__: path for item in session.items
+              for path, fixture in AHEAD.items()
+              if item.nodeid.startswith(path + "::") and fixture in item.fixturenames}
+    if wanted:
+        # The session's folder, which both workers' temporary folders are in (pytest keeps the last three).
+        modules = sorted(wanted, key=lambda module: list(AHEAD).index(wanted[module]))
+        batch.start_ahead(factory.getbasetemp().parent / "batch-ahead", modules, session_pid=os.getppid())

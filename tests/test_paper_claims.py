@@ -10,7 +10,7 @@ import pytest
 from autopilot.config import load_config
 from autopilot.offline.experiments.runner import run_closed_loop
 from autopilot.offline.experiments.scenarios import EXPERIMENTS, K_SWEEP_VALUES
-from testing.batch import batch_pool
+from testing import batch
 
 pytestmark = pytest.mark.scenario
 
@@ -35,9 +35,7 @@ def _run(name_and_overrides):
 
 @pytest.fixture(scope="module")
 def results() -> dict[str, dict]:
-    with batch_pool() as pool:
-        summaries = pool.map(_run, RUNS.values())
-        return dict(zip(RUNS, summaries))
+    return batch.results(__name__, RUNS, _run)
 
 
 def test_circle_adaptive_tracks_and_pid_is_at_least_five_times_worse(results):

@@ -19,7 +19,7 @@ from autopilot.offline.experiments.scenarios import EXPERIMENTS, REPO_CONFIGS
 from autopilot.messages import NavState, Reference
 from autopilot.model import VesselModel
 from simulator.thrusters import ThrusterBank
-from testing.batch import BATCH_NICENESS, batch_pool
+from testing import batch
 
 REALISTIC = REPO_CONFIGS / "realistic.toml"
 
@@ -421,15 +421,14 @@ def _run(job):
 
 @pytest.fixture(scope="module")
 def claims():
-    with batch_pool() as pool:
-        return dict(zip(RUNS, pool.map(_run, RUNS.values())))
+    return batch.results(__name__, RUNS, _run)
 
 
 def test_the_claims_run_at_a_batch_priority():
     # Beside them run the HIL tests' daemons and simulators, in real time: the claims yield the CPU.
-    with batch_pool(1) as pool:
+    with batch.batch_pool(1) as pool:
         niceness = pool.submit(os.getpriority, os.PRIO_PROCESS, 0).result(timeout=60)
-    assert niceness == min(19, os.getpriority(os.PRIO_PROCESS, 0) + BATCH_NICENESS)
+    assert niceness == min(19, os.getpriority(os.PRIO_PROCESS, 0) + batch.BATCH_NICENESS)
 
 
 @pytest.mark.scenario
