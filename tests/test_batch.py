@@ -49,6 +49,18 @@ def _wait(predicate, timeout_s: float = 60.0) -> bool:
     return True
 
 
+def _children(pid: int) -> list[int]:
+    found = []
+    for stat in Path("/proc").glob("[0-9]*/stat"):
+        try:
+            fields = stat.read_text().rsplit(")", 1)[1].split()
+        except OSError:  # ended meanwhile
+            continue
+        if int(fields[1]) == pid:
+            found.append(int(stat.parent.name))
+    return found
+
+
 def test_results_come_from_the_runs_ahead_of_time_at_a_low_priority(ahead):
     directory, session = ahead
     batch.start_ahead(directory, [__name__], session_pid=session.pid)
@@ -71,9 +83,8 @@ def test_the_runs_stop_with_the_session_and_the_fixture_says_so(ahead):
     directory, session = ahead
     batch.start_ahead(directory, [__name__], session_pid=session.pid)
     runner = int((directory / "started").read_text())
-    children = Path(f"/proc/{runner}/task/{runner}/children")
-    assert _wait(lambda: len(children.read_text().split()) >= 2), "the runner's pool did not start"
-    pool = [int(pid) for pid in children.read_text().split()]
+    assert _wait(lambda: len(_children(runner)) >= 2), "the runner's pool did not start"
+    pool = _children(runner)
     assert batch.results(__name__, {"square of 3": 3}, _not_here) == {"square of 3": 9}
     session.kill()
     session.wait()
