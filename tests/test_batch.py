@@ -73,10 +73,11 @@ def test_results_come_from_the_runs_ahead_of_time_at_a_low_priority(ahead):
         batch.results(__name__, {"fails": "fail"}, _not_here)
 
 
-def test_a_module_not_started_ahead_runs_in_the_fixture(ahead):
+def test_a_module_not_started_ahead_runs_in_the_fixture_at_the_same_low_priority(ahead):
     directory, session = ahead
     batch.start_ahead(directory, [__name__], session_pid=session.pid)
-    assert batch.results("tests.another_module", {"square of 3": 3}, _run) == {"square of 3": 9}
+    got = batch.results("tests.another_module", {"square of 3": 3, "niceness": "niceness"}, _run)
+    assert got == {"square of 3": 9, "niceness": min(19, os.getpriority(os.PRIO_PROCESS, 0) + batch.BATCH_NICENESS)}
 
 
 def test_the_runs_stop_with_the_session_and_the_fixture_says_so(ahead):

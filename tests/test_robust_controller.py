@@ -5,7 +5,6 @@ from __future__ import annotations
 
 import dataclasses
 import math
-import os
 
 import numpy as np
 import pytest
@@ -422,13 +421,6 @@ def _run(job):
 @pytest.fixture(scope="module")
 def claims():
     return batch.results(__name__, RUNS, _run)
-
-
-def test_the_claims_run_at_a_batch_priority():
-    # Beside them run the HIL tests' daemons and simulators, in real time: the claims yield the CPU.
-    with batch.batch_pool(1) as pool:
-        niceness = pool.submit(os.getpriority, os.PRIO_PROCESS, 0).result(timeout=60)
-    assert niceness == min(19, os.getpriority(os.PRIO_PROCESS, 0) + batch.BATCH_NICENESS)
 
 
 @pytest.mark.scenario
