@@ -64,13 +64,14 @@ def spawn(module: str, args, overrides, log_path: Path, env_extra=None, preexec_
 
 
 def longest_stall_s(report: dict) -> float:
-    """The longest a process (its --report) went without starting a tick on time: a tick that began
-    late, or one whose work ran long. After a long tick the loop skips the ticks it missed and the
-    next one starts on the grid, so lateness alone does not show it (a 4 s control task in the VM
-    came with a lateness of 76 ms)."""
+    """The longest a process (its --report) went without starting a tick on time: the longest gap
+    between tick starts, a tick that began late, or one whose work ran long. After a long tick the
+    loop skips the ticks it missed and the next one starts on the grid, so lateness alone does not
+    show it (a 4 s control task in the VM came with a lateness of 76 ms)."""
     lateness_ms = report.get("tick_lateness_max_ms", report.get("lateness_ms_max", 0.0))
+    gap_ms = report.get("tick_start_gap_max_ms", report.get("start_gap_ms_max", 0.0))
     work_ms = max([report.get("work_ms_max", 0.0), *(t["max_ms"] for t in report.get("tasks", {}).values())])
-    return max(lateness_ms, work_ms) / 1e3
+    return max(lateness_ms, gap_ms, work_ms) / 1e3
 
 
 def stop(process: subprocess.Popen, sig=signal.SIGINT, timeout_s: float = 10.0) -> int:

@@ -107,6 +107,20 @@ def test_tick_overrun_skips_deadlines_and_realigns_to_grid():
     assert np.max(np.abs(grid - np.round(grid))) < 1e-9           # still on the 10 ms grid
     assert np.all(np.diff(fast) > 9e-3)                           # never two ticks in a burst
     assert stats.work_max_s == pytest.approx(25.5e-3)
+    # From the start at 0.10 to the next at 0.13; the lateness says nothing of it.
+    assert stats.start_gap_max_s == pytest.approx(30e-3, abs=1e-12) and stats.lateness_max_s == 0.0
+    assert stats.summary()["start_gap_ms_max"] == pytest.approx(30.0)
+
+
+def test_the_longest_gap_between_tick_starts_counts_a_late_wake_and_resets_with_each_run():
+    clock = LateClock([0.0] * 7 + [0.4] + [0.0] * 1000)  # the 8th wake 0.4 s late
+    loop = FixedRateLoop(clock, 100, [Task("t", 100, 1e-3, recorder([]))])
+    stats = loop.run(max_ticks=20)
+    assert stats.start_gap_max_s == pytest.approx(0.41, abs=1e-9)  # 10 ms of grid, 400 ms late
+    clock.advance(5.0)  # between runs: not a gap of the loop's
+    loop.run(max_ticks=5)
+    assert stats.start_gap_max_s == pytest.approx(0.41, abs=1e-9)
+    assert "longest gap between tick starts 410.000 ms" in loop.format_table()
 
 
 def test_task_slot_in_skipped_ticks_runs_at_next_tick():

@@ -72,6 +72,9 @@ class LoopStats:
     skipped_ticks: int = 0       # deadlines skipped to realign after overruns
     work_max_s: float = 0.0
     work_total_s: float = 0.0
+    # The longest from one tick's start to the next's, within a run: a stall however it came (a
+    # late wake, or a long tick and the deadlines it skipped, which lateness alone does not show).
+    start_gap_max_s: float = 0.0
     lateness: DurationHistogram = field(
         default_factory=lambda: DurationHistogram(LATENESS_BIN_S, LATENESS_RANGE_S), repr=False)
 
@@ -103,6 +106,7 @@ class LoopStats:
             "lateness_ms_max": self.lateness_max_s * ms if self.ticks else math.nan,
             "lateness_ms_mean": self.lateness.mean_s() * ms,
             "work_ms_max": self.work_max_s * ms,
+            "start_gap_ms_max": self.start_gap_max_s * ms,
             "work_ms_mean": self.work_total_s / self.ticks * ms if self.ticks else 0.0,
             "tasks": {t.name: {"runs": t.runs, "overruns": t.overruns, "errors": t.errors,
                                "max_ms": t.max_duration_s * ms, "mean_ms": t.mean_duration_s * ms,
@@ -116,7 +120,7 @@ class LoopStats:
                  f"({s['overrun_fraction']:.2%}), {s['skipped_ticks']} skipped; lateness ms "
                  f"p50 {s['lateness_ms_p50']:.3f} p99 {s['lateness_ms_p99']:.3f} "
                  f"max {s['lateness_ms_max']:.3f}; work ms mean {s['work_ms_mean']:.3f} "
-                 f"max {s['work_ms_max']:.3f}",
+                 f"max {s['work_ms_max']:.3f}; longest gap between tick starts {s['start_gap_ms_max']:.3f} ms",
                  f"{'task':<16}{'rate_Hz':>9}{'budget_ms':>11}{'runs':>10}{'overruns':>10}"
                  f"{'errors':>8}{'mean_ms':>9}{'max_ms':>9}"]
         for t in self.tasks:
@@ -313,6 +317,7 @@ class FixedRateLoop:
         # slow task whose slot fell in skipped ticks runs at the next tick instead of losing a run.
         next_due = [0] * len(self.tasks)
         k = ticks = 0
+        last_wake_s = None
         while not stop.is_set():
             deadline_s = t0_s + k / rate_hz      # from k, not accumulated: no drift
             if (until_s is not None and deadline_s >= until_s) or \
@@ -327,6 +332,9 @@ class FixedRateLoop:
                 stats.phase_shift_total_s += shift_s
             self.due_s = due_s                   # this tick's due time, for the flight log's lateness
             wake_s = t_s = clock.now_s()
+            if last_wake_s is not None and wake_s - last_wake_s > stats.start_gap_max_s:
+                stats.start_gap_max_s = wake_s - last_wake_s
+            last_wake_s = wake_s
             for i, task in enumerate(self.tasks):
                 if k < next_due[i]:
                     continue
