@@ -72,22 +72,29 @@ def test_the_circle_over_a_sensor_wire(tmp_path, case):
                                 for seen in bench.telemetry.samples
                                 if seen["eta"] is not None and t0 + 5.0 <= seen["t_s"] <= t0 + END_S)
         assert heading_errors and heading_errors[len(heading_errors) // 2] < 0.02, heading_errors[-5:]
-        seen = bench.telemetry.samples[-1]
-        wire = seen["sensor_wire"]
-        heading_wire = seen["can_sensors"] if heading_source.startswith("dronecan") else wire
-        assert wire.get("connected", True) and wire["positions"] > 1000 and heading_wire["headings"] > 1000, \
-            (wire, heading_wire)
-        assert not wire.get("bad_checksum") and not wire.get("unparseable"), wire
         assert stop(bench.daemon, signal.SIGINT) == 0
         summary = json.loads(report.read_text())
+        simulator = bench.stop_simulator()
         assert summary["sensor_source"] == source and summary["heading_source"] == heading_source
+        wire = summary["sensor_wire"]
+        heading_wire = summary["can_sensors"] if heading_source.startswith("dronecan") else wire
+        assert wire.get("connected", True) and heading_wire.get("connected", True), (wire, heading_wire)
+        assert not wire.get("bad_checksum") and not wire.get("unparseable"), wire
+        # The wire carried every fix and heading the simulator made while the daemon ran (1239 of a
+        # 12.4 s run alone). On a starved machine the simulator skips ticks and makes nothing in
+        # them (548 of 2543 in one suite run, and 964 fixes): a shortfall beyond those is the wire's.
+        cfg = load_config(None, overrides=bench.overrides)
+        ran_s = (summary["ticks"] + summary["skipped_ticks"]) / summary["loop_rate_hz"]
+        for count, rate_hz in ((wire["positions"], cfg.sensors.position_rate_hz),
+                               (heading_wire["headings"], cfg.sensors.heading_rate_hz)):
+            unmade = simulator["skipped_ticks"] * rate_hz / cfg.simulator.rate_hz
+            assert count >= 0.95 * ran_s * rate_hz - unmade, (count, ran_s, rate_hz, unmade, wire, heading_wire)
         if summary["faults"]:
             # Only a stalled process may explain one: on a starved machine a simulator (or daemon)
             # that did not run for longer than a sensor's timeout leaves it stale, and the daemon
             # is right to stop. Anything else, or a stale sensor without such a stall, is a defect.
-            simulator = bench.stop_simulator()
             stalled_s = max(longest_stall_s(simulator), longest_stall_s(summary))
-            timeout_s = min(sensor_timeouts_s(load_config(None, overrides=bench.overrides)).values())
+            timeout_s = min(sensor_timeouts_s(cfg).values())
             assert all(f["reason"].endswith((": stale", ": no data")) for f in summary["faults"]), summary["faults"]
             assert stalled_s >= timeout_s, (summary["faults"], stalled_s, timeout_s)
         if "dronecan" in case:  # nothing counted and ignored: every Fix2 and compass reading was good
