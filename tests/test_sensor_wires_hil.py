@@ -80,15 +80,21 @@ def test_the_circle_over_a_sensor_wire(tmp_path, case):
         heading_wire = summary["can_sensors"] if heading_source.startswith("dronecan") else wire
         assert wire.get("connected", True) and heading_wire.get("connected", True), (wire, heading_wire)
         assert not wire.get("bad_checksum") and not wire.get("unparseable"), wire
-        # The wire carried every fix and heading the simulator made while the daemon ran (1239 of a
-        # 12.4 s run alone). On a starved machine the simulator skips ticks and makes nothing in
-        # them (548 of 2543 in one suite run, and 964 fixes): a shortfall beyond those is the wire's.
+        # Over the judged window the wire carried every fix and heading the simulator made. On a
+        # starved machine the simulator skips ticks and makes nothing in them (548 of 2543 in one
+        # suite run): a shortfall beyond those (counted over its whole run) and 5% is the wire's.
+        # The window, not the daemon's whole run: a Zenoh CAN link may still be connecting as the
+        # loop starts.
         cfg = load_config(None, overrides=bench.overrides)
-        ran_s = (summary["ticks"] + summary["skipped_ticks"]) / summary["loop_rate_hz"]
-        for count, rate_hz in ((wire["positions"], cfg.sensors.position_rate_hz),
-                               (heading_wire["headings"], cfg.sensors.heading_rate_hz)):
+        window = [seen for seen in bench.telemetry.samples if t0 + 5.0 <= seen["t_s"] <= t0 + END_S]
+        first, last = window[0], window[-1]
+        span_s = last["t_s"] - first["t_s"]
+        heading_key = "can_sensors" if heading_source.startswith("dronecan") else "sensor_wire"
+        for key, kind, rate_hz in (("sensor_wire", "positions", cfg.sensors.position_rate_hz),
+                                   (heading_key, "headings", cfg.sensors.heading_rate_hz)):
+            count = last[key][kind] - first[key][kind]
             unmade = simulator["skipped_ticks"] * rate_hz / cfg.simulator.rate_hz
-            assert count >= 0.95 * ran_s * rate_hz - unmade, (count, ran_s, rate_hz, unmade, wire, heading_wire)
+            assert count >= 0.95 * span_s * rate_hz - unmade, (kind, count, span_s, rate_hz, unmade, last[key])
         if summary["faults"]:
             # Only a stalled process may explain one: on a starved machine a simulator (or daemon)
             # that did not run for longer than a sensor's timeout leaves it stale, and the daemon
