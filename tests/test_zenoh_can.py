@@ -31,16 +31,11 @@ zenoh = pytest.importorskip("zenoh")
 
 from drivers.zenoh_can import HEADER, ZenohBus, decode_frame, encode_frame  # noqa: E402
 from drivers.zenoh_session import open_session, wait_for_subscribers, zenoh_config  # noqa: E402
+from testing.hil_support import free_port  # noqa: E402 - below the ephemeral range: bind(0) races a client
 
 REPO = Path(__file__).resolve().parents[1]
 TIMEOUT = 5.0  # generous upper bound for anything that should take milliseconds
 SOCKETCAN_CHANNEL = os.environ.get("CAN_TEST_CHANNEL", "vcan0")
-
-
-def free_port() -> int:
-    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
 
 
 def zenoh_pair(channel: str, own: bool) -> tuple[ZenohBus, ZenohBus]:
