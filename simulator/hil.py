@@ -125,7 +125,8 @@ class Simulator:
             "t_s": now_s, "sim_t_s": self.plant.t_s, "eta": self.plant.state[:3], "nu": self.plant.state[3:],
             "n_rps": list(self.plant.thrusters.n_rps), "thrust_n": self.plant.thrust_n().tolist(),
             "esc_timed_out": self.escs.timed_out, "esc_cut_after_s": self.escs.cut_after_s,
-            "battery_v": self.battery.voltage_v, "battery_used_ah": self.battery.used_ah})
+            "battery_v": self.battery.voltage_v, "battery_used_ah": self.battery.used_ah,
+            "positions_made": self.sensors.positions_made, "headings_made": self.sensors.headings_made})
 
     def run(self, stop_event: threading.Event, duration_s: float | None = None) -> dict:
         rate = self.cfg.simulator.rate_hz

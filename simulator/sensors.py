@@ -30,6 +30,7 @@ class SensorSuite:
         self.heading_noise_rad = float(sensors.heading_noise_rad)
         self._position = _Schedule(sensors.position_rate_hz)
         self._heading = _Schedule(sensors.heading_rate_hz)
+        self.positions_made = self.headings_made = 0  # what left the sensors, whatever the wire
 
     def sample(self, t_s: float, eta, stamp_s: float | None = None) -> tuple[PositionFix | None, HeadingSample | None]:
         """The samples due at t_s given the true pose eta = [x, y, psi], stamped stamp_s, or t_s
@@ -39,7 +40,9 @@ class SensorSuite:
         if self._position.due(t_s):
             dx, dy = self.rng.normal(0.0, self.position_noise_m, 2) if self.position_noise_m else (0.0, 0.0)
             fix = PositionFix(stamp_s, float(eta[0]) + dx, float(eta[1]) + dy)
+            self.positions_made += 1
         if self._heading.due(t_s):
             noise = self.rng.normal(0.0, self.heading_noise_rad) if self.heading_noise_rad else 0.0
             heading = HeadingSample(stamp_s, wrap_angle(float(eta[2]) + noise))
+            self.headings_made += 1
         return fix, heading

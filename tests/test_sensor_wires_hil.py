@@ -22,6 +22,13 @@ UERE = "gnss.uere_m=0.0167"
 # Tracking is judged from 5 s (settled) to END_S after the circle starts: 700 fixes through the
 # wire at 100 Hz, and seven wires of real time in the suite.
 END_S = 12.0
+# What of a sensor's output may still be on its wire, queued or being parsed, at an instant.
+ALLOWED_LAG_S = 0.25
+
+
+def made_by(truth: list[dict], t_s: float, kind: str) -> int:
+    """How many positions or headings the simulator's sensors had made at t_s (its truth stream)."""
+    return max((s[f"{kind}_made"] for s in truth if s["t_s"] <= t_s), default=0)
 
 
 def _cases(tmp_path):
@@ -80,21 +87,21 @@ def test_the_circle_over_a_sensor_wire(tmp_path, case):
         heading_wire = summary["can_sensors"] if heading_source.startswith("dronecan") else wire
         assert wire.get("connected", True) and heading_wire.get("connected", True), (wire, heading_wire)
         assert not wire.get("bad_checksum") and not wire.get("unparseable"), wire
-        # Over the judged window the wire carried every fix and heading the simulator made. On a
-        # starved machine the simulator skips ticks and makes nothing in them (548 of 2543 in one
-        # suite run): a shortfall beyond those (counted over its whole run) and 5% is the wire's.
-        # The window, not the daemon's whole run: a Zenoh CAN link may still be connecting as the
-        # loop starts.
+        # Over the judged window the wire carried every fix and heading the simulator made, once: its truth
+        # stream counts what left its sensors. A starved simulator skips ticks and makes nothing in
+        # them (548 of 2543 in one suite run), so its count, not the rate, is the yardstick. What
+        # may be in flight at the window's ends is allowed: ALLOWED_LAG_S and any stall of either
+        # process, at the sensor's rate.
         cfg = load_config(None, overrides=bench.overrides)
         window = [seen for seen in bench.telemetry.samples if t0 + 5.0 <= seen["t_s"] <= t0 + END_S]
         first, last = window[0], window[-1]
-        span_s = last["t_s"] - first["t_s"]
+        lag_s = ALLOWED_LAG_S + max(longest_stall_s(simulator), longest_stall_s(summary))
         heading_key = "can_sensors" if heading_source.startswith("dronecan") else "sensor_wire"
         for key, kind, rate_hz in (("sensor_wire", "positions", cfg.sensors.position_rate_hz),
                                    (heading_key, "headings", cfg.sensors.heading_rate_hz)):
-            count = last[key][kind] - first[key][kind]
-            unmade = simulator["skipped_ticks"] * rate_hz / cfg.simulator.rate_hz
-            assert count >= 0.95 * span_s * rate_hz - unmade, (kind, count, span_s, rate_hz, unmade, last[key])
+            received = last[key][kind] - first[key][kind]
+            made = made_by(bench.truth.samples, last["t_s"], kind) - made_by(bench.truth.samples, first["t_s"], kind)
+            assert made > 0 and abs(received - made) <= lag_s * rate_hz, (kind, received, made, lag_s, last[key])
         if summary["faults"]:
             # Only a stalled process may explain one: on a starved machine a simulator (or daemon)
             # that did not run for longer than a sensor's timeout leaves it stale, and the daemon
