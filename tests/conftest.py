@@ -40,10 +40,12 @@ def pytest_collection_modifyitems(items):
         if not any(item.get_closest_marker(tier) for tier in TIERS):
             item.add_marker(pytest.mark.unit)
         module = item.nodeid.partition("::")[0]
-        if not item.get_closest_marker("unit") and _uses_a_fixture_of(module, item):
+        if _uses_a_fixture_of(module, item):
             # One worker for the module's tests (dev.py runs xdist's loadgroup): a module-scoped
-            # fixture split over two workers is built twice, and outside the unit tier these are
-            # costly (the experiments behind the docs' claims, the VM, a daemon and simulator).
+            # fixture split over two workers is built twice. Outside the unit tier these are the
+            # experiments behind the docs' claims, the VM, a daemon and simulator; inside it, a
+            # batch of free decays, logged runs to replay, filters to compare (the unit tier took
+            # 183 s of CPU with them built twice, 149 s once).
             item.add_marker(pytest.mark.xdist_group(module))
     items.sort(key=_place)
 

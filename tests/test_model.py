@@ -209,18 +209,50 @@ def test_full_damping_dissipates_on_every_direction_only_above_about_0_39(model,
     assert (q < 0) == negative_somewhere
 
 
-def free_decay(cfg, nu0, duration_s: float, dt_s: float = 0.01):
-    """No thrust, no current: velocities, energy E = V^T M V / 2 and Q = V^T D V at each step."""
+def plant_free_decay(cfg, nu0, duration_s: float, dt_s: float = 0.01) -> np.ndarray:
+    """The plant's velocities every dt_s with no thrust and no current."""
     plant = Plant(cfg, nu0=nu0)
     plant.command([0.0] * 4)
     nus = [plant.nu]
     for _ in range(int(round(duration_s / dt_s))):
         plant.step(dt_s)
         nus.append(plant.nu)
-    nus = np.array(nus)
-    m = plant.model.mass_matrix()
-    energy = 0.5 * np.einsum("ti,ij,tj->t", nus, m, nus)
-    return nus, energy, damping_power(plant.model, nus)
+    return np.array(nus)
+
+
+def batch_free_decay(cfg, nu0s, duration_s: float, dt_s: float = 0.01) -> np.ndarray:
+    """The same for many starting velocities at once, shape (steps + 1, cases, 3): the plant's
+    RK4 at its integration step on the model's C(V) V + D(V) V, one array operation for all the
+    cases (the plant's scalar step would take 1 s a case for 120 s). Held to the plant below."""
+    model = Plant(cfg).model
+    (a, b, c), (d, e, f), (g, k, m) = (-np.linalg.inv(model.mass_matrix())).tolist()
+    substeps = max(1, math.ceil(dt_s / cfg.plant.integration_step_s - 1e-9))
+    h = dt_s / substeps
+
+    def nu_dot(u, v, r):
+        x, y, n = model.hydro_force_xyn(u, v, r)
+        return a * x + b * y + c * n, d * x + e * y + f * n, g * x + k * y + m * n
+
+    u, v, r = (np.array(column, dtype=float) for column in zip(*nu0s))
+    out = [np.stack((u, v, r), axis=1)]
+    for _ in range(int(round(duration_s / dt_s))):
+        for _ in range(substeps):
+            u1, v1, r1 = nu_dot(u, v, r)
+            u2, v2, r2 = nu_dot(u + 0.5 * h * u1, v + 0.5 * h * v1, r + 0.5 * h * r1)
+            u3, v3, r3 = nu_dot(u + 0.5 * h * u2, v + 0.5 * h * v2, r + 0.5 * h * r2)
+            u4, v4, r4 = nu_dot(u + h * u3, v + h * v3, r + h * r3)
+            w = h / 6.0
+            u, v, r = (u + w * (u1 + 2.0 * u2 + 2.0 * u3 + u4), v + w * (v1 + 2.0 * v2 + 2.0 * v3 + v4),
+                       r + w * (r1 + 2.0 * r2 + 2.0 * r3 + r4))
+        out.append(np.stack((u, v, r), axis=1))
+    return np.array(out)
+
+
+def decay_of(cfg, nus: np.ndarray):
+    """Velocities, energy E = V^T M V / 2 and Q = V^T D V at each step of one case."""
+    model = VesselModel.from_config(cfg.vessel)
+    energy = 0.5 * np.einsum("ti,ij,tj->t", nus, model.mass_matrix(), nus)
+    return nus, energy, damping_power(model, nus)
 
 
 def damping_power(model, nus: np.ndarray) -> np.ndarray:
@@ -253,15 +285,15 @@ _MONOTONE_CASES = (
 
 
 @pytest.mark.parametrize("nu0", _MONOTONE_CASES)
-def test_free_decay_energy_never_grows(cfg, nu0):
+def test_free_decay_energy_never_grows(cfg, decays, nu0):
     """Pure surge, pure sway, and same-sign sway/yaw with r/v <= 2 (rad/s per m/s)."""
-    nus, energy, q = free_decay(cfg, nu0, 60.0)
+    nus, energy, q = decays(nu0, 60.0)
     assert np.all(np.diff(energy) <= 0.0), f"max rise {np.diff(energy).max():.3e} J"
     assert np.all(q >= 0.0)
     assert energy[-1] < 0.2 * energy[0]
 
 
-@pytest.mark.parametrize("nu0", [
+_RISING_CASES = [
     pytest.param((0.0, 0.0, 0.001), id="pure-yaw-0.001"),
     pytest.param((0.0, 0.0, 0.1), id="pure-yaw-0.1"),
     pytest.param((0.0, 0.0, 0.5), id="pure-yaw-0.5"),
@@ -269,19 +301,22 @@ def test_free_decay_energy_never_grows(cfg, nu0):
     pytest.param((0.0, 0.05, 0.3), id="same-sign-r/v=6"),
     pytest.param((0.0, 0.1, -0.1), id="opposite-sign-0.1"),
     pytest.param((0.0, 0.01, -0.01), id="opposite-sign-0.01"),
-])
-def test_free_decay_energy_can_rise_but_only_where_damping_is_negative(cfg, nu0):
+]
+
+
+@pytest.mark.parametrize("nu0", _RISING_CASES)
+def test_free_decay_energy_can_rise_but_only_where_damping_is_negative(decays, nu0):
     """The honest counterpart: pure yaw drives sway through Y_r into the V^T D V < 0 region."""
-    nus, energy, q = free_decay(cfg, nu0, 60.0)
+    nus, energy, q = decays(nu0, 60.0)
     assert np.any(np.diff(energy) > 0), "expected a transient rise of kinetic energy"
     assert q.min() < 0
     assert_rises_only_where_damping_is_negative(energy, q)
     assert energy[-1] < 0.05 * energy[0]
 
 
-def test_free_decay_energy_can_exceed_its_initial_value(cfg):
+def test_free_decay_energy_can_exceed_its_initial_value(decays):
     # Opposite-sign sway and yaw, small: V^T D V < 0 from the start, E climbs ~24% above E(0).
-    _, energy, q = free_decay(cfg, (0.0, 0.01, -0.01), 10.0)
+    _, energy, q = decays((0.0, 0.01, -0.01), 10.0)
     assert q[0] < 0
     assert energy.max() / energy[0] == pytest.approx(1.2369, abs=2e-3)
 
@@ -327,9 +362,27 @@ _STABILITY_CASES = (
 )
 
 
+@pytest.fixture(scope="module")
+def decays(cfg):
+    """(nu0, duration_s) -> decay_of its first duration_s of a 120 s batch of every case here."""
+    cases = [tuple(c.values[0]) for c in (*_MONOTONE_CASES, *_RISING_CASES, *_STABILITY_CASES)]
+    dt_s = 0.01
+    batch = batch_free_decay(cfg, cases, DECAY_S, dt_s)
+    return lambda nu0, duration_s: decay_of(cfg, batch[:int(round(duration_s / dt_s)) + 1, cases.index(tuple(nu0))])
+
+
+DECAY_S = 120.0
+
+
+def test_the_batch_decay_is_the_plants(cfg, decays):
+    """The batch integrator is the plant's, to rounding, over the whole run (one case of each kind)."""
+    for nu0 in ((0.0, 0.05, 0.3), (0.2, 0.1, -0.4), (-1.0, 0.0, 0.0)):
+        np.testing.assert_allclose(decays(nu0, DECAY_S)[0], plant_free_decay(cfg, nu0, DECAY_S), rtol=0, atol=1e-12)
+
+
 @pytest.mark.parametrize("nu0", _STABILITY_CASES)
-def test_free_decay_comes_to_rest_from_any_velocity(cfg, nu0):
-    nus, energy, q = free_decay(cfg, nu0, 120.0)
+def test_free_decay_comes_to_rest_from_any_velocity(decays, nu0):
+    nus, energy, q = decays(nu0, 120.0)
     assert np.abs(nus[-1]).max() < 0.01
     assert energy[-1] < 1e-3 * energy[0]
     assert energy.max() < 1.5 * energy[0]
