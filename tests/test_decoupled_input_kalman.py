@@ -16,6 +16,7 @@ import pytest
 from autopilot.estimation.decoupled_input import DecoupledInputKalmanEstimator
 from autopilot.estimation.filterpy_reference import InputKalmanEstimator
 from autopilot.model import wrap_angle
+from testing.agreement import Agreement
 from testing.sensor_support import reported_std
 
 # (position_std_m, heading_std_rad, accel_std_mps2, yaw_accel_std_radps2, velocity_meas_std_mps,
@@ -27,23 +28,17 @@ STEPS = 10000
 CURRENT_ACCEL_MPS2 = (0.002, -0.001)  # the truth's unmodelled acceleration, learned as bias
 
 
-def _assert_close(fast, ref, what: str, step: int) -> None:
+def _record(agree: Agreement, fast, ref, step: int, rng) -> None:
     # As tests/test_decoupled_kalman.py: relative to each quantity's own size with 1 as the
-    # floor, and the covariance relative to its largest entry.
-    scale = np.maximum(np.abs(ref), 1.0) if what != "covariance" else np.max(np.abs(ref))
-    err = np.max(np.abs(fast - ref) / scale)
-    assert err <= RTOL, f"step {step}: {what} differs by {err:.2e} (relative)"
-
-
-def _assert_same(fast, ref, step: int, rng) -> None:
-    _assert_close(fast.state_vector, ref.state_vector, "state vector", step)
-    _assert_close(fast.covariance, ref.covariance, "covariance", step)
-    _assert_close(fast.bias(), ref.bias(), "bias", step)
+    # floor, and the covariance relative to its largest entry (checked at the run's end).
+    agree.add("state vector", step, fast.state_vector, ref.state_vector)
+    agree.add("covariance", step, fast.covariance, ref.covariance)
+    agree.add("bias", step, fast.bias(), ref.bias())
     t_query = (ref._t_s or 0.0) + float(rng.uniform(0.0, 0.05))
     a, b = fast.state(t_query), ref.state(t_query)
     assert a.t_s == b.t_s
     for name in ("eta", "nu", "accel_bias_ned"):
-        _assert_close(getattr(a, name), getattr(b, name), name, step)
+        agree.add(name, step, getattr(a, name), getattr(b, name))
     assert fast.rejected_samples == ref.rejected_samples
 
 
@@ -52,6 +47,7 @@ def test_matches_filterpy_on_a_long_random_sequence(settings):
     rng = np.random.default_rng(20240612)
     ref, fast = InputKalmanEstimator(*settings), DecoupledInputKalmanEstimator(*settings)
     both = (ref, fast)
+    agree = Agreement()
     pos_std_m, hdg_std_rad = settings[0], settings[1]
     t_s, x_m, y_m, psi_rad = 0.0, 10.0, 0.0, 1.57
     speed_mps, yaw_rate_radps = 0.3, 0.05
@@ -95,7 +91,7 @@ def test_matches_filterpy_on_a_long_random_sequence(settings):
                 est.update_heading(t_call, z_psi, std_rad)
         for est in both:
             est.predict(t_call)
-        _assert_same(fast, ref, step, rng)
+        _record(agree, fast, ref, step, rng)
 
         # the next command: the circle's centripetal acceleration minus the current, plus noise;
         # sometimes non-finite (rejected, the previous one stays), sometimes off (zero)
@@ -111,7 +107,9 @@ def test_matches_filterpy_on_a_long_random_sequence(settings):
         if rng.random() < 0.0005:
             for est in both:
                 est.reset(t_s, (x_m, y_m, psi_rad))
-        _assert_same(fast, ref, step, rng)
+        _record(agree, fast, ref, step, rng)
+    agree.check(RTOL)
+    assert agree.steps("nu") == 2 * STEPS
     assert fast.rejected_samples == ref.rejected_samples > 0
     # the run did exercise the bias: the current was learned (within a few mm/s^2)
     assert np.all(np.abs(fast.bias()[:2] - CURRENT_ACCEL_MPS2) < 5e-3)
@@ -151,4 +149,6 @@ def test_same_errors_and_rejections_as_filterpy():
         assert est._t_s is None  # nothing non-finite started the clock
         nav = est.state(2.0)  # before any sample: the prior, at the asked time
         assert nav.t_s == 2.0 and np.all(nav.eta == 0.0) and np.all(nav.accel_bias_ned == 0.0)
-    _assert_close(fast.covariance, ref.covariance, "covariance", 0)
+    agree = Agreement()
+    agree.add("covariance", 0, fast.covariance, ref.covariance)
+    agree.check(RTOL)

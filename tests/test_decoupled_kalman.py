@@ -15,6 +15,7 @@ import pytest
 from autopilot.estimation.decoupled import DecoupledKalmanEstimator
 from autopilot.estimation.filterpy_reference import KalmanEstimator
 from autopilot.model import wrap_angle
+from testing.agreement import Agreement
 from testing.sensor_support import reported_std
 
 # (position_std_m, heading_std_rad, accel_std_mps2, yaw_accel_std_radps2, velocity_meas_std_mps)
@@ -24,19 +25,14 @@ RTOL = 1e-12
 STEPS = 10000
 
 
-def _assert_close(fast, ref, what: str, step: int) -> None:
-    # Relative to each quantity's own size, with 1 as the floor: psi and positions of order
-    # 1-10 carry absolute rounding of ~1e-15 into rates of order 1e-3.
-    scale = np.maximum(np.abs(ref), 1.0) if what != "covariance" else np.max(np.abs(ref))
-    err = np.max(np.abs(fast - ref) / scale)
-    assert err <= RTOL, f"step {step}: {what} differs by {err:.2e} (relative)"
-
-
 @pytest.mark.parametrize("settings", SETTINGS)
 def test_matches_filterpy_on_a_long_random_sequence(settings):
     rng = np.random.default_rng(20240611)
     ref, fast = KalmanEstimator(*settings), DecoupledKalmanEstimator(*settings)
     both = (ref, fast)
+    # Relative to each quantity's own size, with 1 as the floor: psi and positions of order
+    # 1-10 carry absolute rounding of ~1e-15 into rates of order 1e-3.
+    agree = Agreement()
     t_s, x_m, y_m, psi_rad = 0.0, 10.0, 0.0, 1.57
     fix_period_s = 0.01
     for step in range(STEPS):
@@ -83,13 +79,15 @@ def test_matches_filterpy_on_a_long_random_sequence(settings):
             for est in both:
                 est.reset(t_s, (x_m, y_m, psi_rad))
 
-        _assert_close(fast.state_vector, ref.state_vector, "state vector", step)
-        _assert_close(fast.covariance, ref.covariance, "covariance", step)
+        agree.add("state vector", step, fast.state_vector, ref.state_vector)
+        agree.add("covariance", step, fast.covariance, ref.covariance)
         t_query = t_s + float(rng.uniform(0.0, 0.02))
         a, b = fast.state(t_query), ref.state(t_query)
         assert a.t_s == b.t_s
-        _assert_close(a.eta, b.eta, "eta", step)
-        _assert_close(a.nu, b.nu, "nu", step)
+        agree.add("eta", step, a.eta, b.eta)
+        agree.add("nu", step, a.nu, b.nu)
+    agree.check(RTOL)
+    assert agree.steps("nu") == STEPS
     assert fast.rejected_samples == ref.rejected_samples > 0
 
 
