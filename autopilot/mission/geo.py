@@ -15,6 +15,17 @@ from autopilot.mission.items import FRAME_LOCAL_NED, GLOBAL_FRAMES, MissionItem
 
 log = logging.getLogger("autopilot")
 
+TO_GLOBAL_TOL_M = 1e-6  # a thousandth of the finest wire's resolution (Fix2: 1e-8 degrees, ~1 mm)
+_TO_GLOBAL_STEPS = 12  # far beyond need: 2-4 within 20 km of the origin
+_WGS84_A_M, _WGS84_E2 = 6378137.0, 6.69437999014e-3
+
+
+def _radii_m(lat_deg: float) -> tuple[float, float]:
+    """Metres per radian of latitude (the meridian's radius) and of longitude at lat_deg (WGS84)."""
+    s = math.sin(math.radians(lat_deg))
+    w = math.sqrt(1.0 - _WGS84_E2 * s * s)
+    return _WGS84_A_M * (1.0 - _WGS84_E2) / w**3, _WGS84_A_M / w * math.cos(math.radians(lat_deg))
+
 
 class LocalFrame:
     """first_fix: the origin is the configured one only until `first_fix` moves it to the first
@@ -40,8 +51,26 @@ class LocalFrame:
         return float(n), float(e)
 
     def to_global(self, x_n_m: float, y_e_m: float) -> tuple[float, float]:
-        lat, lon, _ = pymap3d.ned2geodetic(x_n_m, y_e_m, 0.0, self.lat0_deg, self.lon0_deg, 0.0)
-        return float(lat), float(lon)
+        """The surface point whose to_local is (x_n_m, y_e_m), to TO_GLOBAL_TOL_M.
+
+        Not pymap3d's ned2geodetic: with down = 0 that is a point of the tangent plane, above the
+        water away from the origin (31 m up at 20 km), and to_local of its latitude and longitude
+        misses by 0.19 m there; it also costs 0.5 ms a call here, and the simulator calls this for
+        every fix it sends. Newton steps on to_local (0.04 ms) from the tangent plane gain about
+        a thousandfold a step within 20 km."""
+        if not (math.isfinite(x_n_m) and math.isfinite(y_e_m)):
+            return math.nan, math.nan
+        m_per_rad_lat, m_per_rad_lon = _radii_m(self.lat0_deg)
+        lat, lon = self.lat0_deg, self.lon0_deg
+        dn, de = x_n_m, y_e_m
+        for _ in range(_TO_GLOBAL_STEPS):
+            lat += math.degrees(dn / m_per_rad_lat)
+            lon += math.degrees(de / m_per_rad_lon)
+            n, e = self.to_local(lat, lon)
+            dn, de = x_n_m - n, y_e_m - e
+            if abs(dn) < TO_GLOBAL_TOL_M and abs(de) < TO_GLOBAL_TOL_M:
+                break
+        return lat, lon
 
     def item_position(self, item: MissionItem) -> tuple[float, float]:
         """An item's position in the local frame (m); NaN for items without one."""
