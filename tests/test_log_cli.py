@@ -3,6 +3,7 @@ simulated clock), checked against pymavlink's DFReader; and logs cut short or co
 from __future__ import annotations
 
 import csv
+import json
 import shutil
 from pathlib import Path
 
@@ -48,6 +49,25 @@ def test_summary_names_the_mode_arming_and_the_circles_error(daemon_log, tmp_pat
     assert "CIRCLE" in out and "armed at" in out and "faults: none" in out
     assert "position error from the reference mean" in out
     assert f"{dfreader_counts(daemon_log)['TICK']} ticks" in out
+
+
+def test_summary_names_the_longest_gap_between_ticks(tmp_path, capsys):
+    """A 0.25 s stall of the control task: the loop skips what it missed and starts on time again,
+    so the log's lateness shows nothing of it; the gap between logged ticks does."""
+    stalled = []
+
+    def stall_once(daemon):
+        if daemon.flightlog.report()["log_file"] and not stalled:
+            stalled.append(daemon.clock.now_s())
+            daemon.clock.sleep_until(daemon.clock.now_s() + 0.25)
+
+    _durations, daemon = run_ticks(3.0, on_tick=stall_once)
+    daemon.flightlog.close()
+    path = daemon.flightlog.report()["log_file"]
+    assert main(["log", "summary", str(path), "--json", str(tmp_path / "s.json")]) == 0
+    summary = json.loads((tmp_path / "s.json").read_text())
+    assert 249.0 < summary["tick_gap_ms_max"] < 270.0 and summary["long_tick_gaps"] == 1, summary
+    assert "longest gap between ticks 2" in capsys.readouterr().out
 
 
 def test_plot_draws_the_four_panels_and_the_innovations(daemon_log, tmp_path, capsys):

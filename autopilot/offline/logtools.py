@@ -138,6 +138,15 @@ def summary(log: Log) -> dict:
         out["lateness_ms_max"] = float(np.nanmax(ticks.column("Late"))) * 1e3
         out["tick_duration_ms_mean"] = float(np.nanmean(ticks.column("Dur"))) * 1e3
         out["beyond_capacity_ticks"] = int(ticks.column("BCap").sum())
+        # After a long tick the loop skips the deadlines it missed and starts the next on time, so
+        # lateness alone hides a stall; the gap between logged ticks shows it (ArduPilot's PM.MaxT).
+        clock_s = ticks.column("T")
+        if len(clock_s) > 1:
+            gaps_s = np.diff(clock_s)
+            i = int(np.nanargmax(gaps_s))
+            out["tick_gap_ms_max"] = float(gaps_s[i]) * 1e3
+            out["tick_gap_max_at_s"] = float(t[i + 1])
+            out["long_tick_gaps"] = int(np.sum(gaps_s > 1.5 * np.nanmedian(gaps_s)))
     t_end = float(t[-1]) if len(t) else 0.0
     out["modes"] = [{"mode": m, "t_s": round(a, 3), "for_s": round(b - a, 3)} for m, a, b in _mode_segments(log, t_end)]
     out["arming"] = [{"t_s": row[0] * 1e-6, "armed": bool(row[1])} for row in log.get("ARM").rows]
@@ -174,6 +183,8 @@ def format_summary(s: dict) -> str:
     lines = [f"{s['file']}: {s['duration_s']:.1f} s, {s['ticks']} ticks"
              + (f", lateness max {s['lateness_ms_max']:.2f} ms, tick {s['tick_duration_ms_mean']:.3f} ms mean, "
                 f"{s['beyond_capacity_ticks']} ticks beyond capacity" if s["ticks"] else "")
+             + (f"; longest gap between ticks {s['tick_gap_ms_max']:.1f} ms at {s['tick_gap_max_at_s']:.1f} s, "
+                f"{s['long_tick_gaps']} gaps over 1.5 periods" if "tick_gap_ms_max" in s else "")
              + (f"; log dropped {s['log_dropped']} records" if s["log_dropped"] is not None else "")]
     if s["truncated_at"] is not None:
         lines.append(f"  cut short at offset {s['truncated_at']}")
