@@ -285,7 +285,7 @@ _MONOTONE_CASES = (
 
 
 @pytest.mark.parametrize("nu0", _MONOTONE_CASES)
-def test_free_decay_energy_never_grows(cfg, decays, nu0):
+def test_free_decay_energy_never_grows(decays, nu0):
     """Pure surge, pure sway, and same-sign sway/yaw with r/v <= 2 (rad/s per m/s)."""
     nus, energy, q = decays(nu0, 60.0)
     assert np.all(np.diff(energy) <= 0.0), f"max rise {np.diff(energy).max():.3e} J"
@@ -362,16 +362,16 @@ _STABILITY_CASES = (
 )
 
 
+DECAY_S = 120.0
+
+
 @pytest.fixture(scope="module")
 def decays(cfg):
-    """(nu0, duration_s) -> decay_of its first duration_s of a 120 s batch of every case here."""
+    """(nu0, duration_s) -> decay_of its first duration_s of one DECAY_S batch of every case here."""
     cases = [tuple(c.values[0]) for c in (*_MONOTONE_CASES, *_RISING_CASES, *_STABILITY_CASES)]
     dt_s = 0.01
     batch = batch_free_decay(cfg, cases, DECAY_S, dt_s)
     return lambda nu0, duration_s: decay_of(cfg, batch[:int(round(duration_s / dt_s)) + 1, cases.index(tuple(nu0))])
-
-
-DECAY_S = 120.0
 
 
 def test_the_batch_decay_is_the_plants(cfg, decays):
