@@ -87,11 +87,11 @@ def test_the_circle_over_a_sensor_wire(tmp_path, case):
         heading_wire = summary["can_sensors"] if heading_source.startswith("dronecan") else wire
         assert wire.get("connected", True) and heading_wire.get("connected", True), (wire, heading_wire)
         assert not wire.get("bad_checksum") and not wire.get("unparseable"), wire
-        # Over the judged window the wire carried every fix and heading the simulator made, once: its truth
-        # stream counts what left its sensors. A starved simulator skips ticks and makes nothing in
-        # them (548 of 2543 in one suite run), so its count, not the rate, is the yardstick. What
-        # may be in flight at the window's ends is allowed: ALLOWED_LAG_S and any stall of either
-        # process, at the sensor's rate.
+        # Over the judged window the wire carried every fix and heading the simulator made, and
+        # each once: its truth stream counts what left its sensors. A starved simulator skips
+        # ticks and makes nothing in them (548 of 2543 in one suite run), so its count, not the
+        # rate, is the yardstick. What may be in flight at the window's ends is allowed:
+        # ALLOWED_LAG_S and any stall of either process, at the sensor's rate.
         cfg = load_config(None, overrides=bench.overrides)
         window = [seen for seen in bench.telemetry.samples if t0 + 5.0 <= seen["t_s"] <= t0 + END_S]
         first, last = window[0], window[-1]
