@@ -220,11 +220,10 @@ def plant_free_decay(cfg, nu0, duration_s: float, dt_s: float = 0.01) -> np.ndar
     return np.array(nus)
 
 
-def batch_free_decay(cfg, nu0s, duration_s: float, dt_s: float = 0.01) -> np.ndarray:
+def batch_free_decay(cfg, model, nu0s, duration_s: float, dt_s: float = 0.01) -> np.ndarray:
     """The same for many starting velocities at once, shape (steps + 1, cases, 3): the plant's
     RK4 at its integration step on the model's C(V) V + D(V) V, one array operation for all the
     cases (the plant's scalar step would take 1 s a case for 120 s). Held to the plant below."""
-    model = Plant(cfg).model
     (a, b, c), (d, e, f), (g, k, m) = (-np.linalg.inv(model.mass_matrix())).tolist()
     substeps = max(1, math.ceil(dt_s / cfg.plant.integration_step_s - 1e-9))
     h = dt_s / substeps
@@ -248,9 +247,8 @@ def batch_free_decay(cfg, nu0s, duration_s: float, dt_s: float = 0.01) -> np.nda
     return np.array(out)
 
 
-def decay_of(cfg, nus: np.ndarray):
+def decay_of(model, nus: np.ndarray):
     """Velocities, energy E = V^T M V / 2 and Q = V^T D V at each step of one case."""
-    model = VesselModel.from_config(cfg.vessel)
     energy = 0.5 * np.einsum("ti,ij,tj->t", nus, model.mass_matrix(), nus)
     return nus, energy, damping_power(model, nus)
 
@@ -370,8 +368,9 @@ def decays(cfg):
     """(nu0, duration_s) -> decay_of its first duration_s of one DECAY_S batch of every case here."""
     cases = [tuple(c.values[0]) for c in (*_MONOTONE_CASES, *_RISING_CASES, *_STABILITY_CASES)]
     dt_s = 0.01
-    batch = batch_free_decay(cfg, cases, DECAY_S, dt_s)
-    return lambda nu0, duration_s: decay_of(cfg, batch[:int(round(duration_s / dt_s)) + 1, cases.index(tuple(nu0))])
+    model = Plant(cfg).model  # the plant's own, for the integration and the energy alike
+    batch = batch_free_decay(cfg, model, cases, DECAY_S, dt_s)
+    return lambda nu0, duration_s: decay_of(model, batch[:int(round(duration_s / dt_s)) + 1, cases.index(tuple(nu0))])
 
 
 def test_the_batch_decay_is_the_plants(cfg, decays):
