@@ -17,6 +17,7 @@ from autopilot.runtime.clock import MonotonicClock
 from drivers.byte_sources import SerialSource, UdpSource
 from drivers.nmea import NmeaDecoder, checksum_ok, encode_gga, encode_hdt, encode_ths
 from drivers.sensor_intake import DISCONNECTED
+from testing.hil_support import free_udp_port
 from testing.sensor_support import sample_intake, wait_until
 
 FRAME = LocalFrame(63.4389, 10.399)
@@ -186,9 +187,7 @@ def test_a_receiver_on_a_pseudo_terminal_unplugged_and_plugged_back():
 
 def test_nmea_over_udp_on_loopback():
     mailboxes, intake = sample_intake()
-    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as probe:
-        probe.bind(("127.0.0.1", 0))
-        port = probe.getsockname()[1]
+    port = free_udp_port()
     source = UdpSource("127.0.0.1", port, NmeaDecoder(FRAME), intake, MonotonicClock(), ("position", "heading"))
     sender = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
     try:
