@@ -18,11 +18,6 @@ settings.load_profile("shared-machine")
 
 TIERS = ("hil", "scenario", "vm")
 
-
-def pytest_configure(config):
-    # xdist registers its group mark only when it runs; without it (-p no:xdist) it is still ours.
-    config.addinivalue_line("markers", "xdist_group(name): run these tests on one xdist worker")
-
 # The order the tiers are handed to the two workers. The VM first, beside the unit tests and then
 # the simulated hour of the soak (BESIDE_THE_VM): one process each, and nothing in real time,
 # which together outlast the VM. Beside anything more the emulated guest's daemon and simulator
