@@ -45,8 +45,7 @@ def pytest_collection_modifyitems(items):
             # One worker for the module's tests (dev.py runs xdist's loadgroup): a module-scoped
             # fixture split over two workers is built twice. Outside the unit tier these are the
             # experiments behind the docs' claims, the VM, a daemon and simulator; inside it, a
-            # batch of free decays, logged runs to replay, filters to compare (the unit tier took
-            # 183 s of CPU with them built twice, 149 s once).
+            # batch of free decays, logged runs to replay (docs/testing.md: what it saved).
             item.add_marker(pytest.mark.xdist_group(module))
     items.sort(key=_place)
 
